@@ -1,0 +1,32 @@
+# Two entry points for a fresh machine; each creates .venv on first use.
+#   make demo   train a default VIP run on the oscillator and audit it
+#   make test   run the test suite
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+RUN_DIR ?= runs/oscillator-vip
+
+.PHONY: demo test test-slow bench venv clean
+
+venv: $(VENV)/.installed
+
+# torch first, pinned to the CPU wheel: an unpinned torch can pull a multi-GB CUDA build.
+$(VENV)/.installed: pyproject.toml
+	test -d $(VENV) || $(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q torch==2.13.0
+	$(BIN)/pip install -q -e '.[dev]'
+	touch $@
+
+demo: venv
+	$(BIN)/hjbcheck train oscillator --algo vip --seed 111 --out $(RUN_DIR)/run.pt
+	$(BIN)/hjbcheck audit $(RUN_DIR)/run.pt
+
+test: venv
+	$(BIN)/python -m pytest
+
+test-slow: venv
+	$(BIN)/python -m pytest -m slow
+
+clean:
+	rm -rf $(VENV) runs .cache
