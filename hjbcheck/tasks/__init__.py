@@ -6,6 +6,7 @@ JSON-able definition stored in run files and ground-truth caches.
 
 from __future__ import annotations
 
+from analytic.closed_form import CoupledDuffing
 from analytic.problem import LinearQuadraticProblem, Problem, ProblemError
 from hjbcheck.tasks.oscillator import Oscillator
 from hjbcheck.tasks.simulator import Simulator, Step
@@ -22,6 +23,7 @@ def _linear_quadratic(**params):
 TASKS = {
     "oscillator": Oscillator,
     "linear_quadratic": _linear_quadratic,
+    "coupled_duffing": CoupledDuffing,
 }
 
 
