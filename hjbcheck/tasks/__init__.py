@@ -27,8 +27,9 @@ TASKS = {
 }
 
 
-def make(name: str, **params) -> Problem:
+def make(name: str, /, **params) -> Problem:
     """Build a task by name with parameter overrides."""
+    # `name` is positional-only: a task's own parameters may include "name" (linear_quadratic).
     if name not in TASKS:
         raise ProblemError(f"unknown task {name!r}; known tasks: {', '.join(sorted(TASKS))}")
     try:
