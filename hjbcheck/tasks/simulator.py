@@ -72,8 +72,8 @@ class Simulator:
         u = self.problem.clip_action(np.atleast_2d(np.asarray(u, dtype=float)))
         count = x.shape[0]
         dt = self.draw_dt(count) if dt is None else np.broadcast_to(np.asarray(dt, float), (count,)).copy()
-        if np.any(dt <= 0):
-            raise ProblemError("dt must be positive")
+        if not np.all(np.isfinite(dt) & (dt > 0)):
+            raise ProblemError("dt must be positive and finite")
         rate = np.asarray(self.problem.reward(x, u), dtype=float)
         if self._exact:
             x_next, disc = _lq_step(self.problem, x, u, dt)
