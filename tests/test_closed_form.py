@@ -228,3 +228,19 @@ def test_registered_and_round_trips():
 def test_bad_parameters_raise_problem_error(bad):
     with pytest.raises(ProblemError):
         CoupledDuffing(**bad)
+
+
+def test_trajectory_optimisation_recovers_the_closed_form():
+    """A second, independent ground-truth method (CasADi collocation) agrees with V, grad V, u*."""
+    from analytic import trajopt
+
+    problem = make("coupled_duffing")
+    x0 = problem.sample_box(np.random.default_rng(7), 3)
+    result = trajopt.solve(problem, x0)
+    assert np.all(result.ok), result.status
+    value, grad = problem.value(x0), problem.grad(x0)
+    # Measured: value and gradient agree to ~1e-6, the control (extrapolated to t = 0) to ~3e-5.
+    np.testing.assert_allclose(result.value, value, rtol=1e-5)
+    np.testing.assert_allclose(result.grad, grad, rtol=0, atol=1e-5 * np.abs(grad).max())
+    control = problem.control(x0)
+    np.testing.assert_allclose(result.control, control, rtol=0, atol=1e-3 * np.abs(control).max())
