@@ -8,18 +8,44 @@ Example (a user's test file)::
     @given(task=oscillator_chains(), data=st.data())
     def test_my_critic(task, data):
         assert_gradient_close(my_critic(task), task, data.draw(states(task, "initial")), rtol=0.05)
+
+A critic is a torch module or callable on state batches (M, n) -> (M,) or (M, 1), differentiated
+by autograd, or a numpy callable, differentiated by central differences. Every assertion
+returns the number it measured and, on failure, raises AssertionError with that number, the
+threshold and the worst state. Ground truth (LQR, a closed form, or hjbcheck.groundtruth) is
+refused with a UserError where it does not hold, never used.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg
 from hypothesis import assume
 from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
 
-from hjbcheck.tasks import LinearQuadraticTask
+from analytic import lqr
+from hjbcheck.errors import UserError
+from hjbcheck.tasks import LinearQuadraticTask, Oscillator, Problem, Simulator, make
 
-__all__ = ["lq_problems"]
+__all__ = [
+    "actions",
+    "assert_gradient_close",
+    "assert_hjb_residual_small",
+    "assert_value_close",
+    "assert_vgi_contraction",
+    "assert_vgi_fixed_point",
+    "contraction_modulus",
+    "critic_value_grad",
+    "dt_values",
+    "hamiltonian_maximiser",
+    "hjb_residual",
+    "lq_problems",
+    "oscillator_chains",
+    "states",
+]
 
 # A drawn LQ problem must have its CARE solved to this relative residual by scipy; problems
 # whose Riccati equation is that badly conditioned are not the ones users mean to test.
@@ -47,7 +73,8 @@ def _stabilisable(A: np.ndarray, B: np.ndarray, margin: float = _PBH_MARGIN) -> 
 def _care_well_posed(A_s, B, Q, R) -> bool:
     """scipy solves the shifted CARE to _CARE_RTOL relative residual, with P symmetric PD."""
     try:
-        P = scipy.linalg.solve_continuous_are(A_s, B, Q, R)
+        with np.errstate(invalid="ignore"):  # scipy's balancing warns on extreme draws
+            P = scipy.linalg.solve_continuous_are(A_s, B, Q, R)
     except (np.linalg.LinAlgError, ValueError):
         return False
     if not np.all(np.isfinite(P)):
@@ -107,3 +134,594 @@ def lq_problems(
     if bounded:
         u_max = draw(st.lists(st.floats(0.5, 10), min_size=m, max_size=m))
     return LinearQuadraticTask(A, B, Q, R, rho=rho_value, u_max=u_max)
+
+
+# --------------------------------------------------------------------------------------------
+# Strategies
+# --------------------------------------------------------------------------------------------
+
+# rho >= 1 keeps |u*| = |K x(t)| below the paper's u_max = 10 along the optimal trajectories
+# from every initial state of chains of 2..6 agents (worst 9.92 at rho = 1, six agents), so LQR
+# is the ground truth on the initial distribution of every drawn chain.
+_DEFAULT_CHAIN_RHO = st.floats(1.0, 2.0)
+
+
+@st.composite
+def oscillator_chains(
+    draw, min_agents: int = 2, max_agents: int = 6, rho=_DEFAULT_CHAIN_RHO
+) -> Oscillator:
+    """The paper's coupled oscillator as chains of N agents, N in [min_agents, max_agents].
+
+    Parameters
+    ----------
+    min_agents, max_agents : int
+        Range of the number of agents (each owns one mass and one force), >= 2.
+    rho : float or hypothesis strategy of floats
+        The discount rate. The default, [1, 2], keeps the input bound u_max = 10 inactive along
+        the optimal trajectories from the initial states (so LQR is the ground truth there).
+
+    Returns
+    -------
+    hypothesis strategy of hjbcheck.tasks.Oscillator (made by hjbcheck.tasks.make)
+    """
+    n_agents = draw(st.integers(min_agents, max_agents))
+    return make("oscillator", n_agents=n_agents, rho=float(draw(_as_strategy(rho))))
+
+
+@st.composite
+def states(draw, task: Problem, distribution: str = "box", min_size: int = 1, max_size: int = 64):
+    """State batches (M, n) inside the task's state box or initial box.
+
+    Parameters
+    ----------
+    task : Problem
+    distribution : {"box", "initial"}
+        "box": task.box_low..box_high (audit states); "initial": task.initial_low..initial_high
+        (where episodes start; coordinates whose interval is a point, such as the oscillator's
+        initial velocities, are that point).
+    min_size, max_size : int
+        Range of the batch size M.
+
+    Returns
+    -------
+    hypothesis strategy of float arrays (M, task.state_dim)
+    """
+    if distribution == "box":
+        low, high = task.box_low, task.box_high
+    elif distribution == "initial":
+        low, high = task.initial_low, task.initial_high
+    else:
+        raise UserError(f"distribution must be 'box' or 'initial', got {distribution!r}")
+    count = draw(st.integers(min_size, max_size))
+    unit = draw(hnp.arrays(np.float64, (count, task.state_dim), elements=st.floats(0, 1)))
+    # An affine map of [0, 1] keeps every draw inside the box, corners included.
+    return np.clip(low + (high - low) * unit, low, high)
+
+
+def dt_values(task: Problem) -> st.SearchStrategy:
+    """Decision intervals dt, floats in task.dt_range (both ends included)."""
+    low, high = task.dt_range
+    return st.floats(low, high)
+
+
+@st.composite
+def actions(draw, task: Problem, count: int = 1, bound=None):
+    """Joint action batches (count, m) with |u_j| <= bound_j.
+
+    Parameters
+    ----------
+    task : Problem
+    count : int
+        Batch size (pass len(states) to pair actions with a state batch).
+    bound : float or array (m,), optional
+        The box to draw from; default task.u_max. Tasks without input bounds need one.
+
+    Returns
+    -------
+    hypothesis strategy of float arrays (count, task.action_dim)
+    """
+    if bound is None:
+        if task.u_max is None:
+            raise UserError(f"task {task.name!r} has no input bound u_max; pass actions(..., bound=...)")
+        bound = task.u_max
+    bound = np.broadcast_to(np.asarray(bound, dtype=float), (task.action_dim,))
+    unit = draw(hnp.arrays(np.float64, (count, task.action_dim), elements=st.floats(-1, 1)))
+    return unit * bound
+
+
+# --------------------------------------------------------------------------------------------
+# Critics: value and gradient of a torch module, a torch callable or a numpy callable
+# --------------------------------------------------------------------------------------------
+
+# Central-difference step for numpy critics, relative to max(1, |x_i|): truncation ~ h^2 |V'''|,
+# rounding ~ eps |V| / h, both ~1e-10 at this step in float64.
+_FD_STEP = 1e-5
+
+
+def _as_batch(x, task: Problem) -> np.ndarray:
+    x = np.asarray(x, dtype=float)
+    if x.ndim != 2 or x.shape[1] != task.state_dim or x.shape[0] < 1:
+        raise UserError(
+            f"states must be a non-empty batch of shape (M, {task.state_dim}), got shape {x.shape}"
+        )
+    return x
+
+
+def _flat_values(v, count: int) -> np.ndarray:
+    v = np.asarray(v, dtype=float)
+    if v.shape not in ((count,), (count, 1)):
+        raise UserError(f"the critic must return shape ({count},) or ({count}, 1), got {v.shape}")
+    return v.reshape(count)
+
+
+def _tensor_kinds(fn, device) -> list:
+    """(dtype, device) to call a torch function in: a module's own, else float64, else default."""
+    import torch
+
+    param = next(iter(fn.parameters()), None) if isinstance(fn, torch.nn.Module) else None
+    if param is not None:
+        return [(param.dtype, param.device)]
+    dev = torch.device(device)
+    return [(torch.float64, dev), (torch.get_default_dtype(), dev)]
+
+
+def _torch_value_grad(critic, x: np.ndarray, device):
+    """V and grad V by autograd, or None when the critic does not take tensors."""
+    import torch
+
+    candidates = _tensor_kinds(critic, device)
+    for dtype, dev in candidates:
+        xt = torch.tensor(x, dtype=dtype, device=dev, requires_grad=True)
+        try:
+            v = critic(xt)
+        except (TypeError, RuntimeError):  # a numpy callable, or a dtype the critic does not take
+            continue
+        if not isinstance(v, torch.Tensor):
+            return None
+        if v.requires_grad:
+            (g,) = torch.autograd.grad(v.sum(), xt, allow_unused=True)
+        else:
+            g = None
+        g = torch.zeros_like(xt) if g is None else g
+        values = _flat_values(v.detach().cpu().double().numpy(), x.shape[0])
+        return values, g.detach().cpu().double().numpy()
+    if isinstance(critic, torch.nn.Module) and len(candidates) == 1:
+        raise UserError("the critic module failed on a state batch of its own dtype and device")
+    return None
+
+
+def critic_value_grad(critic, x, device="cpu") -> tuple[np.ndarray, np.ndarray]:
+    """The critic's V (M,) and grad V (M, n) at a state batch x (M, n).
+
+    Torch modules and callables that take tensors are differentiated by autograd (a module on
+    its parameters' dtype and device, a callable in float64, else the default dtype, on
+    `device`); other callables get numpy arrays and central differences.
+    """
+    x = np.asarray(x, dtype=float)
+    out = _torch_value_grad(critic, x, device)
+    if out is not None:
+        return out
+    count, n = x.shape
+    values = _flat_values(critic(x), count)
+    h = _FD_STEP * np.maximum(1.0, np.abs(x))  # (M, n)
+    # One call on all 2n shifted copies of the batch: rows (i, sign, m).
+    shift = np.eye(n)[:, None, None, :] * np.array([1.0, -1.0])[None, :, None, None]
+    shifted = x[None, None] + shift * h[None, None]
+    vs = _flat_values(critic(shifted.reshape(-1, n)), 2 * n * count).reshape(n, 2, count)
+    grads = ((vs[:, 0] - vs[:, 1]) / (2.0 * h.T)).T
+    return values, grads
+
+
+# --------------------------------------------------------------------------------------------
+# Ground truth
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class _Truth:
+    value: np.ndarray
+    grad: np.ndarray
+    method: str
+
+
+def _ground_truth(task: Problem, x: np.ndarray, ground_truth) -> tuple[_Truth, np.ndarray]:
+    """Ground truth at x and the mask of states where it holds (method in the record)."""
+    if ground_truth is not None:
+        value = np.asarray(_field(ground_truth, "value"), dtype=float).reshape(x.shape[0])
+        grad = np.asarray(_field(ground_truth, "grad"), dtype=float).reshape(x.shape)
+        valid = _field(ground_truth, "valid", None)
+        valid = np.ones(x.shape[0], bool) if valid is None else np.asarray(valid, bool)
+        method = _field(ground_truth, "method", "given")
+        return _Truth(value, grad, _method_name(method)), valid
+    if isinstance(task, LinearQuadraticTask):
+        sol = lqr.solve_problem(task)
+        if task.u_max is not None:
+            check = lqr.bound_validity(sol, x, task.u_max)
+            if not np.all(check.valid):
+                bad = np.flatnonzero(~check.valid)
+                raise UserError(
+                    f"LQR is not the ground truth at {bad.size} of {x.shape[0]} states: the input "
+                    f"bound u_max = {_fmt(task.u_max)} is active (or not excluded) along their "
+                    f"optimal trajectories (first: x = {_fmt(x[bad[0]])}, max |u*| = "
+                    f"{_fmt(check.max_abs_u[bad[0]])}); draw states where it is inactive or pass "
+                    "ground_truth=hjbcheck.groundtruth.compute(task, states)"
+                )
+        return _Truth(sol.value(x), sol.grad(x), "lqr"), np.ones(x.shape[0], bool)
+    if getattr(task, "closed_form", False):
+        return _Truth(np.asarray(task.value(x)), np.asarray(task.grad(x)), "closed_form"), np.ones(
+            x.shape[0], bool
+        )
+    from hjbcheck import groundtruth
+
+    gt = groundtruth.compute(task, x)
+    return _Truth(np.asarray(gt.value), np.asarray(gt.grad), _method_name(gt.method)), np.asarray(
+        gt.valid, bool
+    )
+
+
+_MISSING = object()
+
+
+def _field(record, name, default=_MISSING):
+    """record[name] for mappings, record.name otherwise."""
+    if isinstance(record, dict):
+        value = record.get(name, default)
+    else:
+        value = getattr(record, name, default)
+    if value is _MISSING:
+        raise UserError(f"ground_truth has no {name!r}; pass hjbcheck.groundtruth.compute(task, states)")
+    return value
+
+
+def _method_name(method) -> str:
+    """A method string, or the distinct per-state methods joined."""
+    if isinstance(method, str):
+        return method
+    return "+".join(sorted({str(m) for m in np.ravel(method)}))
+
+
+def _fmt(a) -> str:
+    return np.array2string(np.asarray(a, dtype=float), precision=4, separator=", ")
+
+
+# --------------------------------------------------------------------------------------------
+# The paper's quantities at a batch, with the true model
+# --------------------------------------------------------------------------------------------
+
+
+def hamiltonian_maximiser(task: LinearQuadraticTask, grad: np.ndarray) -> np.ndarray:
+    """argmax_u grad V'(Ax + Bu) - u'Ru = R^{-1} B' grad V / 2 (clipped to u_max): (M, m).
+
+    The Hamiltonian is separable in u when R is diagonal, so clipping is then the exact
+    maximiser over the input box; for a non-diagonal R with bounds it is not, and a policy must
+    be given instead.
+    """
+    if not isinstance(task, LinearQuadraticTask):
+        raise UserError(
+            f"the Hamiltonian maximiser is known in closed form only for linear-quadratic tasks; "
+            f"pass policy= (or actions=) for task {task.name!r}"
+        )
+    R = task.R
+    if task.u_max is not None and np.any(R != np.diag(np.diag(R))):
+        raise UserError(
+            "with input bounds and a non-diagonal R the Hamiltonian maximiser is a box QP, not a "
+            "clipped gain; pass policy= (or actions=)"
+        )
+    u = 0.5 * np.linalg.solve(R, task.B.T @ np.asarray(grad, dtype=float).T).T
+    return task.clip_action(u)
+
+
+def _policy_actions(policy, x: np.ndarray, task: Problem) -> np.ndarray:
+    """policy(x) as a clipped numpy batch (M, m); torch modules get a tensor of their dtype."""
+    import torch
+
+    if isinstance(policy, torch.nn.Module):
+        p = next(iter(policy.parameters()), None)
+        dtype = torch.get_default_dtype() if p is None else p.dtype
+        device = "cpu" if p is None else p.device
+        with torch.no_grad():
+            u = policy(torch.as_tensor(x, dtype=dtype, device=device))
+    else:
+        u = policy(x)
+    if isinstance(u, torch.Tensor):
+        u = u.detach().cpu().double().numpy()
+    u = np.asarray(u, dtype=float)
+    if u.shape != (x.shape[0], task.action_dim):
+        raise UserError(f"the policy must return shape ({x.shape[0]}, {task.action_dim}), got {u.shape}")
+    return task.clip_action(u)
+
+
+def hjb_residual(critic, task: Problem, states, policy=None, device="cpu") -> np.ndarray:
+    """R(x) = -rho V(x) + grad V(x)'f(x, u) + r(x, u) (paper eq. fh-hjb), per state: (M,).
+
+    u = policy(x), clipped to the input box, or, for linear-quadratic tasks without a policy,
+    the maximiser of the Hamiltonian under the critic's own gradient (then R = 0 is the HJB
+    equation itself).
+    """
+    x = _as_batch(states, task)
+    value, grad = critic_value_grad(critic, x, device)
+    u = hamiltonian_maximiser(task, grad) if policy is None else _policy_actions(policy, x, task)
+    f = np.asarray(task.dynamics(x, u))
+    r = np.asarray(task.reward(x, u))
+    return -task.rho * value + np.einsum("mi,mi->m", grad, f) + r
+
+
+def _dt_batch(dt, count: int) -> np.ndarray:
+    dt = np.broadcast_to(np.asarray(dt, dtype=float), (count,)).copy()
+    if not np.all(np.isfinite(dt) & (dt > 0)):
+        raise UserError(f"dt must be positive and finite, got {dt.min():g}..{dt.max():g}")
+    return dt
+
+
+def _action_batch(actions, task: Problem, count: int) -> np.ndarray:
+    u = np.asarray(actions, dtype=float)
+    if u.shape != (count, task.action_dim):
+        raise UserError(f"actions must have shape ({count}, {task.action_dim}), got {u.shape}")
+    return u
+
+
+def _model_jacobian(model, x, u, dt, device) -> np.ndarray:
+    """d model(x, u, dt) / dx for a learned one-step model on tensors: (M, n, n), by autograd."""
+    import torch
+
+    candidates = _tensor_kinds(model, device)
+    for i, (dtype, dev) in enumerate(candidates):
+        xt = torch.tensor(x, dtype=dtype, device=dev, requires_grad=True)
+        ut = torch.as_tensor(u, dtype=dtype, device=dev)
+        dtt = torch.as_tensor(dt, dtype=dtype, device=dev)
+        try:
+            x_next = model(xt, ut, dtt)
+            break
+        except (TypeError, RuntimeError):  # a dtype the model does not take: try the next one
+            if i == len(candidates) - 1:
+                raise
+    if tuple(x_next.shape) != x.shape:
+        raise UserError(f"the model must return next states of shape {x.shape}, got {tuple(x_next.shape)}")
+    # Samples are independent, so one backward pass per output coordinate gives row i of every J.
+    rows = [
+        torch.autograd.grad(x_next[:, i].sum(), xt, retain_graph=True, allow_unused=True)[0]
+        for i in range(x.shape[1])
+    ]
+    rows = [torch.zeros_like(xt) if r is None else r for r in rows]
+    return torch.stack(rows, dim=1).detach().cpu().double().numpy()
+
+
+_ONE_STEP_MAPS = ("exact", "euler")
+
+
+def _one_step_jacobian(task: Problem, x, u, dt, model=None, device="cpu", one_step="exact"):
+    """J = d x(t + dt) / d x(t) under the action u held over dt: (M, n, n).
+
+    one_step "exact": the true map, exp(A dt) for linear-quadratic tasks, central differences of the
+    task's simulator otherwise, or a learned one-step model's Jacobian by autograd; "euler":
+    I + dt f_x(x, u), the first-order map of the paper's contraction proof.
+    """
+    if one_step not in _ONE_STEP_MAPS:
+        raise UserError(f"one_step must be one of {', '.join(_ONE_STEP_MAPS)}, got {one_step!r}")
+    if model is not None:
+        if one_step != "exact":
+            raise UserError("a learned model is its own one-step map; leave one_step='exact' with model=")
+        return _model_jacobian(model, x, u, dt, device)
+    if one_step == "euler":
+        return np.eye(x.shape[1])[None] + dt[:, None, None] * task.jacobians(x, u)["f_x"]
+    if isinstance(task, LinearQuadraticTask):
+        return scipy.linalg.expm(dt[:, None, None] * task.A[None])
+    count, n = x.shape
+    sim = Simulator(task)
+    h = _FD_STEP * np.maximum(1.0, np.abs(x))  # (M, n)
+    shift = np.eye(n)[:, None, None, :] * np.array([1.0, -1.0])[None, :, None, None]
+    shifted = (x[None, None] + shift * h[None, None]).reshape(-1, n)
+    tile = 2 * n
+    nxt = sim.step(shifted, np.tile(u, (tile, 1)), np.tile(dt, tile)).x_next.reshape(n, 2, count, n)
+    # J[m, :, i] = (x'(x + h_i e_i) - x'(x - h_i e_i)) / (2 h_i)
+    return ((nxt[:, 0] - nxt[:, 1]) / (2.0 * h.T[:, :, None])).transpose(1, 2, 0)
+
+
+def contraction_modulus(task: Problem, dt, states, actions=None, model=None, device="cpu",
+                        one_step="exact"):
+    """e^{-rho dt} ||dx'/dx||_2 per state (appendix "Proof of Theorem convergence of VGI"): (M,).
+
+    The VGI map zeta -> r_x dt + e^{-rho dt} J' zeta is a contraction where this is below 1.
+    The exact map of a dissipative system contracts at every dt (the paper's oscillator:
+    ||exp(A dt)||_2 <= 1); the first-order map I + dt f_x of the paper's proof does not
+    (oscillator, rho = 0.05: modulus above 1 from dt ~ 0.1).
+
+    Parameters
+    ----------
+    task : Problem
+    dt : float or array (M,)
+    states : array (M, n)
+    actions : array (M, m), optional
+        The held actions; default u = 0 (the Jacobian of a linear task does not depend on u).
+    model : callable, optional
+        A learned one-step model (x, u, dt) -> x_next on tensors; default the true map.
+    device : str
+        Where the model's tensors go when the model has no parameters.
+    one_step : {"exact", "euler"}
+        The true one-step map, or its first-order (Euler) version I + dt f_x.
+    """
+    x = _as_batch(states, task)
+    dt = _dt_batch(dt, x.shape[0])
+    u = np.zeros((x.shape[0], task.action_dim)) if actions is None else _action_batch(
+        actions, task, x.shape[0]
+    )
+    J = _one_step_jacobian(task, x, u, dt, model, device, one_step)
+    return np.exp(-task.rho * dt) * np.linalg.norm(J, ord=2, axis=(1, 2))
+
+
+def _true_vgi_target(critic, task: Problem, x, u, dt, device) -> np.ndarray:
+    """g = grad_x r(x, u) dt + e^{-rho dt} J' grad V(x') (paper eq. vgi_eq), true model: (M, n)."""
+    u = task.clip_action(u)  # the simulator holds the clipped action; r_x must see the same one
+    x_next = Simulator(task).step(x, u, dt).x_next
+    _, grad_next = critic_value_grad(critic, x_next, device)
+    J = _one_step_jacobian(task, x, u, dt)
+    r_x = task.jacobians(x, u)["r_x"]
+    return r_x * dt[:, None] + np.exp(-task.rho * dt)[:, None] * np.einsum("mji,mj->mi", J, grad_next)
+
+
+# --------------------------------------------------------------------------------------------
+# Assertions
+# --------------------------------------------------------------------------------------------
+
+
+def _relative_error(estimate, truth, rtol, atol, x, label, method, extra=""):
+    """Relative L2 error of a batch; AssertionError naming the worst state when it is too large."""
+    diff = estimate - truth
+    per_state = np.sqrt(np.sum(diff.reshape(len(x), -1) ** 2, axis=1))
+    err, scale = float(np.linalg.norm(diff)), float(np.linalg.norm(truth))
+    rel = err / scale if scale > 0 else (0.0 if err == 0 else float("inf"))
+    if not err <= rtol * scale + atol * np.sqrt(len(x)):
+        k = int(np.argmax(per_state))
+        raise AssertionError(
+            f"{label} relative L2 error {rel:.4g} exceeds rtol {rtol:g} over {len(x)} states "
+            f"(ground truth: {method}{extra}); worst state x = {_fmt(x[k])}: critic "
+            f"{_fmt(estimate[k])}, truth {_fmt(truth[k])}, error {per_state[k]:.4g}"
+        )
+    return rel
+
+
+def _compared(critic, task, states, ground_truth, device):
+    x = _as_batch(states, task)
+    truth, valid = _ground_truth(task, x, ground_truth)
+    if not np.any(valid):
+        raise UserError(f"no valid ground truth at any of the {len(x)} states ({truth.method})")
+    value, grad = critic_value_grad(critic, x[valid], device)
+    extra = "" if np.all(valid) else f"; {int(np.sum(~valid))} states without valid truth left out"
+    return x[valid], value, grad, truth.value[valid], truth.grad[valid], truth.method, extra
+
+
+def assert_gradient_close(critic, task: Problem, states, rtol: float = 0.05, ground_truth=None,
+                          atol: float = 1e-8, device="cpu") -> float:
+    """Assert ||grad V - grad V*|| <= rtol ||grad V*|| + atol sqrt(M) over the batch.
+
+    Parameters
+    ----------
+    critic : torch module or callable, (M, n) -> (M,)
+    task : Problem
+    states : array (M, n)
+    rtol : float
+        Allowed relative L2 error (Frobenius norms over the batch).
+    ground_truth : record or dict with value, grad (and optionally valid, method), optional
+        Default: LQR for linear-quadratic tasks (refused with UserError where the input bound is
+        active along an optimal trajectory), the closed form for closed-form tasks, else
+        hjbcheck.groundtruth.compute(task, states) on its valid states.
+    atol : float
+        Absolute floor per state, for batches whose true gradient is ~0.
+    device : str
+        Where a parameter-free torch critic is evaluated.
+
+    Returns
+    -------
+    float
+        The relative L2 error measured.
+    """
+    x, _, grad, _, true_grad, method, extra = _compared(critic, task, states, ground_truth, device)
+    return _relative_error(grad, true_grad, rtol, atol, x, "gradient", method, extra)
+
+
+def assert_value_close(critic, task: Problem, states, rtol: float = 0.05, ground_truth=None,
+                       atol: float = 1e-8, device="cpu") -> float:
+    """Assert ||V - V*|| <= rtol ||V*|| + atol sqrt(M) over the batch (see assert_gradient_close).
+
+    Returns
+    -------
+    float
+        The relative L2 error measured.
+    """
+    x, value, _, true_value, _, method, extra = _compared(critic, task, states, ground_truth, device)
+    return _relative_error(value, true_value, rtol, atol, x, "value", method, extra)
+
+
+def assert_hjb_residual_small(critic, task: Problem, states, policy=None, tol: float = 1e-3,
+                              device="cpu") -> float:
+    """Assert max |R(x)| <= tol for the HJB residual R of `hjb_residual` (true model).
+
+    Parameters
+    ----------
+    critic : torch module or callable, (M, n) -> (M,)
+    task : Problem
+    states : array (M, n)
+    policy : callable, (M, n) -> (M, m), optional
+        The actions in the residual (clipped to u_max); default, for linear-quadratic tasks,
+        the Hamiltonian maximiser under the critic's gradient.
+    tol : float
+        Allowed largest |R|, in reward units (the reward rate's scale sets it).
+    device : str
+
+    Returns
+    -------
+    float
+        The largest |R| measured.
+    """
+    x = _as_batch(states, task)
+    res = hjb_residual(critic, task, x, policy, device)
+    worst = int(np.argmax(np.abs(res)))
+    measured = float(np.abs(res[worst]))
+    if not measured <= tol:
+        source = "policy" if policy is not None else "Hamiltonian maximiser"
+        raise AssertionError(
+            f"HJB residual max |R| = {measured:.4g} exceeds tol {tol:g} over {len(x)} states "
+            f"(mean |R| {np.mean(np.abs(res)):.4g}, u from the {source}); worst state "
+            f"x = {_fmt(x[worst])}, R = {res[worst]:.4g}"
+        )
+    return measured
+
+
+def assert_vgi_contraction(task: Problem, dt, states, actions=None, model=None,
+                           device="cpu", one_step="exact") -> float:
+    """Assert e^{-rho dt} ||dx'/dx||_2 < 1 at every state (arguments of `contraction_modulus`).
+
+    Returns
+    -------
+    float
+        The largest modulus measured.
+    """
+    x = _as_batch(states, task)
+    modulus = contraction_modulus(task, dt, x, actions, model, device, one_step)
+    worst = int(np.argmax(modulus))
+    measured = float(modulus[worst])
+    if not measured < 1.0:
+        dts = _dt_batch(dt, len(x))
+        which = "learned model" if model is not None else f"true model, {one_step} map"
+        raise AssertionError(
+            f"VGI map is not a contraction: e^(-rho dt) ||dx'/dx||_2 = {measured:.4g} >= 1 "
+            f"({which}, rho = {task.rho:g}) over {len(x)} states; worst state x = {_fmt(x[worst])} "
+            f"at dt = {dts[worst]:g}"
+        )
+    return measured
+
+
+def assert_vgi_fixed_point(task: Problem, critic, states, dt, actions=None, rtol: float = 1e-3,
+                           device="cpu") -> float:
+    """Assert the critic's gradient is a fixed point of VGI with the true one-step map.
+
+    The VGI target g = grad_x r(x, u) dt + e^{-rho dt} J' grad V(x') (paper eq. vgi_eq, J the
+    true dx'/dx, x' the true next state) must match grad V(x): ||g - grad V|| <= rtol ||grad V||.
+    For the exact value the mismatch is O(dt^2) (the action is held over dt while the optimal
+    one varies): on the paper's oscillator 2.8e-4 at dt = 0.01 and 2.6e-2 at dt = 0.1, against
+    2.3e-3 and 4.1e-2 for a critic with a 5% error. Set rtol for the dt you test at.
+
+    Parameters
+    ----------
+    task : Problem
+    critic : torch module or callable, (M, n) -> (M,)
+    states : array (M, n)
+    dt : float or array (M,)
+    actions : array (M, m), optional
+        The held actions; default, for linear-quadratic tasks, the Hamiltonian maximiser under
+        the critic's gradient (u* = -Kx for the exact value).
+    rtol : float
+    device : str
+
+    Returns
+    -------
+    float
+        The relative L2 mismatch measured.
+    """
+    x = _as_batch(states, task)
+    dt = _dt_batch(dt, len(x))
+    _, grad = critic_value_grad(critic, x, device)
+    u = hamiltonian_maximiser(task, grad) if actions is None else _action_batch(actions, task, len(x))
+    target = _true_vgi_target(critic, task, x, u, dt, device)
+    return _relative_error(grad, target, rtol, 0.0, x, "VGI fixed point: grad V vs its target",
+                           "VGI target, true model")
