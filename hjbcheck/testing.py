@@ -27,8 +27,11 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from analytic import lqr
+from hjbcheck.audit import contraction, residual_map
+from hjbcheck.audit.callables import BatchFunction
 from hjbcheck.errors import UserError
-from hjbcheck.tasks import LinearQuadraticTask, Oscillator, Problem, Simulator, make
+from hjbcheck.models import TrueModel
+from hjbcheck.tasks import LinearQuadraticTask, Oscillator, Problem, make
 
 __all__ = [
     "actions",
@@ -233,10 +236,6 @@ def actions(draw, task: Problem, count: int = 1, bound=None):
 # Critics: value and gradient of a torch module, a torch callable or a numpy callable
 # --------------------------------------------------------------------------------------------
 
-# Central-difference step for numpy critics, relative to max(1, |x_i|): truncation ~ h^2 |V'''|,
-# rounding ~ eps |V| / h, both ~1e-10 at this step in float64.
-_FD_STEP = 1e-5
-
 
 def _as_batch(x, task: Problem) -> np.ndarray:
     x = np.asarray(x, dtype=float)
@@ -247,69 +246,20 @@ def _as_batch(x, task: Problem) -> np.ndarray:
     return x
 
 
-def _flat_values(v, count: int) -> np.ndarray:
-    v = np.asarray(v, dtype=float)
-    if v.shape not in ((count,), (count, 1)):
-        raise UserError(f"the critic must return shape ({count},) or ({count}, 1), got {v.shape}")
-    return v.reshape(count)
-
-
-def _tensor_kinds(fn, device) -> list:
-    """(dtype, device) to call a torch function in: a module's own, else float64, else default."""
-    import torch
-
-    param = next(iter(fn.parameters()), None) if isinstance(fn, torch.nn.Module) else None
-    if param is not None:
-        return [(param.dtype, param.device)]
-    dev = torch.device(device)
-    return [(torch.float64, dev), (torch.get_default_dtype(), dev)]
-
-
-def _torch_value_grad(critic, x: np.ndarray, device):
-    """V and grad V by autograd, or None when the critic does not take tensors."""
-    import torch
-
-    candidates = _tensor_kinds(critic, device)
-    for dtype, dev in candidates:
-        xt = torch.tensor(x, dtype=dtype, device=dev, requires_grad=True)
-        try:
-            v = critic(xt)
-        except (TypeError, RuntimeError):  # a numpy callable, or a dtype the critic does not take
-            continue
-        if not isinstance(v, torch.Tensor):
-            return None
-        if v.requires_grad:
-            (g,) = torch.autograd.grad(v.sum(), xt, allow_unused=True)
-        else:
-            g = None
-        g = torch.zeros_like(xt) if g is None else g
-        values = _flat_values(v.detach().cpu().double().numpy(), x.shape[0])
-        return values, g.detach().cpu().double().numpy()
-    if isinstance(critic, torch.nn.Module) and len(candidates) == 1:
-        raise UserError("the critic module failed on a state batch of its own dtype and device")
-    return None
-
-
 def critic_value_grad(critic, x, device="cpu") -> tuple[np.ndarray, np.ndarray]:
     """The critic's V (M,) and grad V (M, n) at a state batch x (M, n).
 
-    Torch modules and callables that take tensors are differentiated by autograd (a module on
-    its parameters' dtype and device, a callable in float64, else the default dtype, on
-    `device`); other callables get numpy arrays and central differences.
+    Torch modules and callables that take tensors are differentiated by autograd (a module in
+    its parameters' dtype and device, a callable in float64, else float32, on `device`); other
+    callables get numpy arrays and central differences (hjbcheck.audit.callables).
     """
     x = np.asarray(x, dtype=float)
-    out = _torch_value_grad(critic, x, device)
-    if out is not None:
-        return out
-    count, n = x.shape
-    values = _flat_values(critic(x), count)
-    h = _FD_STEP * np.maximum(1.0, np.abs(x))  # (M, n)
-    # One call on all 2n shifted copies of the batch: rows (i, sign, m).
-    shift = np.eye(n)[:, None, None, :] * np.array([1.0, -1.0])[None, :, None, None]
-    shifted = x[None, None] + shift * h[None, None]
-    vs = _flat_values(critic(shifted.reshape(-1, n)), 2 * n * count).reshape(n, 2, count)
-    grads = ((vs[:, 0] - vs[:, 1]) / (2.0 * h.T)).T
-    return values, grads
+    fn = BatchFunction(critic, "critic", (x[:1],), device)
+    value, jac = fn.value_and_jacobian(x)
+    if value.shape != (x.shape[0], 1):
+        raise UserError(f"the critic must return shape ({x.shape[0]},) or ({x.shape[0]}, 1), "
+                        f"got {value.shape[1]} outputs per state")
+    return value[:, 0], jac[:, 0, :]
 
 
 # --------------------------------------------------------------------------------------------
@@ -411,21 +361,9 @@ def hamiltonian_maximiser(task: LinearQuadraticTask, grad: np.ndarray) -> np.nda
     return task.clip_action(u)
 
 
-def _policy_actions(policy, x: np.ndarray, task: Problem) -> np.ndarray:
-    """policy(x) as a clipped numpy batch (M, m); torch modules get a tensor of their dtype."""
-    import torch
-
-    if isinstance(policy, torch.nn.Module):
-        p = next(iter(policy.parameters()), None)
-        dtype = torch.get_default_dtype() if p is None else p.dtype
-        device = "cpu" if p is None else p.device
-        with torch.no_grad():
-            u = policy(torch.as_tensor(x, dtype=dtype, device=device))
-    else:
-        u = policy(x)
-    if isinstance(u, torch.Tensor):
-        u = u.detach().cpu().double().numpy()
-    u = np.asarray(u, dtype=float)
+def _policy_actions(policy, x: np.ndarray, task: Problem, device) -> np.ndarray:
+    """policy(x) as a clipped numpy batch (M, m), called on the inputs it accepts."""
+    u = BatchFunction(policy, "policy", (x[:1],), device)(x)
     if u.shape != (x.shape[0], task.action_dim):
         raise UserError(f"the policy must return shape ({x.shape[0]}, {task.action_dim}), got {u.shape}")
     return task.clip_action(u)
@@ -440,10 +378,12 @@ def hjb_residual(critic, task: Problem, states, policy=None, device="cpu") -> np
     """
     x = _as_batch(states, task)
     value, grad = critic_value_grad(critic, x, device)
-    u = hamiltonian_maximiser(task, grad) if policy is None else _policy_actions(policy, x, task)
-    f = np.asarray(task.dynamics(x, u))
-    r = np.asarray(task.reward(x, u))
-    return -task.rho * value + np.einsum("mi,mi->m", grad, f) + r
+    if policy is None:
+        u = hamiltonian_maximiser(task, grad)
+    else:
+        u = _policy_actions(policy, x, task, device)
+    return residual_map.hjb_residual(task.rho, value, grad, np.asarray(task.dynamics(x, u)),
+                                     np.asarray(task.reward(x, u)))
 
 
 def _dt_batch(dt, count: int) -> np.ndarray:
@@ -460,61 +400,31 @@ def _action_batch(actions, task: Problem, count: int) -> np.ndarray:
     return u
 
 
-def _model_jacobian(model, x, u, dt, device) -> np.ndarray:
-    """d model(x, u, dt) / dx for a learned one-step model on tensors: (M, n, n), by autograd."""
-    import torch
-
-    candidates = _tensor_kinds(model, device)
-    for i, (dtype, dev) in enumerate(candidates):
-        xt = torch.tensor(x, dtype=dtype, device=dev, requires_grad=True)
-        ut = torch.as_tensor(u, dtype=dtype, device=dev)
-        dtt = torch.as_tensor(dt, dtype=dtype, device=dev)
-        try:
-            x_next = model(xt, ut, dtt)
-            break
-        except (TypeError, RuntimeError):  # a dtype the model does not take: try the next one
-            if i == len(candidates) - 1:
-                raise
-    if tuple(x_next.shape) != x.shape:
-        raise UserError(f"the model must return next states of shape {x.shape}, got {tuple(x_next.shape)}")
-    # Samples are independent, so one backward pass per output coordinate gives row i of every J.
-    rows = [
-        torch.autograd.grad(x_next[:, i].sum(), xt, retain_graph=True, allow_unused=True)[0]
-        for i in range(x.shape[1])
-    ]
-    rows = [torch.zeros_like(xt) if r is None else r for r in rows]
-    return torch.stack(rows, dim=1).detach().cpu().double().numpy()
-
-
 _ONE_STEP_MAPS = ("exact", "euler")
 
 
-def _one_step_jacobian(task: Problem, x, u, dt, model=None, device="cpu", one_step="exact"):
-    """J = d x(t + dt) / d x(t) under the action u held over dt: (M, n, n).
+def _one_step(task: Problem, x, u, dt, model=None, device="cpu", one_step="exact"):
+    """x' and J = dx'/dx under the action u held over dt: (M, n), (M, n, n).
 
-    one_step "exact": the true map, exp(A dt) for linear-quadratic tasks, central differences of the
-    task's simulator otherwise, or a learned one-step model's Jacobian by autograd; "euler":
-    I + dt f_x(x, u), the first-order map of the paper's contraction proof.
+    one_step "exact": the task's true zero-order-hold map (hjbcheck.models.TrueModel: exp(A dt)
+    for linear-quadratic tasks, RK4 otherwise) or a learned one-step model, by autograd;
+    "euler": x + dt f(x, u) with J = I + dt f_x(x, u), the first-order map of the paper's
+    contraction proof.
     """
     if one_step not in _ONE_STEP_MAPS:
         raise UserError(f"one_step must be one of {', '.join(_ONE_STEP_MAPS)}, got {one_step!r}")
-    if model is not None:
-        if one_step != "exact":
-            raise UserError("a learned model is its own one-step map; leave one_step='exact' with model=")
-        return _model_jacobian(model, x, u, dt, device)
     if one_step == "euler":
-        return np.eye(x.shape[1])[None] + dt[:, None, None] * task.jacobians(x, u)["f_x"]
-    if isinstance(task, LinearQuadraticTask):
-        return scipy.linalg.expm(dt[:, None, None] * task.A[None])
-    count, n = x.shape
-    sim = Simulator(task)
-    h = _FD_STEP * np.maximum(1.0, np.abs(x))  # (M, n)
-    shift = np.eye(n)[:, None, None, :] * np.array([1.0, -1.0])[None, :, None, None]
-    shifted = (x[None, None] + shift * h[None, None]).reshape(-1, n)
-    tile = 2 * n
-    nxt = sim.step(shifted, np.tile(u, (tile, 1)), np.tile(dt, tile)).x_next.reshape(n, 2, count, n)
-    # J[m, :, i] = (x'(x + h_i e_i) - x'(x - h_i e_i)) / (2 h_i)
-    return ((nxt[:, 0] - nxt[:, 1]) / (2.0 * h.T[:, :, None])).transpose(1, 2, 0)
+        if model is not None:
+            raise UserError("a learned model is its own one-step map; leave one_step='exact' with model=")
+        f = np.asarray(task.dynamics(x, u))
+        J = np.eye(x.shape[1])[None] + dt[:, None, None] * task.jacobians(x, u)["f_x"]
+        return x + dt[:, None] * f, J
+    step = getattr(model, "next_state", model) if model is not None else TrueModel(task).next_state
+    fn = BatchFunction(step, "one-step model", (x[:1], u[:1], dt[:1]), device)
+    x_next, J = fn.value_and_jacobian(x, u, dt)
+    if x_next.shape != x.shape:
+        raise UserError(f"the model must return next states of shape {x.shape}, got {x_next.shape}")
+    return x_next, J
 
 
 def contraction_modulus(task: Problem, dt, states, actions=None, model=None, device="cpu",
@@ -533,8 +443,9 @@ def contraction_modulus(task: Problem, dt, states, actions=None, model=None, dev
     states : array (M, n)
     actions : array (M, m), optional
         The held actions; default u = 0 (the Jacobian of a linear task does not depend on u).
-    model : callable, optional
-        A learned one-step model (x, u, dt) -> x_next on tensors; default the true map.
+    model : hjbcheck.models.DynamicsModel or callable, optional
+        A learned one-step model: an object with next_state(x, u, dt), or a function
+        (x, u, dt) -> x' on tensors; default the task's true map.
     device : str
         Where the model's tensors go when the model has no parameters.
     one_step : {"exact", "euler"}
@@ -545,16 +456,15 @@ def contraction_modulus(task: Problem, dt, states, actions=None, model=None, dev
     u = np.zeros((x.shape[0], task.action_dim)) if actions is None else _action_batch(
         actions, task, x.shape[0]
     )
-    J = _one_step_jacobian(task, x, u, dt, model, device, one_step)
-    return np.exp(-task.rho * dt) * np.linalg.norm(J, ord=2, axis=(1, 2))
+    _, J = _one_step(task, x, u, dt, model, device, one_step)
+    return contraction.contraction_modulus(J, task.rho, dt)
 
 
 def _true_vgi_target(critic, task: Problem, x, u, dt, device) -> np.ndarray:
     """g = grad_x r(x, u) dt + e^{-rho dt} J' grad V(x') (paper eq. vgi_eq), true model: (M, n)."""
     u = task.clip_action(u)  # the simulator holds the clipped action; r_x must see the same one
-    x_next = Simulator(task).step(x, u, dt).x_next
+    x_next, J = _one_step(task, x, u, dt, device=device)
     _, grad_next = critic_value_grad(critic, x_next, device)
-    J = _one_step_jacobian(task, x, u, dt)
     r_x = task.jacobians(x, u)["r_x"]
     return r_x * dt[:, None] + np.exp(-task.rho * dt)[:, None] * np.einsum("mji,mj->mi", J, grad_next)
 

@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 import hjbcheck.testing as ht
 from analytic import lqr
 from hjbcheck.errors import UserError
+from hjbcheck.models import TrueModel
 from hjbcheck.tasks import LinearQuadraticTask, Oscillator, make
 from hjbcheck.testing import (
     actions,
@@ -317,6 +318,9 @@ def test_learned_model_jacobian_by_autograd():
 
     learned = contraction_modulus(task, 0.05, x, actions=np.zeros((6, 2)), model=model)
     np.testing.assert_allclose(learned, contraction_modulus(task, 0.05, x), rtol=1e-12)
+    # An object with next_state (the learned models' interface) is used through that method.
+    oracle = contraction_modulus(task, 0.05, x, model=TrueModel(task))
+    np.testing.assert_allclose(oracle, contraction_modulus(task, 0.05, x), rtol=1e-12)
 
 
 # -- the README example ---------------------------------------------------------------------------
