@@ -403,28 +403,25 @@ def _action_batch(actions, task: Problem, count: int) -> np.ndarray:
 _ONE_STEP_MAPS = ("exact", "euler")
 
 
-def _one_step(task: Problem, x, u, dt, model=None, device="cpu", one_step="exact"):
-    """x' and J = dx'/dx under the action u held over dt: (M, n), (M, n, n).
+def _one_step_jacobian(task: Problem, x, u, dt, model=None, device="cpu", one_step="exact"):
+    """J = dx'/dx under the action u held over dt: (M, n, n).
 
     one_step "exact": the task's true zero-order-hold map (hjbcheck.models.TrueModel: exp(A dt)
     for linear-quadratic tasks, RK4 otherwise) or a learned one-step model, by autograd;
-    "euler": x + dt f(x, u) with J = I + dt f_x(x, u), the first-order map of the paper's
-    contraction proof.
+    "euler": I + dt f_x(x, u), the first-order map of the paper's contraction proof.
     """
     if one_step not in _ONE_STEP_MAPS:
         raise UserError(f"one_step must be one of {', '.join(_ONE_STEP_MAPS)}, got {one_step!r}")
     if one_step == "euler":
         if model is not None:
             raise UserError("a learned model is its own one-step map; leave one_step='exact' with model=")
-        f = np.asarray(task.dynamics(x, u))
-        J = np.eye(x.shape[1])[None] + dt[:, None, None] * task.jacobians(x, u)["f_x"]
-        return x + dt[:, None] * f, J
+        return np.eye(x.shape[1])[None] + dt[:, None, None] * task.jacobians(x, u)["f_x"]
     step = getattr(model, "next_state", model) if model is not None else TrueModel(task).next_state
     fn = BatchFunction(step, "one-step model", (x[:1], u[:1], dt[:1]), device)
     x_next, J = fn.value_and_jacobian(x, u, dt)
     if x_next.shape != x.shape:
         raise UserError(f"the model must return next states of shape {x.shape}, got {x_next.shape}")
-    return x_next, J
+    return J
 
 
 def contraction_modulus(task: Problem, dt, states, actions=None, model=None, device="cpu",
@@ -456,17 +453,35 @@ def contraction_modulus(task: Problem, dt, states, actions=None, model=None, dev
     u = np.zeros((x.shape[0], task.action_dim)) if actions is None else _action_batch(
         actions, task, x.shape[0]
     )
-    _, J = _one_step(task, x, u, dt, model, device, one_step)
+    J = _one_step_jacobian(task, x, u, dt, model, device, one_step)
     return contraction.contraction_modulus(J, task.rho, dt)
 
 
 def _true_vgi_target(critic, task: Problem, x, u, dt, device) -> np.ndarray:
-    """g = grad_x r(x, u) dt + e^{-rho dt} J' grad V(x') (paper eq. vgi_eq), true model: (M, n)."""
-    u = task.clip_action(u)  # the simulator holds the clipped action; r_x must see the same one
-    x_next, J = _one_step(task, x, u, dt, device=device)
-    _, grad_next = critic_value_grad(critic, x_next, device)
-    r_x = task.jacobians(x, u)["r_x"]
-    return r_x * dt[:, None] + np.exp(-task.rho * dt)[:, None] * np.einsum("mji,mj->mi", J, grad_next)
+    """g = grad_x r(x, u) dt + e^{-rho dt} J' grad V(x') (paper eq. vgi_eq), true model: (M, n).
+
+    hjbcheck.vip.vgi_target with the task's exact one-step map and reward (TrueModel); the
+    critic must be a torch function, since VIP differentiates V(x') by autograd.
+    """
+    import torch
+
+    from hjbcheck import vip
+
+    fn = BatchFunction(critic, "critic", (x[:1],), device)
+    if fn.differentiation != "autograd":
+        raise UserError(
+            "the VGI fixed point needs a torch critic (VIP's vgi_target differentiates V(x') by "
+            "autograd); wrap a numpy critic in torch, or check it with assert_gradient_close"
+        )
+
+    def tensor(a):
+        return torch.as_tensor(np.asarray(a, dtype=float), dtype=fn.dtype, device=fn.device)
+
+    true = TrueModel(task)
+    u = task.clip_action(u)  # the simulator holds the clipped action
+    g = vip.vgi_target(lambda z: critic(z).reshape(z.shape[0]), true.next_state, true.reward,
+                       tensor(x), tensor(u), tensor(dt), task.rho)
+    return g.cpu().double().numpy()
 
 
 # --------------------------------------------------------------------------------------------
@@ -620,6 +635,9 @@ def assert_vgi_fixed_point(task: Problem, critic, states, dt, actions=None, rtol
     actions : array (M, m), optional
         The held actions; default, for linear-quadratic tasks, the Hamiltonian maximiser under
         the critic's gradient (u* = -Kx for the exact value).
+
+    The target is hjbcheck.vip.vgi_target with the task's exact model, so the critic must be a
+    torch function (a numpy critic is refused with UserError).
     rtol : float
     device : str
 

@@ -261,6 +261,13 @@ def test_exact_value_is_a_vgi_fixed_point_and_a_perturbed_one_is_not(task, dt, d
         assert_vgi_fixed_point(task, QuadraticCritic(1.2 * sol.P), x, dt, rtol=5 * dt**2)
 
 
+def test_vgi_fixed_point_refuses_numpy_critics():
+    task = make("oscillator")
+    sol = lqr.solve_problem(task)
+    with pytest.raises(UserError, match="needs a torch critic"):
+        assert_vgi_fixed_point(task, sol.value, task.sample_initial(np.random.default_rng(0), 4), 0.01)
+
+
 def test_vgi_target_matches_a_per_state_reference():
     task = make("oscillator", n_agents=3)
     sol = lqr.solve_problem(task)
