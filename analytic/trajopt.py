@@ -1,0 +1,519 @@
+"""Ground truth by trajectory optimisation: V(x0), grad V(x0) and u*(x0) from a CasADi OCP.
+
+For each initial state x0 we solve the discounted problem on a finite horizon T with a terminal
+value,
+
+    V(x0) = max_u  integral_0^T e^{-rho t} r(x, u) dt + e^{-rho T} V_T(x(T)),
+            x' = f(x, u),  x(0) = x0,  |u_j| <= u_max_j,
+
+by direct collocation: Radau IIA of degree d on a mesh that is denser early (the optimal
+trajectory decays, so its derivatives are largest at the start), with states and controls at the
+collocation points. The discounted reward integral is the Radau quadrature on the same points,
+with the exact weights of the collocation polynomial. V_T is the LQR value of the linearisation at
+the origin, V_T(x) = -x'Px, with P from the CARE of the shifted pair (A - rho/2 I, B); it is the
+exact value from x(T) for a linear-quadratic problem wherever the LQR law keeps within the bounds
+along its own closed loop, and a small correction otherwise (its share of V is reported).
+
+The gradient comes from the multiplier of the explicit initial-state constraint g = x(0) - x0 = 0.
+IPOPT minimises F = -J with the Lagrangian L = F + lam_g' g, so by the envelope theorem
+dF*/dx0 = dL/dx0 = -lam_g and  grad V(x0) = d(-F*)/dx0 = lam_g  (confirmed against central finite
+differences in tests/test_trajopt.py).
+
+The NLP is built once per problem with x0 as a parameter and re-solved for each state, with warm
+starts from the previous solution along a nearest-neighbour ordering of the states.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.linalg
+
+from analytic.problem import Problem, ProblemError
+
+__all__ = ["LinearisedLQR", "TrajoptResult", "linearised_lqr", "solve"]
+
+# IPOPT's return statuses that mean "converged to the requested tolerance".
+_CONVERGED = ("Solve_Succeeded",)
+# The terminal value's validity is checked along the LQR closed loop from x(T) over this many
+# closed-loop time constants.
+_CLOSED_LOOP_SPAN = 10.0
+
+
+@dataclass
+class LinearisedLQR:
+    """The discounted LQR of a problem's linearisation at the origin.
+
+    r(x, u) ~ -(x'Qx + u'Ru + 2 x'Nu) and x' ~ Ax + Bu near (0, 0); P solves the CARE of
+    (A - rho/2 I, B) with the cross term N, K = R^{-1}(B'P + N'), u = -Kx, V(x) = -x'Px.
+    """
+
+    A: np.ndarray
+    B: np.ndarray
+    Q: np.ndarray
+    R: np.ndarray
+    N: np.ndarray
+    rho: float
+    P: np.ndarray
+    K: np.ndarray
+
+    @property
+    def closed_loop(self) -> np.ndarray:
+        """A - BK, the closed-loop matrix of the LQR law."""
+        return self.A - self.B @ self.K
+
+    @property
+    def decay_rate(self) -> float:
+        """The slowest closed-loop decay rate, min -Re eig(A - BK) (negative if unstable)."""
+        return float(np.min(-np.linalg.eigvals(self.closed_loop).real))
+
+    def value(self, X: np.ndarray) -> np.ndarray:
+        """V(x) = -x'Px on a batch (M, n) -> (M,)."""
+        X = np.atleast_2d(X)
+        return -np.einsum("mi,ij,mj->m", X, self.P, X)
+
+    def gradient(self, X: np.ndarray) -> np.ndarray:
+        """grad V(x) = -2Px on a batch (M, n) -> (M, n)."""
+        return -2.0 * np.atleast_2d(X) @ self.P
+
+
+def linearised_lqr(problem: Problem) -> LinearisedLQR:
+    """The discounted LQR of the problem linearised at the origin.
+
+    Raises ProblemError unless the origin is an equilibrium with a stationary, locally
+    concave reward: f(0, 0) = 0, r(0, 0) = 0, grad r(0, 0) = 0, Q >= 0, R > 0, and
+    (A - rho/2 I, B) stabilisable.
+    """
+    import casadi as ca
+
+    n, m = problem.state_dim, problem.action_dim
+    x = ca.SX.sym("x", n)
+    u = ca.SX.sym("u", m)
+    fns = problem.casadi_functions
+    z = ca.vertcat(x, u)
+    f_expr = fns["f"](x, u)
+    r_expr = fns["r"](x, u)
+    at_origin = ca.Function(
+        "lin", [x, u], [f_expr, r_expr, ca.gradient(r_expr, z), ca.jacobian(f_expr, z),
+                        ca.hessian(r_expr, z)[0]]
+    )
+    f0, r0, g0, J, H = (np.asarray(v, dtype=float) for v in at_origin(np.zeros(n), np.zeros(m)))
+    scale = max(1.0, float(np.max(np.abs(J))), float(np.max(np.abs(H))))
+    if np.max(np.abs(f0)) > 1e-12 * scale:
+        raise ProblemError(
+            f"trajopt needs the origin to be an equilibrium, but f(0, 0) = {f0.ravel().tolist()}; "
+            "shift the problem so that f(0, 0) = 0"
+        )
+    if abs(r0.item()) > 1e-12 * scale or np.max(np.abs(g0)) > 1e-12 * scale:
+        raise ProblemError(
+            "trajopt needs the reward to be stationary and zero at the origin "
+            f"(r(0, 0) = {r0.item():.3g}, |grad r(0, 0)| = {np.max(np.abs(g0)):.3g}); "
+            "shift the reward so that its maximum is r(0, 0) = 0"
+        )
+    A, B = J[:, :n], J[:, n:]
+    H = -0.5 * (H + H.T) / 2.0
+    Q, R, N = H[:n, :n], H[n:, n:], H[:n, n:]
+    if np.min(np.linalg.eigvalsh(R)) <= 0:
+        raise ProblemError("the reward must be strictly concave in u at the origin (R > 0)")
+    M = np.block([[Q, N], [N.T, R]])
+    if np.min(np.linalg.eigvalsh(M)) < -1e-10 * max(1.0, np.max(np.abs(M))):
+        raise ProblemError("the reward must be locally concave at the origin ([[Q, N], [N', R]] >= 0)")
+    try:
+        P = scipy.linalg.solve_continuous_are(A - 0.5 * problem.rho * np.eye(n), B, Q, R, s=N)
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        raise ProblemError(
+            f"no discounted LQR at the origin ((A - rho/2 I, B) not stabilisable?): {exc}"
+        ) from None
+    P = 0.5 * (P + P.T)
+    K = np.linalg.solve(R, B.T @ P + N.T)
+    return LinearisedLQR(A=A, B=B, Q=Q, R=R, N=N, rho=problem.rho, P=P, K=K)
+
+
+@dataclass
+class TrajoptResult:
+    """Trajectory-optimisation ground truth for a batch of M initial states.
+
+    Rows follow the order of the states passed to `solve`. The time grid t (K,) is 0 followed
+    by the collocation points of each interval (the last one of each interval is its end);
+    x and u are the optimal states and controls on it, u[:, 0] being `control`.
+    """
+
+    value: np.ndarray  # (M,)  V(x0), discounted reward-to-go
+    grad: np.ndarray  # (M, n)  dV/dx0, from the initial-state multiplier
+    control: np.ndarray  # (M, m)  u*(x0), the collocation control extrapolated to t = 0
+    ok: np.ndarray  # (M,) bool  converged and the terminal value valid: usable as ground truth
+    status: list  # M strings: IPOPT's return status, and why the terminal value is invalid
+    iterations: np.ndarray  # (M,) IPOPT iterations
+    solve_time: np.ndarray  # (M,) wall seconds of the solve
+    t: np.ndarray  # (K,)
+    x: np.ndarray  # (M, K, n)
+    u: np.ndarray  # (M, K, m)
+    converged: np.ndarray  # (M,) bool  IPOPT reached its tolerance
+    terminal_valid: np.ndarray  # (M,) bool  LQR law within the bounds from x(T) and share small
+    terminal_share: np.ndarray  # (M,)  |e^{-rho T} V_T(x(T))| / |V(x0)|
+    horizon: float = 0.0
+    intervals: int = 0
+    degree: int = 0
+    method: str = field(default="trajopt")
+
+
+def _radau(degree: int):
+    """Radau IIA collocation on [0, 1]: points, derivative matrix and quadrature weights.
+
+    tau (d+1,) starts with 0 followed by the d Radau points (the last is 1). C[l, j] is the
+    derivative at tau_{j+1} of the Lagrange basis polynomial l of the d+1 points; w[j] is the
+    integral over [0, 1] of the Lagrange basis polynomial j of the d collocation points only
+    (exact for polynomials of degree 2d - 2); e[j] that basis at tau = 0 (extrapolation).
+    """
+    import casadi as ca
+
+    tau = np.concatenate([[0.0], np.asarray(ca.collocation_points(degree, "radau"))])
+    C = np.zeros((degree + 1, degree))
+    for l in range(degree + 1):
+        basis = np.poly1d([1.0])
+        for k in range(degree + 1):
+            if k != l:
+                basis *= np.poly1d([1.0, -tau[k]]) / (tau[l] - tau[k])
+        C[l] = np.polyder(basis)(tau[1:])
+    w = np.zeros(degree)
+    e = np.zeros(degree)
+    pts = tau[1:]
+    for j in range(degree):
+        basis = np.poly1d([1.0])
+        for k in range(degree):
+            if k != j:
+                basis *= np.poly1d([1.0, -pts[k]]) / (pts[j] - pts[k])
+        integral = np.polyint(basis)
+        w[j] = integral(1.0) - integral(0.0)
+        e[j] = basis(0.0)
+    return tau, C, w, e
+
+
+def _mesh(horizon: float, intervals: int, stretch: float) -> np.ndarray:
+    """Mesh times 0 = t_0 < ... < t_N = T with interval lengths growing geometrically."""
+    s = np.linspace(0.0, 1.0, intervals + 1)
+    if stretch == 0:
+        return horizon * s
+    return horizon * np.expm1(stretch * s) / np.expm1(stretch)
+
+
+class _Transcription:
+    """The collocation NLP of one problem, built once, re-solved for each x0."""
+
+    def __init__(self, problem, lqr, horizon, intervals, degree, stretch, tol, max_iter,
+                 warm_start):
+        import casadi as ca
+
+        self.problem, self.lqr = problem, lqr
+        n, m = problem.state_dim, problem.action_dim
+        self.n, self.m, self.d, self.N = n, m, degree, intervals
+        tau, C, w, e = _radau(degree)
+        self.e = e
+        mesh = _mesh(horizon, intervals, stretch)
+        h = np.diff(mesh)
+        self.horizon = float(horizon)
+        times = (mesh[:-1, None] + h[:, None] * tau[None, 1:]).ravel()  # (N d,)
+        self.t = np.concatenate([[0.0], times])
+        points = intervals * degree
+
+        # w = (x(0), then per collocation point (x_kj, u_kj)): an interleaved, banded layout.
+        W = ca.SX.sym("w", n + points * (n + m))
+        x0 = ca.SX.sym("x0", n)
+        # The objective is divided by a per-state scale (about |V(x0)|) so that IPOPT's tol is
+        # a relative accuracy whatever the reward's units.
+        scale = ca.SX.sym("scale")
+        X0 = W[:n]
+        Z = ca.reshape(W[n:], n + m, points)
+        Xc, Uc = Z[:n, :], Z[n:, :]
+        fns = problem.casadi_functions
+        F = fns["f"].map(points)(Xc, Uc)
+        Rw = fns["r"].map(points)(Xc, Uc)
+
+        eqs = [X0 - x0]
+        start = X0
+        for k in range(intervals):
+            cols = slice(k * degree, (k + 1) * degree)
+            nodes = ca.horzcat(start, Xc[:, cols])
+            eqs.append(ca.vec(ca.mtimes(nodes, ca.DM(C)) - h[k] * F[:, cols]))
+            start = Xc[:, (k + 1) * degree - 1]
+        # Discounted reward by the Radau quadrature on the collocation points (exact weights).
+        weights = (h[:, None] * w[None, :]).ravel() * np.exp(-problem.rho * times)
+        P = ca.DM(lqr.P)
+        terminal = -ca.bilin(P, start, start) * np.exp(-problem.rho * horizon)
+        J = ca.mtimes(Rw, ca.DM(weights)) + terminal
+        g = ca.vertcat(*eqs)
+
+        ipopt = {"print_level": 0, "sb": "yes", "tol": tol, "max_iter": int(max_iter),
+                 # bound_relax_factor lets iterates exceed u_max slightly; project at the end.
+                 "honor_original_bounds": "yes"}
+        # Affine dynamics make the constraints linear, and with a quadratic reward the Hessian
+        # is constant too (linear-quadratic problems): IPOPT then evaluates them once.
+        xs, us = ca.SX.sym("x", n), ca.SX.sym("u", m)
+        zs = ca.vertcat(xs, us)
+        affine = not ca.depends_on(ca.jacobian(fns["f"](xs, us), zs), zs)
+        if affine:
+            ipopt["jac_c_constant"] = "yes"
+            if not ca.depends_on(ca.hessian(fns["r"](xs, us), zs)[0], zs):
+                ipopt["hessian_constant"] = "yes"
+        nlp = {"x": W, "p": ca.vertcat(x0, scale), "f": -J / scale, "g": g}
+        self.cold = ca.nlpsol("trajopt", "ipopt", nlp, {"print_time": False, "ipopt": ipopt})
+        # A warm start keeps the previous multipliers and starts near the end of the barrier
+        # path, so it needs IPOPT's warm-start options (a separate solver: options are fixed).
+        warm = dict(ipopt, warm_start_init_point="yes", mu_init=1e-5,
+                    warm_start_bound_push=1e-6, warm_start_mult_bound_push=1e-6)
+        self.warm = (ca.nlpsol("trajopt_warm", "ipopt", nlp, {"print_time": False, "ipopt": warm})
+                     if warm_start else None)
+        self.terminal_fn = ca.Function("terminal", [W], [terminal])
+        self.nw = W.shape[0]
+        self.ng = g.shape[0]
+        lbx = -np.inf * np.ones((n + m, points))
+        ubx = np.inf * np.ones((n + m, points))
+        if problem.u_max is not None:
+            lbx[n:, :] = -problem.u_max[:, None]
+            ubx[n:, :] = problem.u_max[:, None]
+        pad = np.full(n, np.inf)
+        self.lbx = np.concatenate([-pad, lbx.ravel(order="F")])
+        self.ubx = np.concatenate([pad, ubx.ravel(order="F")])
+
+        # Terminal validity: the LQR law along its own closed loop from x(T), on a time grid.
+        decay = lqr.decay_rate
+        if decay > 0:
+            span = np.linspace(0.0, _CLOSED_LOOP_SPAN / decay, 200)
+            self.law_along = -lqr.K @ scipy.linalg.expm(lqr.closed_loop * span[:, None, None])
+        else:
+            self.law_along = None  # (S, m, n) above
+        self.flow = scipy.linalg.expm(lqr.closed_loop * self.t[1:, None, None])  # (K-1, n, n)
+
+    # -- guesses and unpacking ------------------------------------------------------------
+    def lqr_guess(self, x0: np.ndarray) -> np.ndarray:
+        """The linearised LQR closed loop from x0 (controls clipped), as a primal guess."""
+        X = self.flow @ x0  # (points, n)
+        U = self.problem.clip_action(X @ -self.lqr.K.T)
+        return np.concatenate([x0, np.concatenate([X, U], axis=1).ravel()])
+
+    def unpack(self, w: np.ndarray):
+        n, m = self.n, self.m
+        Z = w[n:].reshape(-1, n + m)
+        X = np.concatenate([w[None, :n], Z[:, :n]], axis=0)  # (K, n)
+        Uc = Z[:, n:]
+        # u at t = 0: the first interval's control polynomial extrapolated (clipped: it may
+        # overshoot where the bound is active near the start).
+        u0 = self.problem.clip_action(self.e @ Uc[: self.d])
+        return X, np.concatenate([u0[None], Uc], axis=0)
+
+    def solve(self, x0: np.ndarray, guess: dict) -> dict:
+        """One IPOPT solve from a guess: w, and lam_x, lam_g (unscaled) for a warm start."""
+        solver = self.warm if "lam_g" in guess else self.cold
+        value = abs(float(self.lqr.value(x0)[0]))
+        scale = value if value > 0 else 1.0
+        tic = time.perf_counter()
+        sol = solver(
+            x0=guess["w"], lam_x0=guess.get("lam_x", 0) / scale,
+            lam_g0=guess.get("lam_g", 0) / scale, p=np.append(x0, scale),
+            lbx=self.lbx, ubx=self.ubx, lbg=0.0, ubg=0.0,
+        )
+        elapsed = time.perf_counter() - tic
+        stats = solver.stats()
+        w = np.asarray(sol["x"]).ravel()
+        # Multipliers of the scaled NLP times the scale are those of min -J (module docstring).
+        lam_g = scale * np.asarray(sol["lam_g"]).ravel()
+        return {
+            "w": w,
+            "lam_x": scale * np.asarray(sol["lam_x"]).ravel(),
+            "lam_g": lam_g,
+            "value": -scale * float(sol["f"]),
+            "grad": lam_g[: self.n].copy(),
+            "status": str(stats["return_status"]),
+            "iterations": int(stats["iter_count"]),
+            "time": elapsed,
+            "terminal": float(self.terminal_fn(w)),
+        }
+
+    def terminal_check(self, x_end: np.ndarray, value: float, terminal: float, share_max: float):
+        """(valid, share, reason) for the terminal value at x(T)."""
+        share = abs(terminal) / max(abs(value), np.finfo(float).tiny)
+        reasons = []
+        if self.problem.u_max is not None:
+            if self.law_along is None:
+                reasons.append("LQR closed loop unstable: terminal value unchecked against u_max")
+            else:
+                peak = np.max(np.abs(self.law_along @ x_end), axis=0)
+                if np.any(peak > self.problem.u_max):
+                    reasons.append("LQR law from x(T) exceeds u_max")
+        if share > share_max:
+            reasons.append(f"terminal share {share:.2g} > {share_max:.2g}")
+        return not reasons, share, "; ".join(reasons)
+
+
+def _nearest_neighbour_order(X: np.ndarray) -> np.ndarray:
+    """A greedy nearest-neighbour tour through the states, from the one nearest the origin."""
+    M = X.shape[0]
+    order = np.empty(M, dtype=int)
+    left = np.ones(M, dtype=bool)
+    current = int(np.argmin(np.einsum("mi,mi->m", X, X)))
+    for i in range(M):
+        order[i] = current
+        left[current] = False
+        if i + 1 < M:
+            dist = np.einsum("mi,mi->m", X - X[current], X - X[current])
+            dist[~left] = np.inf
+            current = int(np.argmin(dist))
+    return order
+
+
+def _default_horizon(problem: Problem, lqr: LinearisedLQR) -> float:
+    """T at which the discounted LQR value has decayed by about e^{-12}.
+
+    Along the LQR closed loop e^{-rho t} x'Px decays at the rate rho + 2 * decay_rate, which is
+    positive because the discounted LQR stabilises A - rho/2 I - BK.
+    """
+    rate = problem.rho + 2.0 * lqr.decay_rate
+    if rate <= 0:
+        raise ProblemError("cannot pick a horizon: the discounted LQR closed loop does not decay")
+    return 12.0 / rate
+
+
+def _solve_chunk(job):
+    """Solve a run of (ordered) states in turn; the unit of work of a worker process."""
+    problem, settings, X0, warm_start, share_max = job
+    tr = _Transcription(problem, linearised_lqr(problem), warm_start=warm_start, **settings)
+    out = []
+    previous = None
+    for x0 in X0:
+        cold = {"w": tr.lqr_guess(x0)}
+        res = None
+        if previous is not None:
+            # The previous solution, shifted by the LQR response to the change in x0.
+            res = tr.solve(x0, {"w": previous["w"] + cold["w"] - previous["cold"],
+                                "lam_x": previous["lam_x"], "lam_g": previous["lam_g"]})
+        if res is None or res["status"] not in _CONVERGED:
+            # No warm start, or it failed: solve again from the LQR closed loop.
+            spent = (0, 0.0) if res is None else (res["iterations"], res["time"])
+            res = tr.solve(x0, cold)
+            res["iterations"] += spent[0]
+            res["time"] += spent[1]
+        X, U = tr.unpack(res["w"])
+        valid, share, reason = tr.terminal_check(X[-1], res["value"], res["terminal"], share_max)
+        converged = res["status"] in _CONVERGED
+        if converged and warm_start:
+            previous = dict(res, cold=cold["w"])
+        status = res["status"] if valid else f"{res['status']}; terminal invalid: {reason}"
+        out.append(dict(res, X=X, U=U, valid=valid, share=share, converged=converged,
+                        status=status))
+    return tr.t, tr.horizon, out
+
+
+def solve(
+    problem: Problem,
+    X0,
+    horizon: float | None = None,
+    intervals: int | None = None,
+    degree: int = 3,
+    processes: int = 1,
+    warm_start: bool = True,
+    tol: float = 1e-10,
+    max_iter: int = 200,
+    terminal: str = "lqr",
+    stretch: float = 3.0,
+    terminal_share_max: float = 1e-3,
+) -> TrajoptResult:
+    """Trajectory-optimisation ground truth V, grad V, u* at a batch of initial states.
+
+    Parameters
+    ----------
+    problem : Problem
+        Its origin must be an equilibrium with a stationary reward (ProblemError otherwise).
+    X0 : array (M, n)
+        Initial states.
+    horizon : float, optional
+        T; default 12 / (rho + 2 * decay rate of the linearised LQR closed loop).
+    intervals : int, optional
+        Collocation intervals N (default 40).
+    degree : int
+        Radau collocation degree d (3 or 4 recommended; 1 to 9 accepted).
+    processes : int
+        Worker processes; the nearest-neighbour ordered states are split into contiguous runs.
+    warm_start : bool
+        Start each solve from the previous solution (else from the LQR closed loop).
+    tol, max_iter : float, int
+        IPOPT's tolerance and iteration limit.
+    terminal : {"lqr"}
+        The terminal value: the LQR value of the linearisation at the origin.
+    stretch : float
+        Mesh grading: interval lengths grow geometrically by a total factor e^stretch.
+    terminal_share_max : float
+        A solve is valid only if |e^{-rho T} V_T(x(T))| <= terminal_share_max |V(x0)|.
+
+    Returns
+    -------
+    TrajoptResult
+        `ok` is False where IPOPT did not converge or the terminal value is invalid; such rows
+        must not be used as ground truth.
+    """
+    if terminal != "lqr":
+        raise ProblemError(f"unknown terminal value {terminal!r}; the only one is 'lqr'")
+    X0 = np.atleast_2d(np.asarray(X0, dtype=float))
+    n, m = problem.state_dim, problem.action_dim
+    if X0.ndim != 2 or X0.shape[1] != n:
+        raise ProblemError(f"initial states must be (M, {n}), got shape {X0.shape}")
+    if not np.all(np.isfinite(X0)):
+        raise ProblemError("initial states must be finite")
+    if not 1 <= int(degree) <= 9:
+        raise ProblemError(f"collocation degree must be in 1..9, got {degree}")
+    intervals = 40 if intervals is None else int(intervals)
+    if intervals < 1:
+        raise ProblemError(f"intervals must be >= 1, got {intervals}")
+    if int(processes) < 1:
+        raise ProblemError(f"processes must be >= 1, got {processes}")
+    if int(max_iter) < 1 or not tol > 0:
+        raise ProblemError("max_iter must be >= 1 and tol > 0")
+    lqr = linearised_lqr(problem)
+    if horizon is None:
+        horizon = _default_horizon(problem, lqr)
+    if not (np.isfinite(horizon) and horizon > 0):
+        raise ProblemError(f"horizon must be positive, got {horizon}")
+    settings = {"horizon": float(horizon), "intervals": intervals, "degree": int(degree),
+                    "stretch": float(stretch), "tol": float(tol), "max_iter": int(max_iter)}
+
+    M = X0.shape[0]
+    order = _nearest_neighbour_order(X0) if M > 1 else np.arange(M)
+    chunks = [c for c in np.array_split(order, min(int(processes), M)) if c.size]
+    jobs = [(problem, settings, X0[c], bool(warm_start), float(terminal_share_max))
+            for c in chunks]
+    if len(jobs) == 1:
+        results = [_solve_chunk(jobs[0])]
+    else:
+        # fork shares the already-imported problem class with the workers (a problem defined
+        # in a script or test module need not be importable by name); spawn elsewhere.
+        method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
+        with multiprocessing.get_context(method).Pool(len(jobs)) as pool:
+            results = pool.map(_solve_chunk, jobs)
+
+    t = results[0][0]
+    rows = [None] * M
+    for chunk, (_, _, out) in zip(chunks, results):
+        for i, res in zip(chunk, out):
+            rows[i] = res
+    converged = np.array([r["converged"] for r in rows], dtype=bool)
+    valid = np.array([r["valid"] for r in rows], dtype=bool)
+    return TrajoptResult(
+        value=np.array([r["value"] for r in rows]),
+        grad=np.array([r["grad"] for r in rows]).reshape(M, n),
+        control=np.array([r["U"][0] for r in rows]).reshape(M, m),
+        ok=converged & valid,
+        status=[r["status"] for r in rows],
+        iterations=np.array([r["iterations"] for r in rows], dtype=int),
+        solve_time=np.array([r["time"] for r in rows]),
+        t=t,
+        x=np.array([r["X"] for r in rows]),
+        u=np.array([r["U"] for r in rows]),
+        converged=converged,
+        terminal_valid=valid,
+        terminal_share=np.array([r["share"] for r in rows]),
+        horizon=float(horizon),
+        intervals=intervals,
+        degree=int(degree),
+    )
