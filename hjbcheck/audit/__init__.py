@@ -1,0 +1,29 @@
+"""The audit: a critic (and its policy and models) against ground truth.
+
+One concept per module:
+
+- callables.py     user critics, policies and models on numpy or torch; autograd or central
+                   differences
+- trajectories.py  optimal trajectories (LQR closed loop, trajectory optimisation, closed form)
+- reference.py     the state distributions ("trajectory", "box", the 2-D slice, the fixed-point
+                   paths) and the ground truth on them (hjbcheck.groundtruth)
+- cache.py         the ground-truth cache, keyed by task, states and method settings
+- metrics.py       relative L2, cosine and max errors
+- residual_map.py  the HJB residual of the critic (true and learned model), slice maps
+- contraction.py   the VGI contraction modulus, the paper's bound, the log-norm condition and
+                   the VGI fixed point along trajectories
+- dt_sweep.py      returns of policies against the optimal return, per dt
+- verdict.py       thresholds (defaults documented there) and the verdict
+- result.py        AuditResult: audit.json dictionary, summary, files
+- report.py        the summary table and report.md
+- core.py          audit_critic, which runs all of it
+- command.py       `hjbcheck audit RUN.pt`
+
+The Python entry point is `hjbcheck.audit_critic` (hjbcheck.audit.core.audit_critic).
+"""
+
+from hjbcheck.audit.core import audit_critic
+from hjbcheck.audit.result import SCHEMA, AuditResult
+from hjbcheck.audit.verdict import CHECKS, DEFAULT_THRESHOLDS
+
+__all__ = ["CHECKS", "DEFAULT_THRESHOLDS", "SCHEMA", "AuditResult", "audit_critic"]

@@ -1,0 +1,72 @@
+"""The ground-truth cache: an audit's reference data, keyed by everything that determines it.
+
+The key is a hash of the task's params(), the state settings (counts, seed, slice, dt grid,
+horizons) and the ground-truth method settings, plus REFERENCE_FORMAT, which changes whenever
+the way the reference is computed changes. An entry is one .npz of arrays (no pickles) and a
+.json beside it with the settings and what the computation cost; both are written atomically,
+so a reader sees a whole entry or none. An entry that cannot be read is recomputed.
+
+Location: `cache_dir` if given, else $HJBCHECK_CACHE, else ~/.cache/hjbcheck.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+from hjbcheck import io as hio
+
+__all__ = ["REFERENCE_FORMAT", "cache_key", "cache_root", "load", "save"]
+
+REFERENCE_FORMAT = "hjbcheck.audit.reference/1"
+
+
+def cache_root(cache_dir=None) -> Path:
+    """The cache directory: `cache_dir`, $HJBCHECK_CACHE or ~/.cache/hjbcheck."""
+    if cache_dir is not None:
+        return Path(cache_dir)
+    env = os.environ.get("HJBCHECK_CACHE")
+    if env:
+        return Path(env)
+    return Path.home() / ".cache" / "hjbcheck"
+
+
+def cache_key(settings: dict) -> str:
+    """sha256 of the canonical JSON of the settings and REFERENCE_FORMAT (first 24 hex digits)."""
+    text = json.dumps({"format": REFERENCE_FORMAT, **settings}, sort_keys=True,
+                      separators=(",", ":"), allow_nan=False)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()[:24]
+
+
+def _paths(root: Path, key: str) -> tuple[Path, Path]:
+    base = Path(root) / "audit-reference"
+    return base / f"{key}.npz", base / f"{key}.json"
+
+
+def load(root, key: str) -> tuple[dict, dict] | None:
+    """(arrays, meta) of the entry, or None if there is none or it cannot be read."""
+    npz, meta_path = _paths(Path(root), key)
+    if not (npz.is_file() and meta_path.is_file()):
+        return None
+    try:
+        meta = json.loads(meta_path.read_text())
+        with np.load(npz, allow_pickle=False) as data:
+            arrays = {k: data[k] for k in data.files}
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile, json.JSONDecodeError):
+        return None
+    if meta.get("key") != key:
+        return None
+    return arrays, meta
+
+
+def save(root, key: str, arrays: dict, meta: dict) -> Path:
+    """Write the entry atomically (arrays first, the .json that makes it visible last)."""
+    npz, meta_path = _paths(Path(root), key)
+    hio.write_npz(npz, **arrays)
+    hio.write_json(meta_path, {**meta, "key": key, "format": REFERENCE_FORMAT})
+    return npz

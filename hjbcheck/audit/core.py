@@ -1,0 +1,610 @@
+"""`audit_critic`: the whole audit of a critic (and optionally its policy and models) as one call.
+
+The command `hjbcheck audit RUN.pt` is this function applied to a loaded run; users call it on
+critics that hjbcheck did not train. See hjbcheck/audit/__init__.py for what each part measures.
+"""
+
+from __future__ import annotations
+
+import time
+from contextlib import contextmanager
+
+import numpy as np
+
+from analytic.problem import LinearQuadraticProblem, Problem, ProblemError
+from hjbcheck import tasks
+from hjbcheck.audit import contraction as vgi
+from hjbcheck.audit import dt_sweep, metrics
+from hjbcheck.audit.callables import BatchFunction, accepts_dt
+from hjbcheck.audit.reference import (
+    ReferenceSettings,
+    Truth,
+    apply_override,
+    build_reference,
+    default_slice_dims,
+)
+from hjbcheck.audit.residual_map import hjb_residual, residual_summary, slice_grid
+from hjbcheck.audit.result import SCHEMA, AuditResult
+from hjbcheck.audit.verdict import evaluate, resolve_thresholds
+from hjbcheck.errors import UserError
+
+__all__ = ["DEFAULT_DT_GRID", "audit_critic"]
+
+DEFAULT_DT_GRID = (0.01, 0.02, 0.05, 0.1, 0.15, 0.2, 0.3)
+_MIN_STATES = 16
+
+
+class _Timer:
+    """Wall seconds per audit part."""
+
+    def __init__(self):
+        self.seconds = {}
+
+    @contextmanager
+    def part(self, name):
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - t0
+
+
+class _Models:
+    """The learned models behind one interface: next_state, rate, reward (BatchFunctions)."""
+
+    def __init__(self, models, probe_x, probe_u, device):
+        if isinstance(models, (tuple, list)) and len(models) == 2:
+            dynamics, reward = models
+        else:
+            dynamics = reward = models
+        for obj, attr in ((dynamics, "next_state"), (dynamics, "rate"), (reward, "reward")):
+            if not callable(getattr(obj, attr, None)):
+                raise UserError(
+                    f"models must have next_state(x, u, dt), rate(x, u, dt) and reward(x, u) "
+                    f"(or be a (dynamics, reward) pair); {type(obj).__name__} has no {attr}()"
+                )
+        dt = np.full(probe_x.shape[0], 0.05)
+        self.next_state = BatchFunction(dynamics.next_state, "dynamics model",
+                                        (probe_x, probe_u, dt), device)
+        self.rate = BatchFunction(dynamics.rate, "dynamics model rate", (probe_x, probe_u, dt),
+                                  device)
+        self.reward = BatchFunction(reward.reward, "reward model", (probe_x, probe_u), device)
+
+    @property
+    def differentiation(self) -> str:
+        return self.next_state.differentiation
+
+
+class _Policy:
+    """act(x, dt) -> clipped joint action (numpy), for policies with or without a dt input."""
+
+    def __init__(self, policy, task, probe_x, device):
+        self.takes_dt = accepts_dt(policy)
+        dt = np.full(probe_x.shape[0], float(np.mean(task.dt_range)))
+        probe = (probe_x, dt) if self.takes_dt else (probe_x,)
+        self.fn = BatchFunction(policy, "policy", probe, device)
+        self.task = task
+        out = np.asarray(self.fn(*probe))
+        if out.reshape(probe_x.shape[0], -1).shape[1] != task.action_dim:
+            raise UserError(
+                f"the policy returns shape {out.shape}; the task needs joint actions "
+                f"({probe_x.shape[0]}, {task.action_dim})"
+            )
+
+    def __call__(self, x, dt):
+        dt = np.broadcast_to(np.asarray(dt, dtype=float), (x.shape[0],))
+        u = self.fn(x, dt) if self.takes_dt else self.fn(x)
+        return self.task.clip_action(np.asarray(u, dtype=float).reshape(x.shape[0], -1))
+
+
+def _check_task(task) -> Problem:
+    if isinstance(task, str):
+        return tasks.make(task)
+    if not isinstance(task, Problem):
+        raise UserError(f"task must be an hjbcheck task (a Problem) or a task name, got "
+                        f"{type(task).__name__}")
+    return task
+
+
+def _check_settings(task, states, dt_grid, slice_dims):
+    if int(states) < _MIN_STATES:
+        raise UserError(f"states must be >= {_MIN_STATES}, got {states}")
+    grid = tuple(sorted(float(d) for d in (DEFAULT_DT_GRID if dt_grid is None else dt_grid)))
+    if not grid or any(not (np.isfinite(d) and d > 0) for d in grid):
+        raise UserError(f"the dt grid must be positive numbers, got {list(dt_grid)}")
+    dims = default_slice_dims(task) if slice_dims is None else tuple(int(d) for d in slice_dims)
+    if len(dims) != 2 or dims[0] == dims[1] or not all(0 <= d < task.state_dim for d in dims):
+        raise UserError(
+            f"slice dims must be two different coordinates in 0..{task.state_dim - 1}, got "
+            f"{list(slice_dims)}"
+        )
+    return grid, dims
+
+
+def _how(distribution, count, seed, method) -> dict:
+    return {"distribution": distribution, "count": int(count), "seed": int(seed),
+            "method": method}
+
+
+def _true_jacobians(task, true_next, X, U, dt):
+    """dx'/dx of the exact one-step map at (X, U, dt): (M, n, n)."""
+    dts = np.broadcast_to(np.asarray(dt, float), (X.shape[0],))
+    return true_next.value_and_jacobian(X, U, dts)[1]
+
+
+def _gt_self_check(task, ref) -> dict:
+    """Does the ground truth solve the task's own HJB equation? Plus the solvers' own figures."""
+    out = {"by_distribution": {}}
+    for name, truth in ref.distributions.items():
+        v = truth.valid
+        X, U = truth.states[v], truth.control[v]
+        r = np.asarray(task.reward(X, U), dtype=float)
+        f = np.asarray(task.dynamics(X, U), dtype=float)
+        res = hjb_residual(task.rho, truth.value[v], truth.grad[v], f, r)
+        out["by_distribution"][name] = residual_summary(res, r)
+    out["hjb_residual"] = out["by_distribution"]["trajectory"]
+    if isinstance(task, LinearQuadraticProblem):
+        from analytic import lqr
+
+        sol = lqr.solve_problem(task)
+        out["care_residual"] = metrics.finite_or_none(sol.care_residual)
+    methods = np.concatenate([t.method for t in ref.distributions.values()])
+    valid = np.concatenate([t.valid for t in ref.distributions.values()])
+    is_to = methods == "trajopt"
+    out["trajopt_states"] = int(is_to.sum())
+    out["trajopt_ok_fraction"] = (metrics.finite_or_none(valid[is_to].mean())
+                                  if is_to.any() else None)
+    return out
+
+
+def _ground_truth_section(task, ref, self_check) -> dict:
+    dists = {}
+    for name, truth in ref.distributions.items():
+        dists[name] = {
+            "n_states": len(truth),
+            "valid_fraction": metrics.finite_or_none(truth.valid.mean()),
+            "method": truth.method_counts(),
+        }
+    traj = ref.distributions["trajectory"]
+    settings = ref.settings
+    return {
+        "method": ("override:" + ref.override) if ref.override else "auto",
+        "methods": traj.method_counts(),
+        "n_states": len(traj),
+        "distribution": "trajectory",
+        "valid_fraction": dists["trajectory"]["valid_fraction"],
+        "by_distribution": dists,
+        "state_distributions": {
+            "trajectory": (f"optimal trajectories from {ref.meta['trajectories']['kept']} initial "
+                           f"states of the task's initial box, at t = 0 and "
+                           f"{settings.points_per_trajectory - 1} uniform times in "
+                           f"[0, {ref.episode_time:.4g}]"),
+            "box": f"uniform in the state box {task.box_low.tolist()}..{task.box_high.tolist()}",
+        },
+        "trajectories": ref.meta["trajectories"],
+        "seed": settings.seed,
+        "self_check": self_check,
+        "cache": ref.meta.get("cache"),
+        "uncached_cost_s": ref.meta.get("cost_s"),
+    }
+
+
+def _value_gradient(critic, ref, seed):
+    value, gradient = {"by_distribution": {}}, {"by_distribution": {}}
+    for name, truth in ref.distributions.items():
+        v = truth.valid
+        V, G = critic.value_and_jacobian(truth.states[v])
+        V, G = V.reshape(-1), G.reshape(-1, truth.states.shape[1])
+        how = _how(name, v.sum(), seed, truth.method_counts())
+        value["by_distribution"][name] = {**metrics.value_errors(V, truth.value[v]), **how}
+        gradient["by_distribution"][name] = {**metrics.gradient_errors(G, truth.grad[v]), **how,
+                                             "differentiation": critic.differentiation}
+    for section in (value, gradient):
+        section.update(section["by_distribution"]["trajectory"])
+    return value, gradient
+
+
+def _actions(ref, truth: Truth, policy, dt_policy):
+    """The action at each state: the policy's (clipped) or, without a policy, u*."""
+    if policy is None:
+        return truth.control
+    return policy(truth.states, dt_policy)
+
+
+def audit_critic(critic, task, policy=None, models=None, *, states: int = 512, seed: int = 0,
+                 thresholds: dict | None = None, dt_grid=None, slice_dims=None,
+                 slice_resolution: int = 31, cache_dir=None, cache: bool = True,
+                 device="cpu", timings: bool = True, ground_truth=None,
+                 compare: dict | None = None, processes: int = 1,
+                 source: str | None = None) -> AuditResult:
+    """Audit a critic against ground truth: value, gradient, policy, HJB residual, models, VGI.
+
+    Parameters
+    ----------
+    critic : torch.nn.Module or callable
+        V on a state batch (M, n) -> (M,) or (M, 1), numpy or torch. Torch outputs connected to
+        the input are differentiated by autograd, others by central differences.
+    task : Problem or str
+        The task (or a registered task name).
+    policy : callable, optional
+        The deterministic joint action, policy(x, dt) -> u (M, m) (or policy(x)). Without it
+        the policy errors and the dt sweep are skipped, and the residual uses u*.
+    models : object or (dynamics, reward) pair, optional
+        Learned models with next_state(x, u, dt), rate(x, u, dt) and reward(x, u). Without
+        them only the true-model parts are audited.
+    states : int
+        States per distribution ("trajectory" and "box").
+    seed : int
+        Seeds the states, the dt draws and the rollouts.
+    thresholds : dict, optional
+        {check key: number}, replacing defaults (hjbcheck.audit.verdict.CHECKS lists the keys).
+    dt_grid : sequence of float, optional
+        Decision intervals of the contraction table, the fixed-point check and the dt sweep
+        (default 0.01, 0.02, 0.05, 0.1, 0.15, 0.2, 0.3).
+    slice_dims : (int, int), optional
+        Coordinates of the 2-D maps (default: the first two positions, velocities at 0).
+    slice_resolution : int
+        Grid points per slice axis.
+    cache_dir : path, optional
+        Ground-truth cache directory (default $HJBCHECK_CACHE or ~/.cache/hjbcheck).
+    cache : bool
+        Read and write the ground-truth cache.
+    device : str
+        Torch device for inputs of callables that are not modules with parameters.
+    timings : bool
+        Record wall seconds per part in the result.
+    ground_truth : object, optional
+        Replace the ground-truth numbers by this solution's value(X), grad(X), control(X) (e.g.
+        an analytic.lqr.LQRSolution); the self-check judges it like any ground truth.
+    compare : dict, optional
+        {label: policy} of other policies for the dt sweep (e.g. a MADDPG baseline).
+    processes : int
+        Worker processes for trajectory optimisation.
+    source : str, optional
+        Where the critic came from (the run file), for the report.
+
+    Returns
+    -------
+    AuditResult
+    """
+    timer = _Timer()
+    t_start = time.perf_counter()
+    task = _check_task(task)
+    grid, dims = _check_settings(task, states, dt_grid, slice_dims)
+    limits = resolve_thresholds(thresholds)
+    if int(slice_resolution) < 3:
+        raise UserError(f"slice resolution must be >= 3, got {slice_resolution}")
+    settings = ReferenceSettings(states=int(states), seed=int(seed), slice_dims=dims,
+                                 slice_resolution=int(slice_resolution), dt_grid=grid)
+    with timer.part("ground_truth"):
+        try:
+            ref = build_reference(task, settings, cache=cache, cache_dir=cache_dir,
+                                  processes=processes)
+        except ProblemError as exc:
+            raise UserError(f"no ground truth for task {task.name!r}: {exc}") from None
+        if ground_truth is not None:
+            ref = apply_override(ref, ground_truth)
+    traj = ref.distributions["trajectory"]
+    if not traj.valid.any():
+        raise UserError("no trajectory state has valid ground truth; nothing to compare with")
+    probe_x = traj.states[:2]
+    probe_u = traj.control[:2]
+    dt_policy = float(np.mean(task.dt_range))
+
+    true_next = BatchFunction(_true_model(task).next_state, "true model",
+                              (probe_x, probe_u, np.full(2, dt_policy)), "cpu")
+    critic_fn = BatchFunction(critic, "critic", (probe_x,), device)
+    pol = None if policy is None else _Policy(policy, task, probe_x, device)
+    mod = None if models is None else _Models(models, probe_x, probe_u, device)
+    compare = dict(compare or {})
+    compare_fns = {label: _Policy(p, task, probe_x, device) for label, p in compare.items()}
+
+    with timer.part("ground_truth_check"):
+        self_check = _gt_self_check(task, ref)
+    out = {
+        "schema": SCHEMA,
+        "task": _task_section(task),
+        "critic": {"source": source or type(critic).__name__,
+                   "differentiation": critic_fn.differentiation,
+                   "input": critic_fn.kind},
+        "settings": {"states": int(states), "seed": int(seed), "dt_grid": list(grid),
+                     "slice_dims": list(dims), "slice_resolution": int(slice_resolution),
+                     "policy_dt": dt_policy, "device": str(device), "cache": bool(cache),
+                     "horizon": ref.horizon, "episode_time": ref.episode_time},
+        "ground_truth": _ground_truth_section(task, ref, self_check),
+    }
+    arrays = {"slice_axes": ref.slice_axes, "slice_dims": dims}
+
+    with timer.part("value_gradient"):
+        out["value"], out["gradient"] = _value_gradient(critic_fn, ref, seed)
+
+    with timer.part("policy"):
+        out["policy"] = _policy_section(task, ref, pol, dt_policy, seed)
+
+    with timer.part("hjb_residual"):
+        out["hjb_residual"] = _residual_section(task, ref, critic_fn, pol, mod, dt_policy, seed,
+                                                arrays)
+
+    with timer.part("model"):
+        out["model"] = _model_section(task, ref, pol, mod, true_next, seed)
+
+    with timer.part("vgi_contraction"):
+        out["vgi_contraction"] = _contraction_section(task, ref, pol, mod, true_next, grid,
+                                                      dt_policy, seed)
+
+    with timer.part("dt_sweep"):
+        out["dt_sweep"] = _sweep_section(task, ref, pol, compare_fns, grid, seed,
+                                         out["policy"])
+
+    out["verdict"] = evaluate(out, limits)
+    timer.seconds["total"] = time.perf_counter() - t_start
+    if timings:
+        out["timings"] = {k: round(v, 4) for k, v in timer.seconds.items()}
+    return AuditResult(out, arrays)
+
+
+def _true_model(task):
+    from hjbcheck.models import TrueModel
+
+    return TrueModel(task, substeps=16)
+
+
+def _task_section(task) -> dict:
+    return {
+        "name": task.name,
+        "state_dim": task.state_dim,
+        "action_dims": list(task.action_dims),
+        "n_agents": task.n_agents,
+        "rho": task.rho,
+        "dt_range": list(task.dt_range),
+        "u_max": None if task.u_max is None else task.u_max.tolist(),
+        "params": task.params(),
+    }
+
+
+def _policy_section(task, ref, pol, dt_policy, seed) -> dict:
+    if pol is None:
+        return {"skipped": "no policy given"}
+    out = {"by_distribution": {}, "dt": dt_policy, "takes_dt": pol.takes_dt}
+    for name, truth in ref.distributions.items():
+        v = truth.valid
+        U = pol(truth.states[v], dt_policy)
+        out["by_distribution"][name] = {**metrics.policy_errors(U, truth.control[v]),
+                                        **_how(name, v.sum(), seed, truth.method_counts())}
+    out.update(out["by_distribution"]["trajectory"])
+    rows = _initial_rows(ref)
+    x0 = ref.distributions["trajectory"].states[rows]
+    opt = ref.distributions["trajectory"].value[rows]
+    ret = dt_sweep.policy_return(task, pol, x0, ref.horizon, None, seed)
+    out["return"] = metrics.finite_or_none(np.mean(ret))
+    out["optimal_return"] = metrics.finite_or_none(np.mean(opt))
+    out["return_gap"] = dt_sweep.return_gap(ret, opt)
+    out["return_how"] = {
+        **_how("initial states of the trajectory distribution", rows.size, seed,
+               "simulated rollouts, dt ~ U(task.dt_range) per step, zero-order hold"),
+        "horizon": ref.horizon,
+        "optimal": "mean V*(x0) (continuous-time optimum)",
+    }
+    return out
+
+
+def _initial_rows(ref):
+    """Initial states with valid ground truth (the rollouts' starting points)."""
+    rows = ref.initial_rows
+    return rows[ref.distributions["trajectory"].valid[rows]]
+
+
+def _residual_section(task, ref, critic_fn, pol, mod, dt_policy, seed, arrays) -> dict:
+    action = (f"policy(x, dt={dt_policy:g})" if pol is not None
+              else "u*(x) (ground truth)")
+    out = {"by_distribution": {}, "action": action}
+    learned = {"by_distribution": {}} if mod is not None else {"skipped": "no models given"}
+
+    def residuals(truth: Truth):
+        v = truth.valid
+        X = truth.states[v]
+        U = truth.control[v] if pol is None else pol(X, dt_policy)
+        V, G = critic_fn.value_and_jacobian(X)
+        V, G = V.reshape(-1), G.reshape(X.shape)
+        r = np.asarray(task.reward(X, U), dtype=float)
+        res = hjb_residual(task.rho, V, G, np.asarray(task.dynamics(X, U), dtype=float), r)
+        res_l = r_l = None
+        if mod is not None:
+            zero = np.zeros(X.shape[0])
+            r_l = mod.reward(X, U).reshape(-1)
+            res_l = hjb_residual(task.rho, V, G, mod.rate(X, U, zero).reshape(X.shape), r_l)
+        return v, G, res, r, res_l, r_l
+
+    for name, truth in ref.distributions.items():
+        _, _, res, r, res_l, r_l = residuals(truth)
+        out["by_distribution"][name] = {**residual_summary(res, r),
+                                        **_how(name, res.size, seed, "true f and r")}
+        if mod is not None:
+            learned["by_distribution"][name] = {
+                **residual_summary(res_l, r_l), **_how(name, res.size, seed,
+                                                       "learned rate f(x, u, dt=0) and reward")}
+    out.update(out["by_distribution"]["trajectory"])
+    if mod is not None:
+        learned.update(learned["by_distribution"]["trajectory"])
+    out["learned_model"] = learned
+
+    # The slice maps: residual (true / learned model) and the gradient error.
+    st = ref.slice_truth
+    res_n = int(ref.settings.slice_resolution)
+    v, G, res, r, res_l, _ = residuals(st)
+    full = np.full(len(st), np.nan)
+    full[v] = res
+    arrays["residual_true"] = slice_grid(full, res_n)
+    if res_l is not None:
+        full_l = np.full(len(st), np.nan)
+        full_l[v] = res_l
+        arrays["residual_learned"] = slice_grid(full_l, res_n)
+    err = np.full(len(st), np.nan)
+    scale = float(np.sqrt(np.mean(np.sum(st.grad[v] ** 2, axis=1))))
+    err[v] = np.linalg.norm(G - st.grad[v], axis=1) / (scale if scale > 0 else 1.0)
+    arrays["gradient_error"] = slice_grid(err, res_n)
+    out["slice"] = {
+        "dims": list(ref.settings.slice_dims),
+        "resolution": res_n,
+        "valid_fraction": metrics.finite_or_none(v.mean()),
+        "max_abs_true": metrics.finite_or_none(np.max(np.abs(res))),
+        "max_abs_learned": (metrics.finite_or_none(np.max(np.abs(res_l)))
+                            if res_l is not None else None),
+        "gradient_error_max": metrics.finite_or_none(np.nanmax(err)),
+        "gradient_error_scale": "|grad V - grad V*| / rms |grad V*| over the slice",
+        "other_coordinates": 0.0,
+    }
+    return out
+
+
+def _model_section(task, ref, pol, mod, true_next, seed) -> dict:
+    if mod is None:
+        return {"skipped": "no models given"}
+    out = {"by_distribution": {}, "differentiation": mod.differentiation}
+    rng = np.random.default_rng(seed + 1)
+    for name, truth in ref.distributions.items():
+        X = truth.states[truth.valid]
+        dt = rng.uniform(*task.dt_range, size=X.shape[0])
+        U = truth.control[truth.valid] if pol is None else pol(X, dt)
+        xn, Jt = true_next.value_and_jacobian(X, U, dt)
+        xn_l, Jl = mod.next_state.value_and_jacobian(X, U, dt)
+        eye = np.eye(task.state_dim)[None]
+        r = np.asarray(task.reward(X, U), dtype=float)
+        r_l = mod.reward(X, U).reshape(-1)
+        f = np.asarray(task.dynamics(X, U), dtype=float)
+        f_l = mod.rate(X, U, np.zeros(X.shape[0])).reshape(X.shape)
+        out["by_distribution"][name] = {
+            "dynamics_rel_l2": metrics.finite_or_none(
+                metrics.rel_l2(xn_l - X, xn.reshape(X.shape) - X)),
+            "next_state_rel_l2": metrics.finite_or_none(metrics.rel_l2(xn_l, xn)),
+            "rate_rel_l2": metrics.finite_or_none(metrics.rel_l2(f_l, f)),
+            "jacobian_rel_l2": metrics.finite_or_none(metrics.rel_l2(Jl - eye, Jt - eye)),
+            "reward_rel_l2": metrics.finite_or_none(metrics.rel_l2(r_l, r)),
+            **_how(name, X.shape[0], seed,
+                   "policy actions (u* without a policy), dt ~ U(task.dt_range)"),
+        }
+    out.update(out["by_distribution"]["trajectory"])
+    out["normalisation"] = {
+        "dynamics_rel_l2": "||x'_model - x'|| / ||x' - x|| (relative to the true displacement)",
+        "jacobian_rel_l2": "||J_model - J|| / ||J - I|| (relative to the non-identity part)",
+        "rate_rel_l2": "rate(x, u, dt=0) against f(x, u)",
+    }
+    return out
+
+
+def _contraction_states(ref, pol, dt_policy):
+    X, U = [], []
+    for truth in ref.distributions.values():
+        v = truth.valid
+        X.append(truth.states[v])
+        U.append(truth.control[v] if pol is None else pol(truth.states[v], dt_policy))
+    return np.concatenate(X), np.concatenate(U)
+
+
+def _contraction_section(task, ref, pol, mod, true_next, grid, dt_policy, seed) -> dict:
+    X, U = _contraction_states(ref, pol, dt_policy)
+    jac = task.jacobians(X, U)
+    f_x = jac["f_x"]
+    L_f = float(np.max(np.linalg.norm(f_x, ord=2, axis=(1, 2))))
+    mu = vgi.log_norm(f_x)
+    eye = np.eye(task.state_dim)[None]
+    true_mod, first_mod, learned_mod = [], [], []
+    for dt in grid:
+        true_mod.append(vgi.contraction_modulus(_true_jacobians(task, true_next, X, U, dt),
+                                                task.rho, dt))
+        first_mod.append(vgi.contraction_modulus(eye + dt * f_x, task.rho, dt))
+        if mod is not None:
+            Jl = mod.next_state.value_and_jacobian(X, U, np.full(X.shape[0], dt))[1]
+            learned_mod.append(vgi.contraction_modulus(Jl, task.rho, dt))
+    out = {
+        "dt_grid": list(grid),
+        "true": {**vgi.modulus_summary(grid, true_mod), "map": "exact one-step map"},
+        "first_order": {**vgi.modulus_summary(grid, first_mod), "map": "I + f_x dt"},
+        "learned": ({**vgi.modulus_summary(grid, learned_mod), "map": "learned next_state"}
+                    if mod is not None else {"skipped": "no models given"}),
+        "paper_bound": [metrics.finite_or_none(b) for b in vgi.paper_bound(L_f, task.rho, grid)],
+        "lipschitz_f": L_f,
+        "log_norm": {
+            "mu2_max": metrics.finite_or_none(mu.max()),
+            "rho": task.rho,
+            "condition_holds": bool(task.rho > mu.max()),
+            "meaning": "rho > max mu_2(f_x): the exact map contracts at every dt (on these states)",
+        },
+        **_how("trajectory + box", X.shape[0], seed,
+               "spectral norm; actions: " + ("policy" if pol is not None else "u*")),
+    }
+    in_range = [i for i, dt in enumerate(grid) if task.dt_range[0] <= dt <= task.dt_range[1]]
+    if mod is not None and in_range:
+        out["learned_max_in_dt_range"] = max(out["learned"]["max"][i] for i in in_range)
+    out["fixed_point"] = _fixed_point(task, ref, mod, true_next, seed)
+    return out
+
+
+def _fixed_point(task, ref, mod, true_next, seed) -> dict:
+    """The VGI fixed point along optimal trajectories, per dt, against grad V*."""
+    rows = []
+    task_dt = float(np.mean(task.dt_range))
+    for path in ref.fixed_point:
+        J, K, n = path.states.shape
+        X = path.states.reshape(-1, n)
+        U = path.controls.reshape(J * K, -1)
+        dts = np.full(X.shape[0], path.dt)
+        decay = np.exp(-task.rho * path.dt)
+        entry = {"dt": path.dt, "steps": K, "trajectories": J}
+        valid = path.truth.valid.reshape(J, -1)
+        g_true = path.truth.grad.reshape(J, -1, n)
+        models = [("true", true_next, lambda X, U: task.jacobians(X, U)["r_x"])]
+        if mod is not None:
+            models.append(("learned", mod.next_state,
+                           lambda X, U: mod.reward.value_and_jacobian(X, U)[1].reshape(X.shape)))
+        for label, step_fn, reward_grad in models:
+            Jac = step_fn.value_and_jacobian(X, U, dts)[1].reshape(J, K, n, n)
+            A = decay * np.swapaxes(Jac, 2, 3)
+            b = reward_grad(X, U).reshape(J, K, n) * path.dt
+            g = vgi.vgi_fixed_point(A, b)[:, path.compare]
+            entry[f"{label}_rel_l2"] = metrics.finite_or_none(
+                metrics.rel_l2(g[valid], g_true[valid]))
+        rows.append(entry)
+    out = {"by_dt": rows,
+           **_how("optimal trajectories (the first of the trajectory distribution)",
+                  sum(int(p.truth.valid.sum()) for p in ref.fixed_point), seed,
+                  "backward sweep g_k = r_x dt + e^{-rho dt} (dx'/dx)' g_{k+1}, g_K = 0"),
+           "horizon": ref.horizon,
+           "compared_in": [0.0, ref.episode_time]}
+    nearest = min(rows, key=lambda e: abs(e["dt"] - task_dt)) if rows else None
+    if nearest is not None:
+        out["task_dt"] = nearest["dt"]
+        out["true_rel_l2_at_task_dt"] = nearest["true_rel_l2"]
+        if mod is not None:
+            out["learned_rel_l2_at_task_dt"] = nearest["learned_rel_l2"]
+    return out
+
+
+def _sweep_section(task, ref, pol, compare_fns, grid, seed, policy_section) -> dict:
+    if pol is None and not compare_fns:
+        return {"skipped": "no policy given"}
+    rows = _initial_rows(ref)
+    x0 = ref.distributions["trajectory"].states[rows]
+    opt = ref.distributions["trajectory"].value[rows]
+    policies = {} if pol is None else {"audited": pol}
+    policies.update(compare_fns)
+    curves = {}
+    for label, act in policies.items():
+        ret = [dt_sweep.policy_return(task, act, x0, ref.horizon, dt, seed) for dt in grid]
+        rnd = dt_sweep.policy_return(task, act, x0, ref.horizon, None, seed)
+        curves[label] = {
+            "mean_return": [metrics.finite_or_none(np.mean(r)) for r in ret],
+            "return_gap": [dt_sweep.return_gap(r, opt) for r in ret],
+            "random_dt": {"mean_return": metrics.finite_or_none(np.mean(rnd)),
+                          "return_gap": dt_sweep.return_gap(rnd, opt)},
+        }
+    return {
+        "dt_grid": list(grid),
+        "mean_optimal_return": metrics.finite_or_none(np.mean(opt)),
+        "policies": curves,
+        "mean_return": curves["audited"]["mean_return"] if "audited" in curves else None,
+        "random_dt_range": list(task.dt_range),
+        **_how("initial states of the trajectory distribution", rows.size, seed,
+               "simulated rollouts, zero-order hold, fixed dt per rollout"),
+        "horizon": ref.horizon,
+    }

@@ -1,0 +1,71 @@
+"""Return of a policy against the optimal return, for each decision interval dt of a grid.
+
+Each rollout starts from the audit's initial states and holds every action for one decision
+interval (zero-order hold), in the task's simulator (exact for linear-quadratic tasks). The
+return over [0, H] is
+
+    J = sum_k e^{-rho t_k} integral_0^{dt_k} e^{-rho s} r(x(t_k + s), u_k) ds,
+
+with H = T_episode + the time after which the discounted optimal trajectory weighs < 1e-3, so
+J is comparable with the infinite-horizon optimum V*(x0) (the continuous-time optimal return,
+which no sampled-data policy exceeds but by the truncated tail). The gap is
+(mean V*(x0) - mean J) / |mean V*(x0)|.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from hjbcheck.audit.metrics import finite_or_none
+from hjbcheck.tasks import Simulator
+
+__all__ = ["policy_return", "return_gap"]
+
+
+def policy_return(task, act, x0: np.ndarray, horizon: float, dt: float | None, seed: int = 0
+                  ) -> np.ndarray:
+    """Discounted return over [0, horizon] of each initial state under `act`.
+
+    Parameters
+    ----------
+    task : Problem
+    act : callable
+        act(x (M, n), dt (M,)) -> u (M, m), numpy.
+    x0 : ndarray (M, n)
+    horizon : float
+    dt : float or None
+        Fixed decision interval, or None to draw one per step from task.dt_range.
+    seed : int
+        Seeds the dt draws.
+
+    Returns
+    -------
+    ndarray (M,)
+    """
+    sim = Simulator(task, fixed_dt=dt, seed=seed)
+    x = np.array(x0, dtype=float)
+    count = x.shape[0]
+    t = np.zeros(count)
+    total = np.zeros(count)
+    while np.any(t < horizon):
+        step_dt = sim.draw_dt(count)
+        u = act(x, step_dt)
+        with np.errstate(over="ignore", invalid="ignore"):
+            step = sim.step(x, u, step_dt)
+            gain = np.exp(-task.rho * t) * step.discounted_reward
+        live = t < horizon
+        # A diverging rollout has return -inf; it stops there.
+        bad = live & ~(np.isfinite(gain) & np.all(np.isfinite(step.x_next), axis=1))
+        total = np.where(live & ~bad, total + gain, total)
+        total[bad] = -np.inf
+        t = np.where(bad, horizon, t + step_dt)
+        x = np.where(bad[:, None], 0.0, step.x_next)
+    return total
+
+
+def return_gap(returns: np.ndarray, optimal: np.ndarray) -> float | None:
+    """(mean V* - mean J) / |mean V*|: the relative shortfall of the mean return."""
+    opt = float(np.mean(optimal))
+    if opt == 0.0:
+        return None
+    return finite_or_none((opt - float(np.mean(returns))) / abs(opt))

@@ -1,0 +1,175 @@
+"""Optimal trajectories x*(t), u*(t) from a batch of initial states, by the method that holds.
+
+- Linear-quadratic problem, LQR valid along the whole trajectory (analytic.lqr.bound_validity):
+  the exact optimal closed loop x(t) = exp((A - BK) t) x0, u = -Kx.
+- Linear-quadratic problem where the input bound is active (or not excluded): the CasADi
+  trajectory optimum (analytic.trajopt). The clipped law clip(-Kx) is not optimal there.
+- Problem with a closed form (closed_form = True, unbounded inputs): the optimal closed loop
+  x' = f(x, u*(x)) integrated with RK4 on a fine grid.
+- Any other problem: the CasADi trajectory optimum.
+
+Trajectories whose solve failed are dropped (and counted), never used.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+
+from analytic import lqr, trajopt
+from analytic.problem import LinearQuadraticProblem, Problem
+
+__all__ = ["OptimalTrajectories", "optimal_trajectories", "tail_time"]
+
+# RK4 step of the closed-form closed loop; linear interpolation between steps is then accurate
+# to ~h^2 |x''| / 8 ~ 1e-6.
+_CLOSED_FORM_STEP = 0.005
+
+
+def tail_time(problem: Problem, tolerance: float = 1e-3) -> float:
+    """Time after which the discounted optimal trajectory weighs less than `tolerance`.
+
+    Along the (linearised) LQR closed loop the discounted gradient decays at least at the rate
+    rho + decay rate of A - BK; ln(1/tolerance) over that rate.
+    """
+    rate = problem.rho + max(trajopt.linearised_lqr(problem).decay_rate, 0.0)
+    return float(np.log(1.0 / tolerance) / rate)
+
+
+@dataclass
+class OptimalTrajectories:
+    """Optimal trajectories of a batch of initial states, evaluable at any time in [0, horizon].
+
+    Attributes
+    ----------
+    x0 : ndarray (J, n)
+        Initial states of the kept trajectories.
+    method : ndarray (J,) of str
+        "lqr", "trajopt" or "closed_form".
+    horizon : float
+    dropped : int
+        Initial states whose trajectory could not be obtained (failed trajectory optimisation).
+    """
+
+    x0: np.ndarray
+    method: np.ndarray
+    horizon: float
+    dropped: int
+    _lqr: object = None
+    _lqr_rows: np.ndarray = None
+    _grid_t: np.ndarray = None
+    _grid_x: np.ndarray = None
+    _grid_u: np.ndarray = None
+    _grid_rows: np.ndarray = None
+
+    def __len__(self):
+        return self.x0.shape[0]
+
+    def at(self, times: np.ndarray, rows=None) -> tuple[np.ndarray, np.ndarray]:
+        """States (J', K, n) and controls (J', K, m) at times (K,) (or (J', K), one per row)."""
+        rows = np.arange(len(self)) if rows is None else np.asarray(rows)
+        times = np.asarray(times, dtype=float)
+        times = np.broadcast_to(times, (rows.size, times.shape[-1]))
+        if np.any(times < 0) or np.any(times > self.horizon * (1 + 1e-12)):
+            raise ValueError(f"times must lie in [0, {self.horizon}]")
+        n = self.x0.shape[1]
+        k = times.shape[1]
+        X = np.zeros((rows.size, k, n))
+        m = self._control_dim
+        U = np.zeros((rows.size, k, m))
+        if self._lqr is not None:
+            sel = np.flatnonzero(self._lqr_rows[rows])
+            if sel.size:
+                closed = self._lqr.A - self._lqr.B @ self._lqr.K
+                # exp(Acl t) for every (row, time) pair: (J', K, n, n), then x = e^{Acl t} x0
+                E = scipy.linalg.expm(times[sel][..., None, None] * closed)
+                X[sel] = np.einsum("jkab,jb->jka", E, self.x0[rows[sel]])
+                U[sel] = -X[sel] @ self._lqr.K.T
+        if self._grid_t is not None:
+            sel = np.flatnonzero(self._grid_rows[rows] >= 0)
+            for j in sel:  # one np.interp per (trajectory, coordinate): K points each
+                g = self._grid_rows[rows[j]]
+                t = self._grid_t
+                X[j] = np.stack([np.interp(times[j], t, self._grid_x[g, :, i]) for i in range(n)], -1)
+                U[j] = np.stack([np.interp(times[j], t, self._grid_u[g, :, i]) for i in range(m)], -1)
+        return X, U
+
+    @property
+    def _control_dim(self) -> int:
+        if self._lqr is not None:
+            return self._lqr.K.shape[0]
+        return self._grid_u.shape[2]
+
+
+def _closed_form_loop(problem, X0, horizon):
+    steps = int(np.ceil(horizon / _CLOSED_FORM_STEP))
+    h = horizon / steps
+    t = np.linspace(0.0, horizon, steps + 1)
+    X = np.zeros((X0.shape[0], steps + 1, X0.shape[1]))
+    X[:, 0] = X0
+
+    def rhs(x):
+        return problem.dynamics(x, problem.control(x))
+
+    x = X0.copy()
+    for s in range(steps):
+        k1 = rhs(x)
+        k2 = rhs(x + 0.5 * h * k1)
+        k3 = rhs(x + 0.5 * h * k2)
+        k4 = rhs(x + h * k3)
+        x = x + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+        X[:, s + 1] = x
+    U = np.asarray(problem.control(X.reshape(-1, X0.shape[1]))).reshape(X0.shape[0], steps + 1, -1)
+    return t, X, U
+
+
+def optimal_trajectories(problem: Problem, X0: np.ndarray, horizon: float,
+                         trajopt_options: dict | None = None,
+                         processes: int = 1) -> OptimalTrajectories:
+    """Optimal trajectories from X0 (J, n) over [0, horizon], method chosen per initial state.
+
+    Parameters
+    ----------
+    problem : Problem
+    X0 : ndarray (J, n)
+    horizon : float
+    trajopt_options : dict, optional
+        Keyword options of analytic.trajopt.solve (its horizon is set to `horizon`).
+    processes : int
+        Worker processes for trajectory optimisation.
+    """
+    X0 = np.atleast_2d(np.asarray(X0, dtype=float))
+    J = X0.shape[0]
+    method = np.full(J, "trajopt", dtype="<U11")
+    keep = np.ones(J, dtype=bool)
+    sol = None
+    lqr_rows = np.zeros(J, dtype=bool)
+    if isinstance(problem, LinearQuadraticProblem):
+        sol = lqr.solve_problem(problem)
+        if problem.u_max is None:
+            lqr_rows[:] = True
+        else:
+            lqr_rows = np.asarray(lqr.bound_validity(sol, X0, problem.u_max).valid, dtype=bool)
+        method[lqr_rows] = "lqr"
+    grid_rows = np.full(J, -1)
+    grid_t = grid_x = grid_u = None
+    rest = np.flatnonzero(~lqr_rows)
+    if rest.size and getattr(problem, "closed_form", False) and problem.u_max is None:
+        grid_t, grid_x, grid_u = _closed_form_loop(problem, X0[rest], horizon)
+        grid_rows[rest] = np.arange(rest.size)
+        method[rest] = "closed_form"
+    elif rest.size:
+        options = dict(trajopt_options or {})
+        options["horizon"] = horizon
+        res = trajopt.solve(problem, X0[rest], processes=processes, **options)
+        grid_t, grid_x, grid_u = res.t, res.x, res.u
+        grid_rows[rest] = np.arange(rest.size)
+        keep[rest[~res.ok]] = False
+    kept = np.flatnonzero(keep)
+    return OptimalTrajectories(
+        x0=X0[kept], method=method[kept], horizon=float(horizon), dropped=int(J - kept.size),
+        _lqr=sol if lqr_rows.any() else None, _lqr_rows=lqr_rows[kept],
+        _grid_t=grid_t, _grid_x=grid_x, _grid_u=grid_u, _grid_rows=grid_rows[kept],
+    )
