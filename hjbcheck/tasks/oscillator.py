@@ -75,6 +75,11 @@ class Oscillator(LinearQuadraticProblem):
             dt_range=dt_range, episode_steps=episode_steps,
         )
 
+    @property
+    def position_dims(self) -> tuple[int, ...]:
+        """The state coordinates of the agents' positions x_i (the paper's d1-d2 frame)."""
+        return tuple(range(0, self.state_dim, 2))
+
     def params(self) -> dict:
         return {
             "kind": "oscillator",
