@@ -97,7 +97,9 @@ def _lq_step(p: LinearQuadraticProblem, x, u, dt):
     G = F - 0.5 * p.rho * np.eye(k)
     C = np.zeros((2 * k, 2 * k))
     C[:k, :k], C[:k, k:], C[k:, k:] = -G.T, W, G
-    E = scipy.linalg.expm(dt[:, None, None] * C)  # (M, 2k, 2k), batched
+    # One exponential per distinct dt (a fixed-dt rollout needs one per step, not one per state).
+    dts, inverse = np.unique(dt, return_inverse=True)
+    E = scipy.linalg.expm(dts[:, None, None] * C)[inverse.reshape(-1)]  # (M, 2k, 2k)
     z = np.concatenate([x, u], axis=1)
     E22 = E[:, k:, k:]
     integral = np.einsum("mji,mjl->mil", E22, E[:, :k, k:])
