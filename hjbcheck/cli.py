@@ -15,6 +15,7 @@ from analytic.problem import ProblemError
 
 # subcommand -> (module, one-line help)
 COMMANDS = {
+    "train": ("hjbcheck.train", "train VIP (or an ablation or baseline) on a task and save run.pt"),
     "groundtruth": ("hjbcheck.groundtruth", "write ground truth (value, gradient, control) for states of a task"),
 }
 
