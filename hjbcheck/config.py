@@ -1,0 +1,304 @@
+"""Configs: dataclasses with a docstring under every field, read from and written to TOML.
+
+A training config has three sections, each a TOML table:
+
+    [train]   TrainConfig: rollouts, updates, logging and checkpoints (this module)
+    [algo]    the algorithm's own dataclass (hjbcheck.vip.VIPConfig, MADDPGConfig, ...)
+    [task]    keyword parameters of the task constructor (hjbcheck.tasks.make)
+
+and dotted overrides `section.field=value` (``algo.lambda_g=300``, ``train.n_envs=16``;
+nested dataclasses go one level deeper, ``algo.lrs.critic=1e-3``) whose values are TOML
+values (``300``, ``1e-3``, ``true``, ``[0.01, 0.1]``, ``"tanh"`` or a bare word ``tanh``);
+TOML has no null, so ``none`` (or ``null``) sets a field that may be None to None.
+Every value is checked against the field's type; an unknown key or a value of the wrong type
+raises UserError naming the valid keys.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import tomli_w
+import tomllib
+
+from hjbcheck.errors import UserError
+
+__all__ = [
+    "SECTIONS",
+    "RunConfig",
+    "TrainConfig",
+    "apply_overrides",
+    "field_keys",
+    "from_dict",
+    "parse_assignment",
+    "parse_value",
+    "read_toml",
+    "to_dict",
+    "to_toml",
+]
+
+SECTIONS = ("train", "algo", "task")
+
+
+@dataclass
+class TrainConfig:
+    """How `hjbcheck.train.train` runs Algorithm 1 (paper appendix "Training Algorithm").
+
+    One *environment step* advances all `n_envs` parallel episodes by one decision step and is
+    followed by `updates_per_step` algorithm updates on minibatches from the replay buffer.
+    """
+
+    n_envs: int = 8
+    """Parallel episodes per rollout (one batched simulator); each env step adds n_envs transitions."""
+
+    updates_per_step: int = 1
+    """Algorithm updates (model, critic and actor in one call) after every environment step."""
+
+    log_every: int = 100
+    """Environment steps per row of the training curves (run.csv and the run file)."""
+
+    checkpoint_every: int = 1000
+    """Environment steps between checkpoints into the run file (paper: model save interval 1000)."""
+
+    probe_states: int = 256
+    """States on exact optimal trajectories at which grad V is compared with LQR (LQ tasks only)."""
+
+    def __post_init__(self):
+        for name in ("n_envs", "updates_per_step", "log_every", "checkpoint_every", "probe_states"):
+            if getattr(self, name) < 1:
+                raise UserError(f"train.{name} must be >= 1, got {getattr(self, name)}")
+
+
+@dataclass
+class RunConfig:
+    """The full config of a run: the [train] and [algo] sections (the task is stored whole)."""
+
+    train: TrainConfig
+    """Rollouts, updates, logging, checkpoints."""
+
+    algo: Any
+    """The algorithm's config dataclass (VIPConfig, MADDPGConfig)."""
+
+
+# --------------------------------------------------------------------------------------------
+# dataclass <-> dict
+# --------------------------------------------------------------------------------------------
+
+
+def to_dict(config) -> dict:
+    """A config dataclass as plain python (tuples become lists), ready for TOML or a run file."""
+
+    def plain(v):
+        if dataclasses.is_dataclass(v):
+            return {f.name: plain(getattr(v, f.name)) for f in dataclasses.fields(v)}
+        if isinstance(v, (tuple, list)):
+            return [plain(e) for e in v]
+        if isinstance(v, dict):
+            return {k: plain(e) for k, e in v.items()}
+        return v
+
+    return plain(config)
+
+
+def field_keys(cls, prefix: str = "") -> list[str]:
+    """All settable dotted keys of a config dataclass (nested dataclasses expanded)."""
+    keys = []
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        t = hints[f.name]
+        if dataclasses.is_dataclass(t):
+            keys += field_keys(t, f"{prefix}{f.name}.")
+        else:
+            keys.append(f"{prefix}{f.name}")
+    return keys
+
+
+def from_dict(cls, values: dict, section: str):
+    """Build `cls` from a (possibly partial) dict, checking every key and value type.
+
+    Missing keys keep their defaults. `section` names the TOML table in error messages.
+    """
+    if not isinstance(values, dict):
+        raise UserError(f"[{section}] must be a table of key = value, got {type(values).__name__}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - names)
+    if unknown:
+        raise UserError(
+            f"unknown key {section}.{unknown[0]}; valid keys: "
+            + ", ".join(f"{section}.{k}" for k in field_keys(cls))
+        )
+    kwargs = {}
+    for name, value in values.items():
+        t = hints[name]
+        key = f"{section}.{name}"
+        if dataclasses.is_dataclass(t):
+            kwargs[name] = from_dict(t, value, key)
+        else:
+            kwargs[name] = _coerce(value, t, key)
+    try:
+        return cls(**kwargs)
+    except UserError:
+        raise
+    except (TypeError, ValueError) as exc:
+        raise UserError(f"bad [{section}] settings: {exc}") from None
+
+
+def _type_name(t) -> str:
+    if typing.get_origin(t) is Literal:
+        return " | ".join(repr(a) for a in typing.get_args(t))
+    return getattr(t, "__name__", None) or str(t).replace("typing.", "")
+
+
+def _coerce(value, t, key: str):
+    """`value` as type `t`, or UserError. Ints are accepted for floats; lists for tuples."""
+    origin = typing.get_origin(t)
+    args = typing.get_args(t)
+    bad = UserError(f"{key} must be {_type_name(t)}, got {value!r}")
+    if t is Any:
+        return value
+    if origin in (typing.Union, types.UnionType):
+        if value is None or (isinstance(value, str) and value.lower() in ("none", "null")):
+            if type(None) in args:
+                return None
+            raise bad
+        for a in args:
+            if a is type(None):
+                continue
+            try:
+                return _coerce(value, a, key)
+            except UserError:
+                pass
+        raise bad
+    if origin is Literal:
+        if value in args and not isinstance(value, bool):
+            return value
+        raise bad
+    if origin in (tuple, list):
+        if not isinstance(value, (list, tuple)):
+            raise bad
+        if origin is tuple and args and args[-1] is not Ellipsis:
+            if len(value) != len(args):
+                raise UserError(f"{key} needs {len(args)} entries, got {len(value)}: {value!r}")
+            items = [_coerce(v, a, f"{key}[{i}]") for i, (v, a) in enumerate(zip(value, args))]
+        else:
+            item_t = args[0] if args else Any
+            items = [_coerce(v, item_t, f"{key}[{i}]") for i, v in enumerate(value)]
+        return tuple(items) if origin is tuple else items
+    if origin is dict or t is dict:
+        if not isinstance(value, dict):
+            raise bad
+        return dict(value)
+    if t is bool:
+        if isinstance(value, bool):
+            return value
+        raise bad
+    if t is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        if isinstance(value, float) and value.is_integer():
+            return int(value)
+        raise bad
+    if t is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        raise bad
+    if t is str:
+        if isinstance(value, str):
+            return value
+        raise bad
+    raise UserError(f"{key} has a type ({_type_name(t)}) that cannot be set from a config")
+
+
+# --------------------------------------------------------------------------------------------
+# TOML and dotted overrides
+# --------------------------------------------------------------------------------------------
+
+
+def parse_value(text: str):
+    """A TOML value (``300``, ``1e-3``, ``true``, ``[1, 2]``, ``"s"``); a bare word is a string."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def parse_assignment(text: str) -> tuple[str, Any]:
+    """``"algo.lambda_g=300"`` -> ``("algo.lambda_g", 300)``."""
+    key, sep, value = text.partition("=")
+    key = key.strip()
+    if not sep or not key or not value.strip():
+        raise UserError(f"expected key=value, got {text!r}")
+    return key, parse_value(value.strip())
+
+
+def apply_overrides(sections: dict, assignments, allowed=SECTIONS) -> dict:
+    """Merge ``section.key[.sub]=value`` assignments into a dict of section dicts (a new one).
+
+    Values are type-checked later, by `from_dict`, against the section's dataclass.
+    """
+    out = {name: _deep_copy(sections.get(name, {})) for name in allowed}
+    for text in assignments:
+        key, value = parse_assignment(text)
+        parts = key.split(".")
+        if len(parts) < 2 or parts[0] not in allowed or not all(parts):
+            raise UserError(
+                f"override {key!r} must be section.key with section one of {', '.join(allowed)} "
+                "(e.g. algo.lambda_g=300)"
+            )
+        node = out[parts[0]]
+        for p in parts[1:-1]:
+            node = node.setdefault(p, {})
+            if not isinstance(node, dict):
+                raise UserError(f"override {key!r}: {p} is not a table")
+        node[parts[-1]] = value
+    return out
+
+
+def _deep_copy(d):
+    return {k: _deep_copy(v) if isinstance(v, dict) else v for k, v in d.items()}
+
+
+def read_toml(path) -> dict:
+    """The sections of a config file; an unknown section or a malformed file is a UserError."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as fh:
+            data = tomllib.load(fh)
+    except FileNotFoundError:
+        raise UserError(f"config file {path} does not exist") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise UserError(f"config file {path} is not valid TOML: {exc}") from None
+    except OSError as exc:
+        raise UserError(f"cannot read config file {path}: {exc.strerror}") from None
+    unknown = sorted(set(data) - set(SECTIONS))
+    if unknown:
+        raise UserError(
+            f"config file {path}: unknown section or key {unknown[0]!r}; "
+            f"use the tables {', '.join(f'[{s}]' for s in SECTIONS)}"
+        )
+    for name, value in data.items():
+        if not isinstance(value, dict):
+            raise UserError(f"config file {path}: {name} must be a table [{name}]")
+    return data
+
+
+def to_toml(sections: dict) -> str:
+    """TOML text of section dicts (dataclasses or plain dicts); None values are left out.
+
+    A None field is written by leaving it out, so it must be that field's default to round-trip.
+    """
+
+    def drop_none(d):
+        return {k: drop_none(v) if isinstance(v, dict) else v for k, v in d.items() if v is not None}
+
+    plain = {}
+    for name, section in sections.items():
+        d = to_dict(section) if dataclasses.is_dataclass(section) else to_dict(dict(section))
+        plain[name] = drop_none(d)
+    return tomli_w.dumps(plain)

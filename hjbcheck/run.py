@@ -1,0 +1,309 @@
+"""The run file (run.pt): what a training run leaves behind, saved atomically and loaded safely.
+
+A run file is a torch file of tensors and plain python only (format "hjbcheck.run/1"):
+
+    format       "hjbcheck.run/1"
+    algo         registry name: "vip", "vip-novgi", "maddpg"
+    seed         int
+    steps        environment steps done (see hjbcheck.train: one step advances every episode)
+    task         task.params(); hjbcheck.tasks.from_params rebuilds the task
+    config       {"train": TrainConfig as a dict, "algo": the algorithm config as a dict}
+    state_dict   algo.state_dict(): networks, target networks, optimisers, counters, RNG state
+    curves       {column: [float, ...]}: the training curves, one entry per log row
+    versions     {"hjbcheck", "torch", "numpy", "python"}
+    created      ISO 8601 UTC time of the save
+    resume       the trainer's state for --resume (replay buffer, simulator RNG, episodes in
+                 flight, accumulators), or None
+
+It is read with torch.load(weights_only=True) only, so a file that would run code when
+unpickled is refused, never executed. Every way a file can be wrong (missing, truncated, not a
+run, another format version, a task or algorithm this version does not know, weights that do
+not fit) raises UserError with one line.
+"""
+
+from __future__ import annotations
+
+import datetime
+import importlib
+import importlib.metadata
+import io
+import pickle
+import platform
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from analytic.problem import Problem, ProblemError
+from hjbcheck import io as hio
+from hjbcheck import tasks
+from hjbcheck.config import RunConfig, TrainConfig, from_dict, to_dict
+from hjbcheck.errors import UserError
+
+__all__ = [
+    "ALGORITHMS",
+    "FORMAT",
+    "AlgoSpec",
+    "Critic",
+    "Run",
+    "get_algorithm",
+    "load_run",
+    "save_run",
+    "versions",
+]
+
+FORMAT = "hjbcheck.run/1"
+
+
+# --------------------------------------------------------------------------------------------
+# Algorithm registry
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class AlgoSpec:
+    """How to build one named algorithm.
+
+    Parameters
+    ----------
+    name : str
+        The registry name (``--algo``).
+    module, class_name, config_name : str
+        Where the algorithm class and its config dataclass live (imported on first use).
+    variant : str, optional
+        The value of the config's `variant` field that this name stands for (VIP ablations).
+    fixed_dt_field : str, optional
+        The config field holding the fixed training dt of a discrete-time baseline; None for
+        algorithms trained on the task's random dt.
+    """
+
+    name: str
+    module: str
+    class_name: str
+    config_name: str
+    variant: str | None = None
+    fixed_dt_field: str | None = None
+
+    def config_class(self):
+        return getattr(importlib.import_module(self.module), self.config_name)
+
+    def algorithm_class(self):
+        return getattr(importlib.import_module(self.module), self.class_name)
+
+    def make_config(self, values: dict | None = None):
+        """The config from a (partial) [algo] dict, type-checked; the variant follows the name."""
+        values = dict(values or {})
+        if self.variant is not None:
+            given = values.get("variant", self.variant)
+            if given != self.variant:
+                raise UserError(
+                    f"algo.variant = {given!r} contradicts algorithm {self.name!r}; "
+                    "choose the variant with --algo and leave algo.variant out"
+                )
+            values["variant"] = self.variant
+        return from_dict(self.config_class(), values, "algo")
+
+    def build(self, task: Problem, config, seed: int, device="cpu"):
+        return self.algorithm_class()(task, config, seed=seed, device=device)
+
+    def training_dt(self, config) -> float | None:
+        """The fixed dt the algorithm trains at, or None to draw dt from the task's dt_range."""
+        return None if self.fixed_dt_field is None else float(getattr(config, self.fixed_dt_field))
+
+
+ALGORITHMS = {
+    "vip": AlgoSpec("vip", "hjbcheck.vip", "VIP", "VIPConfig", variant="vip"),
+    "vip-novgi": AlgoSpec("vip-novgi", "hjbcheck.vip", "VIP", "VIPConfig", variant="vip-novgi"),
+    "maddpg": AlgoSpec("maddpg", "hjbcheck.baselines.maddpg", "MADDPG", "MADDPGConfig",
+                       fixed_dt_field="train_dt"),
+}
+
+
+def get_algorithm(name: str) -> AlgoSpec:
+    if name not in ALGORITHMS:
+        raise UserError(f"unknown algorithm {name!r}; known: {', '.join(ALGORITHMS)}")
+    return ALGORITHMS[name]
+
+
+# --------------------------------------------------------------------------------------------
+# The run
+# --------------------------------------------------------------------------------------------
+
+
+class Critic:
+    """The learned value as a function of a state batch: (M, n) -> (M,).
+
+    A numpy batch gives a numpy array (no autograd); a tensor gives a tensor that autograd can
+    differentiate, on the algorithm's device.
+    """
+
+    def __init__(self, algo, device):
+        self.algo = algo
+        self.device = torch.device(device)
+
+    def __call__(self, x):
+        if isinstance(x, torch.Tensor):
+            return self.algo.value(x.to(self.device))
+        with torch.no_grad():
+            xt = torch.as_tensor(np.asarray(x, dtype=float), dtype=torch.get_default_dtype(),
+                                 device=self.device)
+            return self.algo.value(xt).cpu().double().numpy()
+
+
+@dataclass
+class Run:
+    """A loaded (or just trained) run.
+
+    Attributes
+    ----------
+    task : Problem
+        The task, rebuilt from its params().
+    algo_name : str
+    algo :
+        The algorithm with its weights loaded (.value, .value_grad, .policy, .act, .models).
+    config : RunConfig
+        ``config.train`` (TrainConfig) and ``config.algo`` (the algorithm's config).
+    seed, steps : int
+        The training seed and the environment steps done.
+    curves : dict of str -> list of float
+        Training curves, one entry per log row (see hjbcheck.train).
+    versions : dict of str -> str
+        Library versions at save time.
+    created : str
+        ISO 8601 UTC time of the save.
+    resume : dict or None
+        The trainer's state for --resume.
+    path : Path or None
+    """
+
+    task: Problem
+    algo_name: str
+    algo: object
+    config: RunConfig
+    seed: int
+    steps: int
+    curves: dict
+    versions: dict
+    created: str
+    resume: dict | None = None
+    path: Path | None = None
+    device: str = "cpu"
+    critic: Critic = field(init=False, repr=False)
+
+    def __post_init__(self):
+        self.critic = Critic(self.algo, self.device)
+
+
+def versions() -> dict:
+    """Versions of the libraries that produced a run."""
+    try:
+        own = importlib.metadata.version("hjbcheck")
+    except importlib.metadata.PackageNotFoundError:
+        own = "unknown"
+    return {"hjbcheck": own, "torch": str(torch.__version__), "numpy": str(np.__version__),
+            "python": platform.python_version()}
+
+
+def save_run(path, *, task: Problem, algo_name: str, algo, config: RunConfig, seed: int,
+             steps: int, curves: dict, resume: dict | None = None) -> None:
+    """Write a run file atomically (a reader sees the old file or the new one, never half)."""
+    data = {
+        "format": FORMAT,
+        "algo": algo_name,
+        "seed": int(seed),
+        "steps": int(steps),
+        "task": task.params(),
+        "config": {"train": to_dict(config.train), "algo": to_dict(config.algo)},
+        "state_dict": algo.state_dict(),
+        "curves": {k: [float(v) for v in vals] for k, vals in curves.items()},
+        "versions": versions(),
+        "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "resume": resume,
+    }
+    buf = io.BytesIO()
+    torch.save(data, buf)
+    hio.write_bytes(path, buf.getvalue())
+
+
+_FIELDS = {
+    "algo": str, "seed": int, "steps": int, "task": dict, "config": dict, "state_dict": dict,
+    "curves": dict, "versions": dict, "created": str,
+}
+
+
+def read_run_file(path, device="cpu") -> dict:
+    """The raw dict of a run file, checked for format and fields; UserError otherwise."""
+    path = Path(path)
+    if not path.exists():
+        raise UserError(f"{path}: no such run file")
+    if not path.is_file():
+        raise UserError(f"{path}: not a file")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # torch warns about foreign pickle protocols
+            data = torch.load(path, map_location=device, weights_only=True)
+    except pickle.UnpicklingError as exc:
+        if "weights only load failed" in str(exc).lower():
+            raise UserError(
+                f"{path}: refused: it holds python objects beyond tensors and plain data, and "
+                "unpickling them could run code; hjbcheck reads run files with weights_only"
+            ) from None
+        raise UserError(f"{path}: not a readable run file (truncated or corrupt)") from None
+    except Exception as exc:  # noqa: BLE001  torch raises RuntimeError, EOFError, KeyError... on bad bytes
+        reason = str(exc).splitlines()[0][:80] if str(exc) else type(exc).__name__
+        raise UserError(f"{path}: not a readable run file (truncated or corrupt: {reason})") from None
+    if not isinstance(data, dict) or "format" not in data:
+        raise UserError(f"{path}: a torch file, but not an hjbcheck run (no 'format' entry)")
+    if data["format"] != FORMAT:
+        raise UserError(
+            f"{path}: run format {data['format']!r}; this hjbcheck reads {FORMAT!r}"
+        )
+    for key, kind in _FIELDS.items():
+        if not isinstance(data.get(key), kind):
+            raise UserError(f"{path}: malformed run file: {key!r} missing or not a {kind.__name__}")
+    return data
+
+
+def load_run(path, device="cpu") -> Run:
+    """Load a run file and rebuild its task and algorithm with the trained weights.
+
+    Parameters
+    ----------
+    path : str or Path
+    device : str or torch.device
+        Where the networks go.
+
+    Raises
+    ------
+    UserError
+        Missing, truncated, foreign, unsafe or other-version files; unknown task or algorithm;
+        weights that do not fit the rebuilt networks.
+    """
+    path = Path(path)
+    data = read_run_file(path, device)
+    try:
+        task = tasks.from_params(data["task"])
+    except ProblemError as exc:
+        raise UserError(f"{path}: cannot rebuild the run's task: {exc}") from None
+    if data["algo"] not in ALGORITHMS:
+        raise UserError(f"{path}: unknown algorithm {data['algo']!r}; known: {', '.join(ALGORITHMS)}")
+    spec = ALGORITHMS[data["algo"]]
+    cfg = data["config"]
+    try:
+        config = RunConfig(train=from_dict(TrainConfig, cfg.get("train", {}), "train"),
+                           algo=spec.make_config(cfg.get("algo", {})))
+    except UserError as exc:
+        raise UserError(f"{path}: config does not fit this hjbcheck: {exc}") from None
+    algo = spec.build(task, config.algo, seed=data["seed"], device=device)
+    try:
+        algo.load_state_dict(data["state_dict"])
+    except (RuntimeError, KeyError, ValueError, TypeError) as exc:
+        reason = str(exc).splitlines()[0][:120] if str(exc) else type(exc).__name__
+        raise UserError(f"{path}: weights do not fit the {data['algo']} networks: {reason}") from None
+    return Run(task=task, algo_name=data["algo"], algo=algo, config=config, seed=data["seed"],
+               steps=data["steps"], curves=data["curves"], versions=data["versions"],
+               created=data["created"], resume=data.get("resume"), path=path,
+               device=str(device))
+

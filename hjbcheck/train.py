@@ -1,0 +1,519 @@
+"""`hjbcheck train`: Algorithm 1 of the paper (appendix "Training Algorithm") with a replay buffer.
+
+One **environment step** advances `n_envs` parallel episodes (one batched Simulator) by one
+decision step:
+
+    dt ~ U(task.dt_range) per episode   (or the algorithm's fixed training dt: MADDPG)
+    u  = algo.act(x, dt, step)          joint action of all agents, with exploration
+    x', r, R = env.step(x, u, dt)       r the reward rate at the step start,
+                                        R = integral_0^dt e^{-rho s} r ds
+    replay <- (x, u, r, R, x', dt)      n_envs transitions
+    updates_per_step x algo.update(minibatch)   model, critic and actor updates in one call
+
+Episodes last task.episode_steps steps and all restart together; their end is a time limit,
+not a terminal state, so no done flag enters the targets. Updates start once the buffer holds
+one minibatch. `steps` (``--steps``) counts environment steps: a run of N steps collects
+N * n_envs transitions and makes N * updates_per_step updates.
+
+Every `checkpoint_every` steps the run file is rewritten atomically with everything a resume
+needs (algorithm state, replay buffer, simulator and torch RNG states, the episodes in flight,
+the curve accumulators), so that a resumed run reproduces the uninterrupted one exactly. The
+training curves go into the run file and, every log row, into a CSV beside it (run.csv).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import datetime
+import io
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from analytic.problem import LinearQuadraticProblem, Problem
+from hjbcheck import io as hio
+from hjbcheck import tasks
+from hjbcheck.config import RunConfig, TrainConfig, apply_overrides, from_dict, read_toml, to_dict
+from hjbcheck.errors import UserError
+from hjbcheck.run import ALGORITHMS, Run, get_algorithm, load_run, save_run, versions
+
+__all__ = ["DEFAULT_STEPS", "LQRProbe", "ReplayBuffer", "curves_path", "lqr_probe", "train"]
+
+DEFAULT_STEPS = 5000
+# The LQR probe states are the same for every run of a task, whatever the training seed.
+PROBE_SEED = 0
+
+
+# --------------------------------------------------------------------------------------------
+# Replay buffer
+# --------------------------------------------------------------------------------------------
+
+
+class ReplayBuffer:
+    """A ring buffer of transitions as torch tensors, sampled uniformly with its own generator.
+
+    Keys: x (n), u (m), r (), R (), x_next (n), dt (), matching `algo.update`'s batch.
+    """
+
+    def __init__(self, capacity: int, state_dim: int, action_dim: int, seed: int, device="cpu"):
+        if capacity < 1:
+            raise UserError(f"replay capacity must be >= 1, got {capacity}")
+        self.capacity = int(capacity)
+        self.device = torch.device(device)
+        dtype = torch.get_default_dtype()
+        shapes = {"x": (state_dim,), "u": (action_dim,), "r": (), "R": (), "x_next": (state_dim,),
+                  "dt": ()}
+        self.data = {k: torch.zeros((self.capacity, *s), dtype=dtype, device=self.device)
+                     for k, s in shapes.items()}
+        self.pos = 0
+        self.size = 0
+        self.generator = torch.Generator(device=self.device)
+        self.generator.manual_seed(int(seed))
+
+    def __len__(self) -> int:
+        return self.size
+
+    def add(self, **batch) -> None:
+        """Append a batch of transitions (arrays or tensors with a leading batch axis)."""
+        count = len(batch["x"])
+        idx = (self.pos + torch.arange(count, device=self.device)) % self.capacity
+        for k, store in self.data.items():
+            store[idx] = torch.as_tensor(np.asarray(batch[k]), dtype=store.dtype, device=self.device)
+        self.pos = (self.pos + count) % self.capacity
+        self.size = min(self.size + count, self.capacity)
+
+    def sample(self, count: int) -> dict:
+        idx = torch.randint(self.size, (count,), generator=self.generator, device=self.device)
+        return {k: v[idx] for k, v in self.data.items()}
+
+    def state_dict(self) -> dict:
+        return {"data": {k: v[: self.size].clone() for k, v in self.data.items()},
+                "pos": self.pos, "size": self.size, "generator": self.generator.get_state()}
+
+    def load_state_dict(self, state: dict) -> None:
+        size = int(state["size"])
+        if size > self.capacity:
+            raise UserError(f"saved replay buffer holds {size} > capacity {self.capacity}")
+        for k, v in self.data.items():
+            v[:size] = state["data"][k].to(self.device)
+        self.pos, self.size = int(state["pos"]), size
+        self.generator.set_state(state["generator"].cpu())
+
+
+# --------------------------------------------------------------------------------------------
+# LQR probe: grad V error on exact optimal trajectories (LQ tasks)
+# --------------------------------------------------------------------------------------------
+
+
+class LQRProbe:
+    """States on exact LQR trajectories where the learned value is compared with V* = -x'Px.
+
+    Trajectories start from the task's initial distribution (seed PROBE_SEED, so every run of a
+    task is probed at the same states); one state per trajectory is taken at a uniform time in
+    [0, episode_steps * mean dt]. Only trajectories along which |K x(t)| stays inside u_max for
+    all t (analytic.lqr.bound_validity) are kept, where LQR is the constrained optimum.
+    """
+
+    def __init__(self, task: LinearQuadraticProblem, count: int):
+        from analytic import lqr
+
+        self.solution = lqr.solve_problem(task)
+        rng = np.random.default_rng(PROBE_SEED)
+        x0 = task.sample_initial(rng, count)
+        horizon = task.episode_steps * float(np.mean(task.dt_range))
+        t = rng.uniform(0.0, horizon, size=count)
+        F = self.solution.A - self.solution.B @ self.solution.K
+        X = np.einsum("mij,mj->mi", _expm_batch(F, t), x0)
+        if task.u_max is None:
+            keep = np.ones(count, dtype=bool)
+        else:
+            keep = lqr.bound_validity(self.solution, x0, task.u_max).valid
+        self.valid_fraction = float(np.mean(keep))
+        self.states = X[keep]
+        self.value = self.solution.value(self.states)
+        self.grad = self.solution.grad(self.states)
+
+    def errors(self, algo) -> dict:
+        """Relative L2 errors of the learned value and gradient at the probe states."""
+        if len(self.states) == 0:
+            return {}
+        dtype = torch.get_default_dtype()
+        device = getattr(algo, "device", "cpu")
+        x = torch.as_tensor(self.states, dtype=dtype, device=device)
+        with torch.no_grad():
+            v = algo.value(x).detach().cpu().double().numpy()
+        g = algo.value_grad(x).detach().cpu().double().numpy()
+        return {
+            "value_rel_l2_lqr": float(np.linalg.norm(v - self.value) / np.linalg.norm(self.value)),
+            "grad_rel_l2_lqr": float(np.linalg.norm(g - self.grad) / np.linalg.norm(self.grad)),
+        }
+
+
+def _expm_batch(F, t):
+    import scipy.linalg
+
+    return scipy.linalg.expm(t[:, None, None] * F[None])
+
+
+def lqr_probe(task: Problem, count: int) -> LQRProbe | None:
+    """The probe for a linear-quadratic task, None for any other task."""
+    return LQRProbe(task, count) if isinstance(task, LinearQuadraticProblem) else None
+
+
+# --------------------------------------------------------------------------------------------
+# Curves, CSV, progress
+# --------------------------------------------------------------------------------------------
+
+
+def curves_path(out) -> Path:
+    """run.pt -> run.csv: the training curves beside the run file."""
+    return Path(out).with_suffix(".csv")
+
+
+def _append_row(curves: dict, row: dict) -> None:
+    """Add a log row; a column first seen now is NaN in the earlier rows."""
+    n = len(curves.get("step", []))
+    for k in row:
+        if k not in curves:
+            curves[k] = [math.nan] * n
+    for k, column in curves.items():
+        column.append(float(row.get(k, math.nan)))
+
+
+def _write_csv(path: Path, curves: dict) -> None:
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    keys = list(curves)
+    writer.writerow(keys)
+    for i in range(len(curves["step"])):
+        writer.writerow([_fmt(k, curves[k][i]) for k in keys])
+    hio.write_text(path, buf.getvalue())
+
+
+def _fmt(key, v):
+    if key in ("step", "transitions", "updates"):
+        return str(int(v))
+    return repr(float(v))
+
+
+class _Progress:
+    """Progress on stderr: one line redrawn in place with \\r (a few times a second) on a
+    terminal; elsewhere (a log file) one line per log row."""
+
+    def __init__(self, label: str, total: int, enabled: bool):
+        self.label, self.total, self.enabled = label, total, enabled
+        self.tty = enabled and sys.stderr.isatty()
+        self.last = 0.0
+        self.width = 0
+
+    def show(self, step: int, info: dict, log_row: bool = False) -> None:
+        now = time.monotonic()
+        if not self.enabled or (self.tty and not log_row and now - self.last < 0.25) or \
+                (not self.tty and not log_row):
+            return
+        self.last = now
+        done = step / self.total
+        bar = "#" * int(20 * done) + "." * (20 - int(20 * done))
+        parts = " ".join(f"{k} {v:.3g}" for k, v in info.items() if math.isfinite(v))
+        line = f"{self.label} [{bar}] {step}/{self.total} steps  {parts}"
+        if self.tty:
+            sys.stderr.write("\r" + line.ljust(self.width))
+            self.width = len(line)
+        else:
+            sys.stderr.write(line + "\n")
+        sys.stderr.flush()
+
+    def close(self) -> None:
+        if self.tty and self.width:
+            sys.stderr.write("\n")
+            sys.stderr.flush()
+
+
+# --------------------------------------------------------------------------------------------
+# Training
+# --------------------------------------------------------------------------------------------
+
+
+def _first_difference(a, b, prefix=""):
+    """The first dotted key where two nested dicts differ (None if equal)."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in list(a) + [k for k in b if k not in a]:
+            d = _first_difference(a.get(k), b.get(k), f"{prefix}{k}.")
+            if d:
+                return d
+        return None
+    return None if a == b else f"{prefix[:-1]} ({b!r} in the run file, {a!r} now)"
+
+
+def _check_config(spec, config: RunConfig):
+    if not isinstance(config.train, TrainConfig):
+        raise UserError(f"config.train must be a TrainConfig, got {type(config.train).__name__}")
+    cls = spec.config_class()
+    if not isinstance(config.algo, cls):
+        raise UserError(f"algorithm {spec.name!r} needs a {cls.__name__}, got "
+                        f"{type(config.algo).__name__}")
+    spec.make_config(to_dict(config.algo))  # the variant must match the name
+
+
+def train(task: Problem, algo: str, config: RunConfig | None = None, seed: int = 0,
+          steps: int = DEFAULT_STEPS, out="run.pt", resume: bool = False, device="cpu",
+          progress: bool = True, force: bool = False) -> Run:
+    """Train `algo` on `task` for `steps` environment steps and save the run file `out`.
+
+    Parameters
+    ----------
+    task : Problem
+    algo : str
+        A name in hjbcheck.run.ALGORITHMS: "vip", "vip-novgi", "maddpg".
+    config : RunConfig, optional
+        Train and algorithm settings (defaults when None).
+    seed : int
+        Seeds the networks, the simulator (initial states, dt draws), exploration and replay
+        sampling; the same seed gives identical weights.
+    steps : int
+        Total environment steps, counting those of a resumed run. Each advances all n_envs
+        episodes by one decision step and is followed by updates_per_step updates.
+    out : path
+        The run file; the curves go to the same name with suffix .csv.
+    resume : bool
+        Continue the run in `out` from its last checkpoint; task, algo, seed and config must be
+        those of the run. The result equals an uninterrupted run of `steps` steps.
+    device : str
+    progress : bool
+        Show a progress bar on stderr.
+    force : bool
+        Overwrite an existing `out` (otherwise an existing file is refused unless resuming).
+
+    Returns
+    -------
+    Run
+    """
+    spec = get_algorithm(algo)
+    config = config or RunConfig(train=TrainConfig(), algo=spec.make_config())
+    _check_config(spec, config)
+    out = Path(out)
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+        raise UserError(f"steps must be a positive integer, got {steps!r}")
+    if resume and force:
+        raise UserError("--resume and --force contradict each other; pick one")
+    if out.is_dir():
+        raise UserError(f"{out} is a directory; --out needs a file name such as run.pt")
+    if out.exists() and not (resume or force):
+        raise UserError(f"{out} exists; pass --resume to continue it or --force to overwrite it")
+    tc, ac = config.train, config.algo
+    device = torch.device(device)
+
+    previous = None
+    if resume:
+        if not out.exists():
+            raise UserError(f"--resume: {out} does not exist; start the run without --resume")
+        previous = load_run(out, device=device)
+        mismatch = (
+            ("algo", previous.algo_name, algo), ("seed", previous.seed, seed),
+        )
+        for what, had, now in mismatch:
+            if had != now:
+                raise UserError(f"--resume: the run has {what} {had!r}, not {now!r}")
+        diff = _first_difference(task.params(), previous.task.params(), "task.") or \
+            _first_difference(to_dict(config), to_dict(previous.config))
+        if diff:
+            raise UserError(f"--resume: settings differ from the run's: {diff}")
+        if previous.resume is None:
+            raise UserError(f"--resume: {out} holds no training state to resume from")
+        if steps < previous.steps:
+            raise UserError(f"--resume: --steps {steps} is below the {previous.steps} steps done")
+
+    torch.manual_seed(seed)
+    agent = previous.algo if previous is not None else spec.build(task, ac, seed=seed, device=device)
+    sim = tasks.Simulator(task, fixed_dt=spec.training_dt(ac), seed=seed)
+    buffer = ReplayBuffer(ac.replay_size, task.state_dim, task.action_dim, seed=seed, device=device)
+    probe = lqr_probe(task, tc.probe_states)
+    n = tc.n_envs
+
+    # The trainer's own state; every entry is saved in a checkpoint.
+    state = {
+        "step": 0, "updates": 0, "time_s": 0.0,
+        "x": np.zeros((n, task.state_dim)), "episode_step": 0,
+        "episode_return": np.zeros(n), "episode_time": np.zeros(n),
+        "loss_sums": {}, "loss_counts": 0, "returns": [], "last_losses": {},
+    }
+    curves: dict = {}
+    if previous is not None:
+        r = previous.resume
+        buffer.load_state_dict(r["replay"])
+        sim.rng.bit_generator.state = r["simulator_rng"]
+        torch.set_rng_state(r["torch_rng"].cpu())
+        if device.type == "cuda" and "cuda_rng" in r:
+            torch.cuda.set_rng_state(r["cuda_rng"].cpu(), device)
+        state.update(
+            step=previous.steps, updates=int(r["updates"]), time_s=float(r["time_s"]),
+            x=r["x"].cpu().numpy(), episode_step=int(r["episode_step"]),
+            episode_return=r["episode_return"].cpu().numpy(),
+            episode_time=r["episode_time"].cpu().numpy(),
+            loss_sums=dict(r["loss_sums"]), loss_counts=int(r["loss_counts"]),
+            returns=list(r["returns"]), last_losses=dict(r["last_losses"]),
+        )
+        curves = {k: list(v) for k, v in previous.curves.items()}
+
+    def log_row():
+        row = {"step": state["step"], "transitions": state["step"] * n,
+               "updates": state["updates"], "time_s": state["time_s"],
+               "return_discounted": float(np.mean(state["returns"])) if state["returns"]
+               else math.nan}
+        for k, s in state["loss_sums"].items():
+            row[f"loss/{k}"] = s / state["loss_counts"]
+        if probe is not None:
+            row.update(probe.errors(agent))
+        _append_row(curves, row)
+        state["loss_sums"], state["loss_counts"], state["returns"] = {}, 0, []
+        _write_csv(curves_path(out), curves)
+        return row
+
+    def checkpoint():
+        resume_state = {
+            "replay": buffer.state_dict(),
+            "simulator_rng": sim.rng.bit_generator.state,
+            "torch_rng": torch.get_rng_state(),
+            "updates": state["updates"], "time_s": state["time_s"],
+            "x": torch.as_tensor(state["x"]), "episode_step": state["episode_step"],
+            "episode_return": torch.as_tensor(state["episode_return"]),
+            "episode_time": torch.as_tensor(state["episode_time"]),
+            "loss_sums": dict(state["loss_sums"]), "loss_counts": state["loss_counts"],
+            "returns": list(state["returns"]), "last_losses": dict(state["last_losses"]),
+        }
+        if device.type == "cuda":
+            resume_state["cuda_rng"] = torch.cuda.get_rng_state(device)
+        save_run(out, task=task, algo_name=algo, algo=agent, config=config, seed=seed,
+                 steps=state["step"], curves=curves, resume=resume_state)
+
+    bar = _Progress(f"train {algo} {task.name}", steps, progress)
+    shown = {}
+    if state["step"] == 0:
+        shown = log_row()  # the untrained networks, for reference
+    dtype = torch.get_default_dtype()
+    try:
+        while state["step"] < steps:
+            t0 = time.perf_counter()
+            if state["episode_step"] == 0:
+                state["x"] = sim.reset(n)
+                state["episode_return"][:] = 0.0
+                state["episode_time"][:] = 0.0
+            x = state["x"]
+            dt = sim.draw_dt(n)
+            with torch.no_grad():
+                u = agent.act(torch.as_tensor(x, dtype=dtype, device=device),
+                              torch.as_tensor(dt, dtype=dtype, device=device), state["step"])
+            u = task.clip_action(u.detach().cpu().double().numpy())
+            s = sim.step(x, u, dt)
+            buffer.add(x=x, u=u, r=s.reward_rate, R=s.discounted_reward, x_next=s.x_next, dt=dt)
+            # The return of an episode is its discounted reward integral from the episode start.
+            state["episode_return"] += np.exp(-task.rho * state["episode_time"]) * s.discounted_reward
+            state["episode_time"] += dt
+            state["x"] = s.x_next
+            state["episode_step"] += 1
+            if state["episode_step"] == task.episode_steps:
+                state["returns"].extend(state["episode_return"].tolist())
+                state["episode_step"] = 0
+            if len(buffer) >= ac.batch_size:
+                for _ in range(tc.updates_per_step):
+                    losses = agent.update(buffer.sample(ac.batch_size))
+                    state["updates"] += 1
+                    for k, v in losses.items():
+                        state["loss_sums"][k] = state["loss_sums"].get(k, 0.0) + float(v)
+                    state["loss_counts"] += 1
+                    state["last_losses"] = {k: float(v) for k, v in losses.items()}
+            state["step"] += 1
+            state["time_s"] += time.perf_counter() - t0
+            logged = state["step"] % tc.log_every == 0 or state["step"] == steps
+            if logged:
+                shown = log_row()
+            if state["step"] % tc.checkpoint_every == 0 or state["step"] == steps:
+                checkpoint()
+            info = dict(state["last_losses"])
+            info["return"] = shown.get("return_discounted", math.nan)
+            info["grad_err"] = shown.get("grad_rel_l2_lqr", math.nan)
+            bar.show(state["step"], info, log_row=logged)
+    finally:
+        bar.close()
+    return Run(task=task, algo_name=algo, algo=agent, config=config, seed=seed,
+               steps=state["step"], curves=curves, versions=versions(),
+               created=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+               resume=None, path=out, device=str(device))
+
+
+# --------------------------------------------------------------------------------------------
+# Command line
+# --------------------------------------------------------------------------------------------
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.formatter_class = argparse.RawDescriptionHelpFormatter
+    p.epilog = (
+        "config: a TOML file with the tables [train], [algo] and [task];\n"
+        "  --set section.key=value overrides one entry (algo.lambda_g=300, train.n_envs=16),\n"
+        "  --task-set key=value one task parameter (rho=0.5). Values are TOML values\n"
+        "  (300, 1e-3, true, [0.01, 0.1], tanh), checked against the field's type.\n"
+        "writes: OUT (the run file, rewritten at every checkpoint) and the training curves\n"
+        "  OUT with suffix .csv beside it."
+    )
+    p.add_argument("task", help=f"task name ({', '.join(sorted(tasks.TASKS))})")
+    p.add_argument("--algo", required=True, choices=list(ALGORITHMS), help="algorithm")
+    p.add_argument("--seed", type=int, default=0, help="seed of networks, simulator, replay (0)")
+    p.add_argument(
+        "--steps", type=int, default=DEFAULT_STEPS,
+        help="environment steps in total (default %(default)s): one step advances all "
+             "train.n_envs parallel episodes by one decision step (n_envs transitions) and is "
+             "followed by train.updates_per_step gradient updates; with --resume, the total "
+             "including the steps already done",
+    )
+    p.add_argument("--out", required=True, help="run file to write (e.g. runs/osc/run.pt)")
+    p.add_argument("--config", help="TOML config file with [train], [algo], [task] tables")
+    p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config entry, section.key=value (repeatable)")
+    p.add_argument("--task-set", dest="task_sets", action="append", default=[],
+                   metavar="KEY=VALUE", help="override a task parameter (repeatable)")
+    p.add_argument("--device", default="cpu", help="torch device (cpu)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run in --out from its last checkpoint")
+    p.add_argument("--force", action="store_true", help="overwrite an existing --out")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def build_config(algo: str, config_file=None, sets=(), task_sets=()) -> tuple[RunConfig, dict]:
+    """The run config and the task parameters from a TOML file and overrides."""
+    spec = get_algorithm(algo)
+    sections = read_toml(config_file) if config_file else {}
+    sections = apply_overrides(sections, list(sets) + [f"task.{a}" for a in task_sets])
+    config = RunConfig(train=from_dict(TrainConfig, sections["train"], "train"),
+                       algo=spec.make_config(sections["algo"]))
+    return config, sections["task"]
+
+
+def _device(name: str) -> torch.device:
+    try:
+        device = torch.device(name)
+    except (RuntimeError, ValueError):
+        raise UserError(f"unknown device {name!r}; use cpu, cuda or cuda:N") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise UserError(f"device {name!r} requested but CUDA is not available; use --device cpu")
+    return device
+
+
+def run(args) -> int:
+    config, task_params = build_config(args.algo, args.config, args.sets, args.task_sets)
+    task = tasks.make(args.task, **task_params)
+    device = _device(args.device)
+    result = train(task, args.algo, config, seed=args.seed, steps=args.steps, out=args.out,
+                   resume=args.resume, device=device, progress=not args.quiet, force=args.force)
+    last = {k: v[-1] for k, v in result.curves.items()}
+    summary = f"wrote {args.out} ({result.steps} steps) and {curves_path(args.out)}"
+    if "grad_rel_l2_lqr" in last:
+        summary += (f"; grad V rel L2 vs LQR {last['grad_rel_l2_lqr']:.3g}, "
+                    f"value {last['value_rel_l2_lqr']:.3g}")
+    print(summary)
+    return 0

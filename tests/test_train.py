@@ -1,0 +1,408 @@
+"""The trainer (Algorithm 1 with a replay buffer), its config handling and the `train` command."""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from hjbcheck import cli, tasks
+from hjbcheck.config import (
+    RunConfig,
+    TrainConfig,
+    apply_overrides,
+    field_keys,
+    from_dict,
+    parse_assignment,
+    parse_value,
+    read_toml,
+    to_toml,
+)
+from hjbcheck.errors import UserError
+from hjbcheck.run import ALGORITHMS, AlgoSpec, load_run
+from hjbcheck.train import ReplayBuffer, build_config, curves_path, lqr_probe, train
+
+torch.set_num_threads(1)
+STUDY = Path(__file__).resolve().parents[1] / "studies" / "oscillator_vip.toml"
+
+
+# --------------------------------------------------------------------------------------------
+# A tiny stand-in algorithm with the VIP interface, so that the trainer is tested on its own
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class StandInConfig:
+    lr: float = 1e-2
+    """Adam learning rate."""
+    noise: float = 0.5
+    """Exploration noise std (drawn from the global torch RNG, which the trainer must restore)."""
+    batch_size: int = 16
+    replay_size: int = 300
+    widths: tuple[int, ...] = (3, 4)
+    mode: str | None = None
+
+
+class StandIn:
+    """Quadratic critic V = -x'LL'x trained on the TD anchor, linear actor on the advantage."""
+
+    name = "standin"
+    models = None
+
+    def __init__(self, task, config, seed=0, device="cpu"):
+        g = torch.Generator().manual_seed(seed)
+        n, m = task.state_dim, task.action_dim
+        self.task, self.config = task, config
+        self.L = torch.nn.Parameter(0.1 * torch.randn(n, n, generator=g))
+        self.K = torch.nn.Parameter(torch.zeros(m, n))
+        self.opt = torch.optim.Adam([self.L, self.K], lr=config.lr)
+
+    def policy(self, x, dt=None):
+        return -x @ self.K.T
+
+    def act(self, x, dt, step):
+        u = self.policy(x)
+        return u if step is None else u + self.config.noise * torch.randn(u.shape)
+
+    def value(self, x):
+        return -torch.einsum("mi,ij,mj->m", x, self.L @ self.L.T, x)
+
+    def value_grad(self, x):
+        return -2.0 * x @ (self.L @ self.L.T)
+
+    def update(self, batch):
+        x, x_next, R, dt = batch["x"], batch["x_next"], batch["R"], batch["dt"]
+        target = R + torch.exp(-self.task.rho * dt) * self.value(x_next).detach()
+        critic = ((self.value(x) - target) ** 2).mean()
+        u = self.policy(x)
+        adv = (self.value_grad(x).detach() * self.task.dynamics(x, u)).sum(1) + self.task.reward(x, u)
+        self.opt.zero_grad()
+        (critic - adv.mean()).backward()
+        self.opt.step()
+        return {"critic": critic.item(), "actor": -adv.mean().item()}
+
+    def state_dict(self):
+        return {"L": self.L.detach().clone(), "K": self.K.detach().clone(),
+                "opt": self.opt.state_dict()}
+
+    def load_state_dict(self, d):
+        with torch.no_grad():
+            self.L.copy_(d["L"])
+            self.K.copy_(d["K"])
+        self.opt.load_state_dict(d["opt"])
+
+
+class _StandInSpec(AlgoSpec):
+    def config_class(self):
+        return StandInConfig
+
+    def algorithm_class(self):
+        return StandIn
+
+
+@pytest.fixture
+def standin(monkeypatch):
+    monkeypatch.setitem(ALGORITHMS, "standin", _StandInSpec("standin", "", "", ""))
+    return "standin"
+
+
+def _config(**train):
+    base = {"n_envs": 2, "log_every": 20, "checkpoint_every": 40, "probe_states": 32}
+    return RunConfig(train=TrainConfig(**{**base, **train}), algo=StandInConfig())
+
+
+def _osc():
+    return tasks.make("oscillator", episode_steps=30)
+
+
+def _weights(run_or_algo):
+    algo = getattr(run_or_algo, "algo", run_or_algo)
+    return {k: v for k, v in algo.state_dict().items() if isinstance(v, torch.Tensor)}
+
+
+def _assert_same(a, b):
+    wa, wb = _weights(a), _weights(b)
+    assert wa.keys() == wb.keys() and wa
+    for k in wa:
+        assert torch.equal(wa[k], wb[k]), k
+
+
+# --------------------------------------------------------------------------------------------
+# Config: dataclasses <-> TOML, dotted overrides
+# --------------------------------------------------------------------------------------------
+
+
+def test_parse_value_reads_toml_values_and_bare_words():
+    assert parse_value("300") == 300 and parse_value("1e-3") == 1e-3
+    assert parse_value("true") is True and parse_value("[0.01, 0.1]") == [0.01, 0.1]
+    assert parse_value("tanh") == "tanh" and parse_value('"a b"') == "a b"
+    assert parse_assignment("algo.lambda_g = 300") == ("algo.lambda_g", 300)
+    for bad in ("algo.lambda_g", "=3", "algo.x="):
+        with pytest.raises(UserError):
+            parse_assignment(bad)
+
+
+def test_overrides_are_type_checked_against_the_dataclass():
+    sections = apply_overrides({}, ["train.n_envs=16", "algo.lr=1", "algo.widths=[5, 6]",
+                                    "algo.mode=none", "task.rho=0.5"])
+    train_cfg = from_dict(TrainConfig, sections["train"], "train")
+    algo_cfg = from_dict(StandInConfig, sections["algo"], "algo")
+    assert train_cfg.n_envs == 16 and train_cfg.log_every == TrainConfig().log_every
+    assert algo_cfg.lr == 1.0 and isinstance(algo_cfg.lr, float)
+    assert algo_cfg.widths == (5, 6) and algo_cfg.mode is None
+    assert sections["task"] == {"rho": 0.5}
+    assert from_dict(StandInConfig, {"mode": "x"}, "algo").mode == "x"
+
+
+@pytest.mark.parametrize("assignment, message", [
+    ("train.n_env=16", "valid keys: train.n_envs"),
+    ("train.n_envs=1.5", "train.n_envs must be int"),
+    ("train.n_envs=true", "train.n_envs must be int"),
+    ("train.n_envs=0", "must be >= 1"),
+    ("algo.lr=fast", "algo.lr must be float"),
+    ("algo.widths=3", "algo.widths must be"),
+    ("algo.widths=[3, 1.5]", "algo.widths[1] must be int"),
+    ("nope.x=1", "section one of train, algo, task"),
+    ("n_envs=3", "section one of"),
+])
+def test_bad_overrides_raise_one_line_user_errors(assignment, message):
+    with pytest.raises(UserError) as err:
+        sections = apply_overrides({}, [assignment])
+        from_dict(TrainConfig, sections["train"], "train")
+        from_dict(StandInConfig, sections["algo"], "algo")
+    assert message in str(err.value) and "\n" not in str(err.value)
+
+
+def test_toml_round_trip(tmp_path):
+    cfg = TrainConfig(n_envs=3, log_every=7)
+    algo = StandInConfig(lr=0.5, widths=(2, 2))
+    path = tmp_path / "c.toml"
+    path.write_text(to_toml({"train": cfg, "algo": algo, "task": {"rho": 0.5}}))
+    data = read_toml(path)
+    assert from_dict(TrainConfig, data["train"], "train") == cfg
+    assert from_dict(StandInConfig, data["algo"], "algo") == algo
+    assert data["task"] == {"rho": 0.5}
+    assert "train.probe_states" in field_keys(TrainConfig, "train.")
+
+
+def test_bad_toml_files(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[train\nn_envs = 3\n")
+    with pytest.raises(UserError, match="not valid TOML"):
+        read_toml(bad)
+    bad.write_text("[trian]\nn_envs = 3\n")
+    with pytest.raises(UserError, match="unknown section"):
+        read_toml(bad)
+    with pytest.raises(UserError, match="does not exist"):
+        read_toml(tmp_path / "missing.toml")
+
+
+def test_example_study_config_builds_and_names_only_real_keys():
+    config, task_params = build_config("vip", STUDY)
+    assert config.algo.variant == "vip"
+    task = tasks.make("oscillator", **task_params)
+    assert task.rho == 0.95
+    with pytest.raises(UserError, match="contradicts"):
+        build_config("vip-novgi", STUDY, sets=["algo.variant=vip"])
+    assert build_config("vip-novgi", STUDY)[0].algo.variant == "vip-novgi"
+
+
+# --------------------------------------------------------------------------------------------
+# Replay buffer and LQR probe
+# --------------------------------------------------------------------------------------------
+
+
+def test_replay_buffer_is_a_ring_and_sampling_is_seeded():
+    buf = ReplayBuffer(5, 2, 1, seed=3)
+    for i in range(7):
+        buf.add(x=np.full((1, 2), i), u=[[i]], r=[i], R=[i], x_next=np.full((1, 2), i), dt=[i])
+    assert len(buf) == 5
+    assert sorted(buf.data["r"].tolist()) == [2, 3, 4, 5, 6]
+    twin = ReplayBuffer(5, 2, 1, seed=0)
+    twin.load_state_dict(buf.state_dict())
+    a, b = buf.sample(8), twin.sample(8)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert torch.equal(a["x"][:, 0], a["r"])  # rows stay aligned across keys
+
+
+def test_lqr_probe_matches_the_lqr_value_on_valid_states():
+    task = _osc()
+    probe = lqr_probe(task, 64)
+    assert probe.valid_fraction == 1.0  # the paper's initial states keep |Kx| < u_max
+    P = probe.solution.P
+
+    class Exact:
+        def value(self, x):
+            return -torch.einsum("mi,ij,mj->m", x, torch.tensor(P, dtype=x.dtype), x)
+
+        def value_grad(self, x):
+            return -2.0 * x @ torch.tensor(P, dtype=x.dtype)
+
+    err = probe.errors(Exact())
+    assert err["grad_rel_l2_lqr"] < 1e-6 and err["value_rel_l2_lqr"] < 1e-6
+    assert lqr_probe(tasks.make("coupled_duffing"), 8) is None
+
+
+# --------------------------------------------------------------------------------------------
+# Training: determinism, resume, curves
+# --------------------------------------------------------------------------------------------
+
+
+def test_same_seed_gives_identical_weights(standin, tmp_path):
+    a = train(_osc(), standin, _config(), seed=5, steps=60, out=tmp_path / "a.pt", progress=False)
+    b = train(_osc(), standin, _config(), seed=5, steps=60, out=tmp_path / "b.pt", progress=False)
+    c = train(_osc(), standin, _config(), seed=6, steps=60, out=tmp_path / "c.pt", progress=False)
+    _assert_same(a, b)
+    assert not torch.equal(a.algo.L, c.algo.L)
+    assert all(a.curves[k] == b.curves[k] for k in a.curves if k != "time_s")
+
+
+def test_resume_equals_uninterrupted(standin, tmp_path):
+    # 70 steps is mid-episode (30 steps each) and off the checkpoint grid (40).
+    full = train(_osc(), standin, _config(), seed=1, steps=140, out=tmp_path / "full.pt",
+                 progress=False)
+    train(_osc(), standin, _config(), seed=1, steps=70, out=tmp_path / "part.pt", progress=False)
+    assert load_run(tmp_path / "part.pt").steps == 70
+    resumed = train(_osc(), standin, _config(), seed=1, steps=140, out=tmp_path / "part.pt",
+                    resume=True, progress=False)
+    _assert_same(full, resumed)
+    _assert_same(full, load_run(tmp_path / "part.pt"))
+    a, b = load_run(tmp_path / "full.pt").resume, load_run(tmp_path / "part.pt").resume
+    for k in a["replay"]["data"]:
+        assert torch.equal(a["replay"]["data"][k], b["replay"]["data"][k])
+    assert a["simulator_rng"] == b["simulator_rng"]
+
+
+def test_resume_after_a_crash_equals_uninterrupted(standin, tmp_path, monkeypatch):
+    full = train(_osc(), standin, _config(), seed=2, steps=130, out=tmp_path / "full.pt",
+                 progress=False)
+    calls = {"n": 0}
+    update = StandIn.update
+
+    def crashing(self, batch):
+        calls["n"] += 1
+        if calls["n"] == 100:
+            raise RuntimeError("power cut")
+        return update(self, batch)
+
+    monkeypatch.setattr(StandIn, "update", crashing)
+    with pytest.raises(RuntimeError, match="power cut"):
+        train(_osc(), standin, _config(), seed=2, steps=130, out=tmp_path / "crash.pt",
+              progress=False)
+    monkeypatch.setattr(StandIn, "update", update)
+    assert load_run(tmp_path / "crash.pt").steps == 80  # the last checkpoint before the crash
+    resumed = train(_osc(), standin, _config(), seed=2, steps=130, out=tmp_path / "crash.pt",
+                    resume=True, progress=False)
+    _assert_same(full, resumed)
+
+
+def test_resume_refuses_other_settings(standin, tmp_path):
+    out = tmp_path / "r.pt"
+    train(_osc(), standin, _config(), seed=1, steps=40, out=out, progress=False)
+    before = out.read_bytes()
+    with pytest.raises(UserError, match="seed"):
+        train(_osc(), standin, _config(), seed=2, steps=80, out=out, resume=True, progress=False)
+    with pytest.raises(UserError, match="train.n_envs"):
+        train(_osc(), standin, _config(n_envs=3), seed=1, steps=80, out=out, resume=True,
+              progress=False)
+    with pytest.raises(UserError, match="task.rho"):
+        train(tasks.make("oscillator", episode_steps=30, rho=0.5), standin, _config(), seed=1,
+              steps=80, out=out, resume=True, progress=False)
+    with pytest.raises(UserError, match="below"):
+        train(_osc(), standin, _config(), seed=1, steps=20, out=out, resume=True, progress=False)
+    with pytest.raises(UserError, match="exists"):
+        train(_osc(), standin, _config(), seed=1, steps=80, out=out, progress=False)
+    with pytest.raises(UserError, match="does not exist"):
+        train(_osc(), standin, _config(), seed=1, steps=80, out=tmp_path / "no.pt", resume=True,
+              progress=False)
+    assert out.read_bytes() == before
+    train(_osc(), standin, _config(), seed=3, steps=20, out=out, force=True, progress=False)
+    assert load_run(out).seed == 3
+
+
+def test_curves_and_csv(standin, tmp_path):
+    out = tmp_path / "run.pt"
+    run = train(_osc(), standin, _config(), seed=0, steps=70, out=out, progress=False)
+    assert run.curves["step"] == [0, 20, 40, 60, 70]
+    assert run.curves["transitions"][-1] == 140
+    with open(curves_path(out)) as fh:
+        rows = list(csv.DictReader(fh))
+    assert list(rows[0]) == list(run.curves)
+    for k, col in run.curves.items():
+        got = [float(r[k]) for r in rows]
+        assert np.allclose(got, col, equal_nan=True), k
+    # The untrained row has no losses yet; later rows do. Episodes (30 steps) end by step 40.
+    assert math.isnan(run.curves["loss/critic"][0]) and math.isfinite(run.curves["loss/critic"][2])
+    assert math.isnan(run.curves["return_discounted"][1])
+    assert run.curves["return_discounted"][2] < 0
+    assert all(math.isfinite(v) for v in run.curves["grad_rel_l2_lqr"])
+    loaded = load_run(out).curves
+    assert loaded.keys() == run.curves.keys()
+    assert all(np.array_equal(loaded[k], run.curves[k], equal_nan=True) for k in loaded)
+
+
+def test_nonlinear_task_trains_without_lqr_columns(standin, tmp_path):
+    task = tasks.make("coupled_duffing")
+    run = train(task, standin, _config(), seed=0, steps=25, out=tmp_path / "d.pt", progress=False)
+    assert "grad_rel_l2_lqr" not in run.curves and math.isfinite(run.curves["loss/critic"][-1])
+
+
+# --------------------------------------------------------------------------------------------
+# The command line
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.fixture
+def train_cli(monkeypatch):
+    """hjbcheck.cli.main with only the train command registered (other commands are tested by
+    their own modules and need not import here)."""
+    monkeypatch.setattr(cli, "COMMANDS", {"train": cli.COMMANDS["train"]})
+    return cli.main
+
+
+def _cli(tmp_path, *extra, algo="maddpg"):
+    return cli.main(["train", "oscillator", "--algo", algo, "--steps", "3", "--quiet",
+                     "--out", str(tmp_path / "run.pt"), "--set", "algo.batch_size=4",
+                     "--set", "train.probe_states=8", *extra])
+
+
+def test_cli_trains_then_refuses_to_overwrite(train_cli, tmp_path, capsys):
+    assert _cli(tmp_path, "--task-set", "episode_steps=2") == 0
+    out = tmp_path / "run.pt"
+    assert "grad V rel L2 vs LQR" in capsys.readouterr().out
+    before = out.read_bytes()
+    assert _cli(tmp_path, "--task-set", "episode_steps=2") == 2
+    err = capsys.readouterr().err
+    assert "exists" in err and len(err.strip().splitlines()) == 1
+    assert out.read_bytes() == before
+    assert _cli(tmp_path, "--task-set", "episode_steps=2", "--steps", "5", "--resume") == 0
+    assert load_run(out).steps == 5
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--set", "algo.train_dt=fast"], "algo.train_dt must be float"),
+    (["--set", "algo.nonsense=1"], "valid keys"),
+    (["--task-set", "nonsense=1"], "nonsense"),
+    (["--task-set", "rho=-1"], "rho"),
+    (["--config", "missing.toml"], "does not exist"),
+    (["--steps", "0"], "steps"),
+    (["--resume"], "does not exist"),
+    (["--device", "tpu9"], "device"),
+])
+def test_cli_bad_input_exits_2_and_writes_nothing(train_cli, tmp_path, capsys, extra, message):
+    assert _cli(tmp_path, *extra) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_cli_help_says_what_steps_count(train_cli, capsys):
+    with pytest.raises(SystemExit):
+        cli.main(["train", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "environment steps in total" in text and "train.updates_per_step" in text
