@@ -200,11 +200,22 @@ def _mesh(horizon: float, intervals: int, stretch: float) -> np.ndarray:
     return horizon * np.expm1(stretch * s) / np.expm1(stretch)
 
 
+def _flow(F: np.ndarray, times: np.ndarray) -> np.ndarray:
+    """exp(F t) at increasing times (S,): (S, n, n), by products of the exponentials of the
+    increments (small arguments: cheap and accurate)."""
+    steps = scipy.linalg.expm(F[None] * np.diff(np.concatenate([[0.0], times]))[:, None, None])
+    out = np.empty_like(steps)
+    current = np.eye(F.shape[0])
+    for i, step in enumerate(steps):
+        current = step @ current
+        out[i] = current
+    return out
+
+
 class _Transcription:
     """The collocation NLP of one problem, built once, re-solved for each x0."""
 
-    def __init__(self, problem, lqr, horizon, intervals, degree, stretch, tol, max_iter,
-                 warm_start):
+    def __init__(self, problem, lqr, horizon, intervals, degree, stretch, tol, max_iter):
         import casadi as ca
 
         self.problem, self.lqr = problem, lqr
@@ -262,10 +273,10 @@ class _Transcription:
         self.cold = ca.nlpsol("trajopt", "ipopt", nlp, {"print_time": False, "ipopt": ipopt})
         # A warm start keeps the previous multipliers and starts near the end of the barrier
         # path, so it needs IPOPT's warm-start options (a separate solver: options are fixed).
-        warm = dict(ipopt, warm_start_init_point="yes", mu_init=1e-5,
-                    warm_start_bound_push=1e-6, warm_start_mult_bound_push=1e-6)
-        self.warm = (ca.nlpsol("trajopt_warm", "ipopt", nlp, {"print_time": False, "ipopt": warm})
-                     if warm_start else None)
+        self._nlp = nlp
+        self._warm_options = dict(ipopt, warm_start_init_point="yes", mu_init=1e-5,
+                                  warm_start_bound_push=1e-6, warm_start_mult_bound_push=1e-6)
+        self._warm = None
         self.terminal_fn = ca.Function("terminal", [W], [terminal])
         self.nw = W.shape[0]
         self.ng = g.shape[0]
@@ -280,12 +291,22 @@ class _Transcription:
 
         # Terminal validity: the LQR law along its own closed loop from x(T), on a time grid.
         decay = lqr.decay_rate
+        F = lqr.closed_loop
         if decay > 0:
-            span = np.linspace(0.0, _CLOSED_LOOP_SPAN / decay, 200)
-            self.law_along = -lqr.K @ scipy.linalg.expm(lqr.closed_loop * span[:, None, None])
+            self.law_along = -lqr.K @ _flow(F, np.linspace(0.0, _CLOSED_LOOP_SPAN / decay, 201))
         else:
-            self.law_along = None  # (S, m, n) above
-        self.flow = scipy.linalg.expm(lqr.closed_loop * self.t[1:, None, None])  # (K-1, n, n)
+            self.law_along = None  # (S, m, n): u(s) = law_along[s] @ x(T)
+        self.flow = _flow(F, self.t[1:])  # (K - 1, n, n), for the LQR guess
+
+    @property
+    def warm(self):
+        """The warm-start solver, built on first use (a one-state batch never needs it)."""
+        import casadi as ca
+
+        if self._warm is None:
+            self._warm = ca.nlpsol("trajopt_warm", "ipopt", self._nlp,
+                                   {"print_time": False, "ipopt": self._warm_options})
+        return self._warm
 
     # -- guesses and unpacking ------------------------------------------------------------
     def lqr_guess(self, x0: np.ndarray) -> np.ndarray:
@@ -379,7 +400,7 @@ def _default_horizon(problem: Problem, lqr: LinearisedLQR) -> float:
 def _solve_chunk(job):
     """Solve a run of (ordered) states in turn; the unit of work of a worker process."""
     problem, settings, X0, warm_start, share_max = job
-    tr = _Transcription(problem, linearised_lqr(problem), warm_start=warm_start, **settings)
+    tr = _Transcription(problem, linearised_lqr(problem), **settings)
     out = []
     previous = None
     for x0 in X0:
