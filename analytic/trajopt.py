@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import multiprocessing
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg
@@ -114,8 +114,8 @@ def linearised_lqr(problem: Problem) -> LinearisedLQR:
             "shift the reward so that its maximum is r(0, 0) = 0"
         )
     A, B = J[:, :n], J[:, n:]
-    H = -0.5 * (H + H.T) / 2.0
-    Q, R, N = H[:n, :n], H[n:, n:], H[:n, n:]
+    W = -0.25 * (H + H.T)  # r ~ z'Hz / 2 = -z'Wz with z = (x, u)
+    Q, R, N = W[:n, :n], W[n:, n:], W[:n, n:]
     if np.min(np.linalg.eigvalsh(R)) <= 0:
         raise ProblemError("the reward must be strictly concave in u at the origin (R > 0)")
     M = np.block([[Q, N], [N.T, R]])
@@ -136,28 +136,62 @@ def linearised_lqr(problem: Problem) -> LinearisedLQR:
 class TrajoptResult:
     """Trajectory-optimisation ground truth for a batch of M initial states.
 
-    Rows follow the order of the states passed to `solve`. The time grid t (K,) is 0 followed
-    by the collocation points of each interval (the last one of each interval is its end);
-    x and u are the optimal states and controls on it, u[:, 0] being `control`.
+    Rows follow the order of the states passed to `solve`.
+
+    Attributes
+    ----------
+    value : ndarray (M,)
+        V(x0), the discounted reward-to-go (typically negative).
+    grad : ndarray (M, n)
+        dV/dx0, the multiplier of the initial-state constraint.
+    control : ndarray (M, m)
+        u*(x0): the first interval's collocation controls extrapolated to t = 0, clipped.
+    ok : ndarray (M,) bool
+        converged and terminal_valid: the row is usable as ground truth. Never use others.
+    status : list of str
+        IPOPT's return status, followed by why the terminal value is invalid where it is.
+    iterations : ndarray (M,) int
+        IPOPT iterations (a failed warm-started attempt included).
+    solve_time : ndarray (M,)
+        Wall seconds of the solve (a failed warm-started attempt included; the NLP build not).
+    t : ndarray (K,)
+        The time grid: 0, then the Radau points of each interval (the last one is its end).
+    x : ndarray (M, K, n)
+        Optimal states on t.
+    u : ndarray (M, K, m)
+        Optimal controls on t; u[:, 0] is `control`.
+    converged : ndarray (M,) bool
+        IPOPT reached its tolerance.
+    terminal_valid : ndarray (M,) bool
+        The LQR law stays within the bounds along its closed loop from x(T) (checked on a time
+        grid over ten closed-loop time constants) and the terminal share is small.
+    terminal_share : ndarray (M,)
+        |e^{-rho T} V_T(x(T))| / |V(x0)|.
+    horizon : float
+        T.
+    intervals, degree : int
+        Collocation intervals and Radau degree.
+    method : str
+        "trajopt".
     """
 
-    value: np.ndarray  # (M,)  V(x0), discounted reward-to-go
-    grad: np.ndarray  # (M, n)  dV/dx0, from the initial-state multiplier
-    control: np.ndarray  # (M, m)  u*(x0), the collocation control extrapolated to t = 0
-    ok: np.ndarray  # (M,) bool  converged and the terminal value valid: usable as ground truth
-    status: list  # M strings: IPOPT's return status, and why the terminal value is invalid
-    iterations: np.ndarray  # (M,) IPOPT iterations
-    solve_time: np.ndarray  # (M,) wall seconds of the solve
-    t: np.ndarray  # (K,)
-    x: np.ndarray  # (M, K, n)
-    u: np.ndarray  # (M, K, m)
-    converged: np.ndarray  # (M,) bool  IPOPT reached its tolerance
-    terminal_valid: np.ndarray  # (M,) bool  LQR law within the bounds from x(T) and share small
-    terminal_share: np.ndarray  # (M,)  |e^{-rho T} V_T(x(T))| / |V(x0)|
-    horizon: float = 0.0
-    intervals: int = 0
-    degree: int = 0
-    method: str = field(default="trajopt")
+    value: np.ndarray
+    grad: np.ndarray
+    control: np.ndarray
+    ok: np.ndarray
+    status: list
+    iterations: np.ndarray
+    solve_time: np.ndarray
+    t: np.ndarray
+    x: np.ndarray
+    u: np.ndarray
+    converged: np.ndarray
+    terminal_valid: np.ndarray
+    terminal_share: np.ndarray
+    horizon: float
+    intervals: int
+    degree: int
+    method: str = "trajopt"
 
 
 def _radau(degree: int):
@@ -220,7 +254,7 @@ class _Transcription:
 
         self.problem, self.lqr = problem, lqr
         n, m = problem.state_dim, problem.action_dim
-        self.n, self.m, self.d, self.N = n, m, degree, intervals
+        self.n, self.m, self.d = n, m, degree
         tau, C, w, e = _radau(degree)
         self.e = e
         mesh = _mesh(horizon, intervals, stretch)
@@ -278,8 +312,6 @@ class _Transcription:
                                   warm_start_bound_push=1e-6, warm_start_mult_bound_push=1e-6)
         self._warm = None
         self.terminal_fn = ca.Function("terminal", [W], [terminal])
-        self.nw = W.shape[0]
-        self.ng = g.shape[0]
         lbx = -np.inf * np.ones((n + m, points))
         ubx = np.inf * np.ones((n + m, points))
         if problem.u_max is not None:
@@ -370,19 +402,18 @@ class _Transcription:
 
 
 def _nearest_neighbour_order(X: np.ndarray) -> np.ndarray:
-    """A greedy nearest-neighbour tour through the states, from the one nearest the origin."""
-    M = X.shape[0]
-    order = np.empty(M, dtype=int)
-    left = np.ones(M, dtype=bool)
+    """A greedy nearest-neighbour tour through the states, from the one nearest the origin,
+    so that each warm start begins near its solution."""
+    left = np.arange(X.shape[0])
+    order = []
     current = int(np.argmin(np.einsum("mi,mi->m", X, X)))
-    for i in range(M):
-        order[i] = current
-        left[current] = False
-        if i + 1 < M:
-            dist = np.einsum("mi,mi->m", X - X[current], X - X[current])
-            dist[~left] = np.inf
-            current = int(np.argmin(dist))
-    return order
+    while left.size:
+        order.append(left[current])
+        left = np.delete(left, current)
+        if left.size:
+            diff = X[left] - X[order[-1]]
+            current = int(np.argmin(np.einsum("mi,mi->m", diff, diff)))
+    return np.asarray(order, dtype=int)
 
 
 def _default_horizon(problem: Problem, lqr: LinearisedLQR) -> float:
@@ -480,6 +511,8 @@ def solve(
     n, m = problem.state_dim, problem.action_dim
     if X0.ndim != 2 or X0.shape[1] != n:
         raise ProblemError(f"initial states must be (M, {n}), got shape {X0.shape}")
+    if X0.shape[0] == 0:
+        raise ProblemError("no initial states given; pass an (M, n) array with M >= 1")
     if not np.all(np.isfinite(X0)):
         raise ProblemError("initial states must be finite")
     if not 1 <= int(degree) <= 9:
@@ -497,7 +530,7 @@ def solve(
     if not (np.isfinite(horizon) and horizon > 0):
         raise ProblemError(f"horizon must be positive, got {horizon}")
     settings = {"horizon": float(horizon), "intervals": intervals, "degree": int(degree),
-                    "stretch": float(stretch), "tol": float(tol), "max_iter": int(max_iter)}
+                "stretch": float(stretch), "tol": float(tol), "max_iter": int(max_iter)}
 
     M = X0.shape[0]
     order = _nearest_neighbour_order(X0) if M > 1 else np.arange(M)
@@ -507,8 +540,9 @@ def solve(
     if len(jobs) == 1:
         results = [_solve_chunk(jobs[0])]
     else:
-        # fork shares the already-imported problem class with the workers (a problem defined
-        # in a script or test module need not be importable by name); spawn elsewhere.
+        # The jobs (problem included) are pickled. Under fork the workers inherit the imported
+        # modules, so a problem class defined in a script or a test module unpickles there too;
+        # spawn (where fork is missing) needs it importable by name.
         method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
         with multiprocessing.get_context(method).Pool(len(jobs)) as pool:
             results = pool.map(_solve_chunk, jobs)

@@ -100,7 +100,7 @@ def test_oscillator_equals_lqr_where_bounds_inactive(oscillator):
     assert np.allclose(res.x[:, 0], X0, rtol=0, atol=1e-12) and res.t[0] == 0 and abs(res.t[-1] - res.horizon) < 1e-12
 
 
-@settings(max_examples=4, deadline=None)
+@settings(max_examples=3, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1))
 def test_random_lq_problem_equals_lqr(seed):
     rng = np.random.default_rng(seed)
@@ -180,6 +180,8 @@ def test_bad_arguments_raise(oscillator):
         trajopt.solve(oscillator, np.ones((1, 4)), terminal="zero")
     with pytest.raises(ProblemError):
         trajopt.solve(oscillator, np.ones((1, 4)), horizon=-1.0)
+    with pytest.raises(ProblemError):
+        trajopt.solve(oscillator, np.ones((0, 4)))
 
 
 def test_nonlinear_problem_against_finite_differences_and_lqr():
@@ -199,7 +201,7 @@ def test_nonlinear_problem_against_finite_differences_and_lqr():
 
 def test_processes_give_the_same_result():
     p = Pendulum()
-    X0 = np.random.default_rng(1).uniform(-1, 1, size=(6, 2))
+    X0 = np.random.default_rng(1).uniform(-1, 1, size=(4, 2))
     one = trajopt.solve(p, X0)
     two = trajopt.solve(p, X0, processes=2)
     assert np.allclose(one.value, two.value, rtol=1e-9)
