@@ -66,20 +66,23 @@ def accuracy_inactive(args, lines):
     P, K = exact_lqr(p)
     peak = lqr_peak_control(p, K, X0)
     inactive = np.all(peak < p.u_max, axis=1)
-    tic = time.perf_counter()
+    if not inactive.all():
+        raise SystemExit("the premise fails: the bound is active for some initial states")
+    tic, cpu = time.perf_counter(), time.process_time()
     res = trajopt.solve(p, X0, processes=args.processes)
-    wall = time.perf_counter() - tic
+    wall, cpu = time.perf_counter() - tic, time.process_time() - cpu
     V = -np.einsum("mi,ij,mj->m", X0, P, X0)
     ev = np.abs(res.value - V) / np.abs(V)
     eg = rel_rows(res.grad, -2 * X0 @ P)
     eu = rel_rows(res.control, -X0 @ K.T)
+    cold = trajopt.solve(p, X0, warm_start=False)
     lines += [
         (f"### Oscillator (2 agents), {args.states} states from the initial distribution "
-        f"(seed {args.seed})"),
+         f"(seed {args.seed})"),
         "",
         (f"Bound u_max = 10 inactive along the simulated LQR closed loop: {inactive.mean():.0%} of "
-        f"states (largest |u| {peak.max():.2f}). Settings: Radau degree {res.degree}, "
-        f"{res.intervals} intervals, horizon T = {res.horizon:.3f}, tol 1e-10."),
+         f"states (largest |u| {peak.max():.2f}). Settings: Radau degree {res.degree}, "
+         f"{res.intervals} intervals, horizon T = {res.horizon:.3f}, default tol 1e-10."),
         "",
         "| quantity | median | max |",
         "|---|---|---|",
@@ -87,16 +90,21 @@ def accuracy_inactive(args, lines):
         f"| relative error of grad V vs -2Px | {fmt(np.median(eg))} | {fmt(eg.max())} |",
         f"| relative error of u*(x0) vs -Kx0 | {fmt(np.median(eu))} | {fmt(eu.max())} |",
         (f"| terminal share of V | {fmt(np.median(res.terminal_share))} | "
-        f"{fmt(res.terminal_share.max())} |"),
+         f"{fmt(res.terminal_share.max())} |"),
         f"| IPOPT iterations | {np.median(res.iterations):.0f} | {res.iterations.max()} |",
+        (f"| IPOPT iterations, warm_start=False | {np.median(cold.iterations):.0f} | "
+         f"{cold.iterations.max()} |"),
         (f"| solve time per state (ms) | {1e3 * np.median(res.solve_time):.1f} | "
-        f"{1e3 * res.solve_time.max():.1f} |"),
+         f"{1e3 * res.solve_time.max():.1f} |"),
+        (f"| solve time per state, warm_start=False (ms) | "
+         f"{1e3 * np.median(cold.solve_time):.1f} | {1e3 * cold.solve_time.max():.1f} |"),
         "",
         (f"ok: {res.ok.mean():.0%}; wall time for the batch (NLP build included, "
-        f"processes={args.processes}): {wall:.2f} s."),
+         f"processes={args.processes}): {wall:.2f} s; CPU time of this process "
+         f"{cpu:.2f} s, {1e3 * cpu / args.states:.1f} ms per state (less sensitive to the "
+         "other jobs on the machine; with processes > 1 the workers' CPU is not counted)."),
         "",
     ]
-    assert inactive.all(), "the benchmark's premise (bound inactive) does not hold"
 
 
 def bounds_active(args, lines):
@@ -116,24 +124,24 @@ def bounds_active(args, lines):
     inactive = ~along
     lines += [
         (f"### Oscillator (2 agents), {args.states} states uniform in [-1, 1]^4, u_max = 10 "
-        f"(seed {args.seed})"),
+         f"(seed {args.seed})"),
         "",
         (f"- LQR law beyond the bound at t = 0: {at_start.mean():.1%}; somewhere along the LQR "
-        f"closed loop: {along.mean():.1%}; trajopt control at the bound somewhere: "
-        f"{touches.mean():.1%}."),
+         f"closed loop: {along.mean():.1%}; trajopt control at the bound somewhere: "
+         f"{touches.mean():.1%}."),
         (f"- V_trajopt <= V_LQR (within 1e-6 relative) for {np.mean(drop >= -1e-6):.1%}; "
-        f"largest (V_LQR - V)/|V_LQR| over all states {fmt(drop.max())}."),
+         f"largest (V_LQR - V)/|V_LQR| over all states {fmt(drop.max())}."),
         (f"- Where the LQR law breaks the bound along its loop ({along.sum()} states): "
-        f"(V_LQR - V)/|V_LQR| median {fmt(np.median(drop[along]))}, "
-        f"p90 {fmt(np.quantile(drop[along], 0.9))}, max {fmt(drop[along].max())}; relative "
-        f"grad difference median {fmt(np.median(eg[along]))}, max {fmt(eg[along].max())}."),
+         f"(V_LQR - V)/|V_LQR| median {fmt(np.median(drop[along]))}, "
+         f"p90 {fmt(np.quantile(drop[along], 0.9))}, max {fmt(drop[along].max())}; relative "
+         f"grad difference median {fmt(np.median(eg[along]))}, max {fmt(eg[along].max())}."),
         (f"- Where it does not ({inactive.sum()} states): max relative V error vs LQR "
-        f"{fmt(np.max(np.abs(drop[inactive])))}, grad {fmt(eg[inactive].max())}."),
+         f"{fmt(np.max(np.abs(drop[inactive])))}, grad {fmt(eg[inactive].max())}."),
         f"- Largest |u| in trajopt's solutions: {np.abs(res.u).max():.9f}.",
         (f"- ok {res.ok.mean():.0%}; IPOPT iterations median {np.median(res.iterations):.0f}, "
-        f"max {res.iterations.max()}; solve time per state median "
-        f"{1e3 * np.median(res.solve_time):.1f} ms, max {1e3 * res.solve_time.max():.1f} ms; "
-        f"batch wall {wall:.2f} s."),
+         f"max {res.iterations.max()}; solve time per state median "
+         f"{1e3 * np.median(res.solve_time):.1f} ms, max {1e3 * res.solve_time.max():.1f} ms; "
+         f"batch wall {wall:.2f} s."),
         "",
     ]
 
@@ -143,7 +151,7 @@ def scaling(args, lines):
         "### Scaling with agents (oscillator chain, states from the initial distribution)",
         "",
         ("| agents N | state dim | states | NLP variables | build (s) | solve per state, "
-        "median (ms) | max rel. error V | max rel. error grad V | ok |"),
+         "median (ms) | max rel. error V | max rel. error grad V | ok |"),
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for N, count in ((2, 20), (4, 20), (8, 10), (16, 5), (32, 3)):
@@ -166,7 +174,7 @@ def scaling(args, lines):
     lines += [
         "",
         ("Build: NLP construction and the LQR of the linearisation, i.e. the batch wall time "
-        "minus the solve times."),
+         "minus the solve times."),
         "",
     ]
 
@@ -195,9 +203,9 @@ def main(argv=None) -> int:
         f"Command: `.venv/bin/python {command.strip()}`",
         "",
         ("Radau collocation (states and controls at the collocation points, the discounted "
-        "reward by the Radau quadrature on the same points), LQR terminal value, IPOPT; the "
-        "gradient is the multiplier of the initial-state constraint. Timings on the shared "
-        "2-core machine, one process, medians (noisy: other jobs run beside)."),
+         "reward by the Radau quadrature on the same points), LQR terminal value, IPOPT; the "
+         "gradient is the multiplier of the initial-state constraint. Timings on the shared "
+         "2-core machine, one process, medians (noisy: other jobs run beside)."),
         "",
     ]
     print("\n".join(lines), flush=True)
