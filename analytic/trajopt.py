@@ -10,9 +10,10 @@ by direct collocation: Radau IIA of degree d on a mesh that is denser early (the
 trajectory decays, so its derivatives are largest at the start), with states and controls at the
 collocation points. The discounted reward integral is the Radau quadrature on the same points,
 with the exact weights of the collocation polynomial. V_T is the LQR value of the linearisation at
-the origin, V_T(x) = -x'Px, with P from the CARE of the shifted pair (A - rho/2 I, B); it is the
-exact value from x(T) for a linear-quadratic problem wherever the LQR law keeps within the bounds
-along its own closed loop, and a small correction otherwise (its share of V is reported).
+the origin, V_T(x) = -x'Px, with P from the CARE of the shifted pair (A - rho/2 I, B)
+(analytic.lqr); it is the exact value from x(T) for a linear-quadratic problem wherever the LQR
+law keeps within the bounds along its own closed loop (analytic.lqr.bound_validity), and a small
+correction otherwise (its share of V is reported).
 
 The gradient comes from the multiplier of the explicit initial-state constraint g = x(0) - x0 = 0.
 IPOPT minimises F = -J with the Lagrangian L = F + lam_g' g, so by the envelope theorem
@@ -25,6 +26,7 @@ starts from the previous solution along a nearest-neighbour ordering of the stat
 
 from __future__ import annotations
 
+import dataclasses
 import multiprocessing
 import time
 from dataclasses import dataclass
@@ -32,15 +34,13 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
+from analytic import lqr as lqr_module
 from analytic.problem import Problem, ProblemError
 
 __all__ = ["LinearisedLQR", "TrajoptResult", "linearised_lqr", "solve"]
 
 # IPOPT's return statuses that mean "converged to the requested tolerance".
 _CONVERGED = ("Solve_Succeeded",)
-# The terminal value's validity is checked along the LQR closed loop from x(T) over this many
-# closed-loop time constants.
-_CLOSED_LOOP_SPAN = 10.0
 
 
 @dataclass
@@ -49,6 +49,7 @@ class LinearisedLQR:
 
     r(x, u) ~ -(x'Qx + u'Ru + 2 x'Nu) and x' ~ Ax + Bu near (0, 0); P solves the CARE of
     (A - rho/2 I, B) with the cross term N, K = R^{-1}(B'P + N'), u = -Kx, V(x) = -x'Px.
+    `solution` is analytic.lqr's solution with this A and K (for `lqr.bound_validity`).
     """
 
     A: np.ndarray
@@ -59,6 +60,7 @@ class LinearisedLQR:
     rho: float
     P: np.ndarray
     K: np.ndarray
+    solution: lqr_module.LQRSolution
 
     @property
     def closed_loop(self) -> np.ndarray:
@@ -116,20 +118,16 @@ def linearised_lqr(problem: Problem) -> LinearisedLQR:
     A, B = J[:, :n], J[:, n:]
     W = -0.25 * (H + H.T)  # r ~ z'Hz / 2 = -z'Wz with z = (x, u)
     Q, R, N = W[:n, :n], W[n:, n:], W[:n, n:]
-    if np.min(np.linalg.eigvalsh(R)) <= 0:
-        raise ProblemError("the reward must be strictly concave in u at the origin (R > 0)")
-    M = np.block([[Q, N], [N.T, R]])
-    if np.min(np.linalg.eigvalsh(M)) < -1e-10 * max(1.0, np.max(np.abs(M))):
-        raise ProblemError("the reward must be locally concave at the origin ([[Q, N], [N', R]] >= 0)")
+    # v = u + Gx with G = R^{-1}N' removes the cross term: r ~ -(x'(Q - NG)x + v'Rv) and
+    # x' ~ (A - BG)x + Bv, with the same P (Q - NG >= 0 iff [[Q, N], [N', R]] >= 0).
     try:
-        P = scipy.linalg.solve_continuous_are(A - 0.5 * problem.rho * np.eye(n), B, Q, R, s=N)
-    except (np.linalg.LinAlgError, ValueError) as exc:
-        raise ProblemError(
-            f"no discounted LQR at the origin ((A - rho/2 I, B) not stabilisable?): {exc}"
-        ) from None
-    P = 0.5 * (P + P.T)
-    K = np.linalg.solve(R, B.T @ P + N.T)
-    return LinearisedLQR(A=A, B=B, Q=Q, R=R, N=N, rho=problem.rho, P=P, K=K)
+        G = np.linalg.solve(R, N.T) if np.any(N) else np.zeros((m, n))
+        sol = lqr_module.solve(A - B @ G, B, Q - N @ G, R, problem.rho)
+    except (ProblemError, np.linalg.LinAlgError) as exc:
+        raise ProblemError(f"no discounted LQR of the linearisation at the origin: {exc}") from None
+    K = sol.K + G
+    return LinearisedLQR(A=A, B=B, Q=Q, R=R, N=N, rho=problem.rho, P=sol.P, K=K,
+                         solution=dataclasses.replace(sol, A=A, K=K))
 
 
 @dataclass
@@ -321,14 +319,7 @@ class _Transcription:
         self.lbx = np.concatenate([-pad, lbx.ravel(order="F")])
         self.ubx = np.concatenate([pad, ubx.ravel(order="F")])
 
-        # Terminal validity: the LQR law along its own closed loop from x(T), on a time grid.
-        decay = lqr.decay_rate
-        F = lqr.closed_loop
-        if decay > 0:
-            self.law_along = -lqr.K @ _flow(F, np.linspace(0.0, _CLOSED_LOOP_SPAN / decay, 201))
-        else:
-            self.law_along = None  # (S, m, n): u(s) = law_along[s] @ x(T)
-        self.flow = _flow(F, self.t[1:])  # (K - 1, n, n), for the LQR guess
+        self.flow = _flow(lqr.closed_loop, self.t[1:])  # (K - 1, n, n), for the LQR guess
 
     @property
     def warm(self):
@@ -385,20 +376,25 @@ class _Transcription:
             "terminal": float(self.terminal_fn(w)),
         }
 
-    def terminal_check(self, x_end: np.ndarray, value: float, terminal: float, share_max: float):
-        """(valid, share, reason) for the terminal value at x(T)."""
-        share = abs(terminal) / max(abs(value), np.finfo(float).tiny)
-        reasons = []
+    def terminal_check(self, X_end: np.ndarray, value: np.ndarray, terminal: np.ndarray,
+                       share_max: float):
+        """Validity of the terminal value at a batch of x(T): (valid, share, reasons).
+
+        V_T = -x'Px is the value from x(T) (exactly, for a linear-quadratic problem) only if
+        the LQR law stays inside the bounds along its closed loop from there (decided by
+        analytic.lqr.bound_validity); and its share of V must be small, since for a nonlinear
+        problem it is only the quadratic approximation.
+        """
+        share = np.abs(terminal) / np.maximum(np.abs(value), np.finfo(float).tiny)
+        reasons = [[] for _ in share]
         if self.problem.u_max is not None:
-            if self.law_along is None:
-                reasons.append("LQR closed loop unstable: terminal value unchecked against u_max")
-            else:
-                peak = np.max(np.abs(self.law_along @ x_end), axis=0)
-                if np.any(peak > self.problem.u_max):
-                    reasons.append("LQR law from x(T) exceeds u_max")
-        if share > share_max:
-            reasons.append(f"terminal share {share:.2g} > {share_max:.2g}")
-        return not reasons, share, "; ".join(reasons)
+            bounds = lqr_module.bound_validity(self.lqr.solution, X_end, self.problem.u_max)
+            for i in np.flatnonzero(~bounds.valid):
+                reasons[i].append("LQR law from x(T) breaks u_max" if not bounds.undetermined[i]
+                                  else "LQR law from x(T) not proved inside u_max")
+        for i in np.flatnonzero(share > share_max):
+            reasons[i].append(f"terminal share {share[i]:.2g} > {share_max:.2g}")
+        return np.array([not r for r in reasons]), share, ["; ".join(r) for r in reasons]
 
 
 def _nearest_neighbour_order(X: np.ndarray) -> np.ndarray:
@@ -448,13 +444,18 @@ def _solve_chunk(job):
             res["iterations"] += spent[0]
             res["time"] += spent[1]
         X, U = tr.unpack(res["w"])
-        valid, share, reason = tr.terminal_check(X[-1], res["value"], res["terminal"], share_max)
         converged = res["status"] in _CONVERGED
         if converged and warm_start:
             previous = dict(res, cold=cold["w"])
-        status = res["status"] if valid else f"{res['status']}; terminal invalid: {reason}"
-        out.append(dict(res, X=X, U=U, valid=valid, share=share, converged=converged,
-                        status=status))
+        out.append(dict(res, X=X, U=U, converged=converged))
+    valid, share, reasons = tr.terminal_check(
+        np.array([r["X"][-1] for r in out]), np.array([r["value"] for r in out]),
+        np.array([r["terminal"] for r in out]), share_max,
+    )
+    for r, v, s, why in zip(out, valid, share, reasons):
+        r.update(valid=bool(v), share=float(s))
+        if not v:
+            r["status"] = f"{r['status']}; terminal invalid: {why}"
     return tr.t, tr.horizon, out
 
 

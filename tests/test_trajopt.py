@@ -49,6 +49,24 @@ class Pendulum(Problem):
         return {"kind": "pendulum", "rho": self.rho}
 
 
+class CrossTerm(Problem):
+    """x' = Ax + Bu with r = -(x'Qx + u'Ru + 2x'Nu): a reward with a state-input cross term."""
+
+    def __init__(self, A, B, Q, R, N, rho):
+        self.A, self.B, self.Q, self.R, self.N = A, B, Q, R, N
+        super().__init__(B.shape[0], B.shape[1], rho, name="cross_term")
+
+    def _dynamics(self, x, u, ops):
+        return ops.matmul(x, self.A.T) + ops.matmul(u, self.B.T)
+
+    def _reward(self, x, u, ops):
+        return -(ops.sum(ops.matmul(x, self.Q) * x) + ops.sum(ops.matmul(u, self.R) * u)
+                 + 2 * ops.sum(ops.matmul(x, self.N) * u))
+
+    def params(self):
+        return {"kind": "cross_term"}
+
+
 class Offset(LinearQuadraticProblem):
     """x' = Ax + Bu + c: the origin is not an equilibrium."""
 
@@ -80,6 +98,23 @@ def test_linearised_lqr_is_the_shifted_care(oscillator):
     assert np.allclose(lq.P, P, rtol=1e-10, atol=1e-12)
     assert np.allclose(lq.K, K, rtol=1e-10, atol=1e-12)
     assert np.allclose(lq.Q, oscillator.Q) and np.allclose(lq.R, oscillator.R)
+
+
+def test_cross_term_in_the_reward():
+    A = np.array([[0.0, 1.0], [2.0, -0.3]])  # unstable open loop
+    B = np.array([[0.0], [1.0]])
+    Q, R, N = np.diag([1.0, 0.5]), np.array([[0.2]]), np.array([[0.1], [-0.05]])
+    p = CrossTerm(A, B, Q, R, N, rho=0.4)
+    lq = trajopt.linearised_lqr(p)
+    P = scipy.linalg.solve_continuous_are(A - 0.2 * np.eye(2), B, Q, R, s=N)
+    assert np.allclose(lq.P, P, rtol=1e-9) and np.allclose(lq.N, N)
+    assert np.allclose(lq.K, np.linalg.solve(R, B.T @ P + N.T), rtol=1e-9)
+    X0 = np.array([[1.0, 0.0], [-0.3, 0.8]])
+    res = trajopt.solve(p, X0)
+    assert res.ok.all()
+    V = -np.einsum("mi,ij,mj->m", X0, P, X0)
+    assert np.max(np.abs(res.value - V) / np.abs(V)) < 1e-6
+    assert np.max(rel(res.grad, -2 * X0 @ P)) < 1e-5
 
 
 def test_oscillator_equals_lqr_where_bounds_inactive(oscillator):
