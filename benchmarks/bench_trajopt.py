@@ -16,6 +16,7 @@ benchmarks/RESULTS.md (the other sections are left as they are).
 from __future__ import annotations
 
 import argparse
+import os
 import re
 import sys
 import time
@@ -173,8 +174,8 @@ def scaling(args, lines):
         )
     lines += [
         "",
-        ("Build: NLP construction and the LQR of the linearisation, i.e. the batch wall time "
-         "minus the solve times."),
+        ("Build: the batch wall time minus the solve times (NLP construction, the LQR of the "
+         "linearisation, the terminal-value check, the ordering)."),
         "",
     ]
 
@@ -205,7 +206,8 @@ def main(argv=None) -> int:
         ("Radau collocation (states and controls at the collocation points, the discounted "
          "reward by the Radau quadrature on the same points), LQR terminal value, IPOPT; the "
          "gradient is the multiplier of the initial-state constraint. Timings on the shared "
-         "2-core machine, one process, medians (noisy: other jobs run beside)."),
+         "2-core machine, one process, medians (noisy: other jobs run beside; load average "
+         f"{os.getloadavg()[0]:.1f} when this run started)."),
         "",
     ]
     print("\n".join(lines), flush=True)
