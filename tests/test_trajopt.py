@@ -182,6 +182,10 @@ def test_bounds_can_only_lower_the_value(oscillator):
     assert saturated.any() and (~saturated).any()
     # Where the LQR law breaks the bound at t = 0 the constrained optimum is strictly lower.
     assert np.all(res.value[saturated] < V[saturated] - 1e-6 * np.abs(V[saturated]))
+    # Warm starts (previous multipliers, small initial barrier) change nothing but the cost.
+    cold = trajopt.solve(oscillator, X0, warm_start=False)
+    assert np.allclose(cold.value, res.value, rtol=1e-8, atol=0)
+    assert np.allclose(cold.grad, res.grad, rtol=1e-6, atol=1e-9)
     # Without the bound the same states give the LQR value back.
     free = trajopt.solve(make("oscillator", u_max=None), X0[saturated])
     assert np.max(np.abs(free.value - V[saturated]) / np.abs(V[saturated])) < 1e-6
