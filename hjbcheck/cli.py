@@ -17,6 +17,7 @@ from analytic.problem import ProblemError
 COMMANDS = {
     "train": ("hjbcheck.train", "train VIP (or an ablation or baseline) on a task and save run.pt"),
     "groundtruth": ("hjbcheck.groundtruth", "write ground truth (value, gradient, control) for states of a task"),
+    "audit": ("hjbcheck.audit.command", "audit a run against ground truth: audit.json, report.md, figures"),
 }
 
 

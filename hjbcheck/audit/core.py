@@ -10,6 +10,7 @@ import time
 from contextlib import contextmanager
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from analytic.problem import LinearQuadraticProblem, Problem, ProblemError
 from hjbcheck import tasks
@@ -135,14 +136,17 @@ def _true_jacobians(task, true_next, X, U, dt):
 def _gt_self_check(task, ref) -> dict:
     """Does the ground truth solve the task's own HJB equation? Plus the solvers' own figures."""
     out = {"by_distribution": {}}
-    for name, truth in ref.distributions.items():
+    for name, truth in {**ref.distributions, "slice": ref.slice_truth}.items():
         v = truth.valid
         X, U = truth.states[v], truth.control[v]
         r = np.asarray(task.reward(X, U), dtype=float)
         f = np.asarray(task.dynamics(X, U), dtype=float)
         res = hjb_residual(task.rho, truth.value[v], truth.grad[v], f, r)
         out["by_distribution"][name] = residual_summary(res, r)
-    out["hjb_residual"] = out["by_distribution"]["trajectory"]
+    # The check reads the worst distribution: every ground truth the audit uses must hold.
+    worst = max(out["by_distribution"], key=lambda k: _nan_low(
+        out["by_distribution"][k]["rel_mean_abs"]))
+    out["hjb_residual"] = {**out["by_distribution"][worst], "distribution": worst}
     if isinstance(task, LinearQuadraticProblem):
         from analytic import lqr
 
@@ -157,9 +161,14 @@ def _gt_self_check(task, ref) -> dict:
     return out
 
 
+def _nan_low(x):
+    """Sort key: None (not finite) above every number."""
+    return np.inf if x is None else x
+
+
 def _ground_truth_section(task, ref, self_check) -> dict:
     dists = {}
-    for name, truth in ref.distributions.items():
+    for name, truth in {**ref.distributions, "slice": ref.slice_truth}.items():
         dists[name] = {
             "n_states": len(truth),
             "valid_fraction": metrics.finite_or_none(truth.valid.mean()),
@@ -267,6 +276,19 @@ def audit_critic(critic, task, policy=None, models=None, *, states: int = 512, s
     -------
     AuditResult
     """
+    # Every matrix here is tiny (n + m <= a few dozen): BLAS threads only add synchronisation,
+    # which on a loaded machine makes scipy's expm ~25x slower than single-threaded.
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _audit(critic, task, policy, models, states=states, seed=seed,
+                      thresholds=thresholds, dt_grid=dt_grid, slice_dims=slice_dims,
+                      slice_resolution=slice_resolution, cache_dir=cache_dir, cache=cache,
+                      device=device, timings=timings, ground_truth=ground_truth,
+                      compare=compare, processes=processes, source=source)
+
+
+def _audit(critic, task, policy, models, *, states, seed, thresholds, dt_grid, slice_dims,
+           slice_resolution, cache_dir, cache, device, timings, ground_truth, compare,
+           processes, source) -> AuditResult:
     timer = _Timer()
     t_start = time.perf_counter()
     task = _check_task(task)
@@ -591,12 +613,17 @@ def _sweep_section(task, ref, pol, compare_fns, grid, seed, policy_section) -> d
     curves = {}
     for label, act in policies.items():
         ret = [dt_sweep.policy_return(task, act, x0, ref.horizon, dt, seed) for dt in grid]
-        rnd = dt_sweep.policy_return(task, act, x0, ref.horizon, None, seed)
+        if label == "audited":  # the policy section ran this very rollout (same seed, states)
+            rnd = {"mean_return": policy_section["return"],
+                   "return_gap": policy_section["return_gap"]}
+        else:
+            r = dt_sweep.policy_return(task, act, x0, ref.horizon, None, seed)
+            rnd = {"mean_return": metrics.finite_or_none(np.mean(r)),
+                   "return_gap": dt_sweep.return_gap(r, opt)}
         curves[label] = {
             "mean_return": [metrics.finite_or_none(np.mean(r)) for r in ret],
             "return_gap": [dt_sweep.return_gap(r, opt) for r in ret],
-            "random_dt": {"mean_return": metrics.finite_or_none(np.mean(rnd)),
-                          "return_gap": dt_sweep.return_gap(rnd, opt)},
+            "random_dt": rnd,
         }
     return {
         "dt_grid": list(grid),

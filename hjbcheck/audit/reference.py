@@ -116,13 +116,14 @@ class Truth:
         return {str(k): int(c) for k, c in zip(names, counts)}
 
     def arrays(self, prefix: str) -> dict:
-        return {f"{prefix}.{k}": getattr(self, k) for k in
-                ("states", "value", "grad", "control", "method", "valid", "status")}
+        return {f"{prefix}.{k}": getattr(self, k) for k in _TRUTH_FIELDS}
 
     @classmethod
     def from_arrays(cls, arrays: dict, prefix: str) -> Truth:
-        return cls(**{k: arrays[f"{prefix}.{k}"] for k in
-                      ("states", "value", "grad", "control", "method", "valid", "status")})
+        return cls(**{k: arrays[f"{prefix}.{k}"] for k in _TRUTH_FIELDS})
+
+
+_TRUTH_FIELDS = ("states", "value", "grad", "control", "method", "valid", "status")
 
 
 @dataclass
@@ -200,20 +201,11 @@ def _compute(task: Problem, settings: ReferenceSettings, processes: int) -> tupl
     Xt, _ = trajs.at(times)
     cost["trajectories"] = time.perf_counter() - t0
 
-    arrays = {}
-    t0 = time.perf_counter()
-    traj_truth = _ground_truth(task, Xt.reshape(-1, task.state_dim), settings, processes)
-    cost["ground_truth.trajectory"] = time.perf_counter() - t0
-    arrays.update(traj_truth.arrays("trajectory"))
-    arrays["trajectory.times"] = times.reshape(-1)
-    arrays["trajectory.id"] = np.repeat(np.arange(len(trajs)), per)
+    arrays = {"trajectory.times": times.reshape(-1),
+              "trajectory.id": np.repeat(np.arange(len(trajs)), per),
+              "trajectory.states": Xt.reshape(-1, task.state_dim),
+              "box.states": task.sample_box(rng, settings.states)}
 
-    t0 = time.perf_counter()
-    box = task.sample_box(rng, settings.states)
-    arrays.update(_ground_truth(task, box, settings, processes).arrays("box"))
-    cost["ground_truth.box"] = time.perf_counter() - t0
-
-    t0 = time.perf_counter()
     i, j = settings.slice_dims
     res = int(settings.slice_resolution)
     axes = np.stack([np.linspace(task.box_low[i], task.box_high[i], res),
@@ -221,9 +213,8 @@ def _compute(task: Problem, settings: ReferenceSettings, processes: int) -> tupl
     grid = np.zeros((res * res, task.state_dim))
     a, b = np.meshgrid(axes[0], axes[1], indexing="ij")  # grid row = ia * res + ib
     grid[:, i], grid[:, j] = a.ravel(), b.ravel()
-    arrays.update(_ground_truth(task, grid, settings, processes).arrays("slice"))
+    arrays["slice.states"] = grid
     arrays["slice.axes"] = axes
-    cost["ground_truth.slice"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     rows = np.arange(min(settings.fixed_point_trajectories, len(trajs)))
@@ -233,13 +224,22 @@ def _compute(task: Problem, settings: ReferenceSettings, processes: int) -> tupl
         compare = np.unique(np.round(np.linspace(0.0, t_ep, settings.fixed_point_points) / dt)
                             ).astype(int)
         compare = compare[compare <= steps]
-        truth = _ground_truth(task, Xp[:, compare].reshape(-1, task.state_dim), settings,
-                              processes)
         arrays[f"fixed_point.{k}.states"] = Xp
         arrays[f"fixed_point.{k}.controls"] = Up
         arrays[f"fixed_point.{k}.compare"] = compare
-        arrays.update(truth.arrays(f"fixed_point.{k}.truth"))
-    cost["ground_truth.fixed_point"] = time.perf_counter() - t0
+        arrays[f"fixed_point.{k}.truth.states"] = Xp[:, compare].reshape(-1, task.state_dim)
+    cost["trajectories"] += time.perf_counter() - t0
+
+    # One ground-truth call for every state of the reference (one NLP build for trajopt).
+    t0 = time.perf_counter()
+    prefixes = ["trajectory", "box", "slice",
+                *(f"fixed_point.{k}.truth" for k in range(len(settings.dt_grid)))]
+    parts = [arrays[f"{p}.states"] for p in prefixes]
+    truth = _ground_truth(task, np.concatenate(parts), settings, processes)
+    edges = np.cumsum([0] + [x.shape[0] for x in parts])
+    for p, lo, hi in zip(prefixes, edges[:-1], edges[1:]):
+        arrays.update(Truth(*(getattr(truth, f)[lo:hi] for f in _TRUTH_FIELDS)).arrays(p))
+    cost["ground_truth"] = time.perf_counter() - t0
 
     names, counts = np.unique(trajs.method, return_counts=True)
     meta = {
@@ -252,6 +252,7 @@ def _compute(task: Problem, settings: ReferenceSettings, processes: int) -> tupl
             "method": {str(k): int(c) for k, c in zip(names, counts)},
         },
         "cost_s": cost,
+        "ground_truth_methods": truth.method_counts(),
     }
     return arrays, meta
 

@@ -16,7 +16,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 
 from analytic import lqr, trajopt
 from analytic.problem import LinearQuadraticProblem, Problem
@@ -83,8 +82,10 @@ class OptimalTrajectories:
             sel = np.flatnonzero(self._lqr_rows[rows])
             if sel.size:
                 closed = self._lqr.A - self._lqr.B @ self._lqr.K
-                # exp(Acl t) for every (row, time) pair: (J', K, n, n), then x = e^{Acl t} x0
-                E = scipy.linalg.expm(times[sel][..., None, None] * closed)
+                # exp(Acl t) once per distinct time (rows usually share their times), batched in
+                # torch, whose matrix_exp is far faster on stacks than scipy's.
+                t_unique, where = np.unique(times[sel], return_inverse=True)
+                E = _expm_stack(t_unique[:, None, None] * closed)[where.reshape(sel.size, k)]
                 X[sel] = np.einsum("jkab,jb->jka", E, self.x0[rows[sel]])
                 U[sel] = -X[sel] @ self._lqr.K.T
         if self._grid_t is not None:
@@ -101,6 +102,13 @@ class OptimalTrajectories:
         if self._lqr is not None:
             return self._lqr.K.shape[0]
         return self._grid_u.shape[2]
+
+
+def _expm_stack(M: np.ndarray) -> np.ndarray:
+    """Matrix exponentials of a stack (K, n, n), float64."""
+    import torch
+
+    return torch.linalg.matrix_exp(torch.as_tensor(M, dtype=torch.float64)).numpy()
 
 
 def _closed_form_loop(problem, X0, horizon):

@@ -12,9 +12,10 @@ Defaults and why:
 
 - ground_truth.valid_fraction >= 0.95: the comparison must rest on (nearly) all of its states.
 - ground_truth.hjb_residual_rel <= 1e-3: the ground truth must solve the task's own HJB equation
-  (mean |R*| / mean |r|, with the task's f, r and rho). This is what catches a ground truth from
-  a CARE solved without the discount shift or on another reward scale. LQR reaches ~1e-15 and
-  trajectory optimisation ~1e-6 (its gradient is a multiplier, converged to 1e-10).
+  (mean |R*| / mean |r| with the task's f, r and rho, on the worst of the trajectory, box and
+  slice states). This is what catches a ground truth from a CARE solved without the discount
+  shift or on another reward scale. LQR reaches ~1e-14; trajectory optimisation ~3e-5 on the
+  oscillator's box (the control at t = 0 is extrapolated from the collocation points).
 - value.rel_l2 <= 0.10, gradient.rel_l2 <= 0.10: the critic's value and gradient within 10 %.
   A 128x128 network fitted to the exact V and grad V reaches 1 to 5 % in seconds (DESIGN.md),
   so 10 % leaves room for training from data while failing a wrong gradient direction or scale.
@@ -62,7 +63,7 @@ CHECKS = {c.key: c for c in [
           "share of trajectory states with valid ground truth"),
     Check("ground_truth.hjb_residual_rel",
           ("ground_truth", "self_check", "hjb_residual", "rel_mean_abs"), "<=", 1e-3,
-          "mean |HJB residual| of the ground truth / mean |r| (task's f, r, rho)"),
+          "mean |HJB residual| of the ground truth / mean |r| (task's f, r, rho), worst states"),
     Check("value.rel_l2", ("value", "rel_l2"), "<=", 0.10, "relative L2 error of V"),
     Check("value.max_abs", ("value", "max_abs"), "<=", None, "largest |V - V*|"),
     Check("gradient.rel_l2", ("gradient", "rel_l2"), "<=", 0.10,

@@ -1,0 +1,131 @@
+"""`hjbcheck audit RUN.pt`: audit a run against ground truth; audit.json, report.md, figures.
+
+Exit status: 0 done; 1 done, but --strict and a threshold failed; 2 bad input (missing,
+truncated, foreign or unsafe run file, unknown task, bad option values), one line on stderr and
+nothing written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from hjbcheck.audit.core import DEFAULT_DT_GRID, audit_critic
+from hjbcheck.audit.verdict import DEFAULT_THRESHOLDS, parse_thresholds
+from hjbcheck.errors import UserError
+
+__all__ = ["add_arguments", "default_out_dir", "run"]
+
+
+def default_out_dir(run_path) -> Path:
+    """RUN.pt's audit directory, next to it: <dir>/<stem>-audit."""
+    run_path = Path(run_path)
+    return run_path.parent / f"{run_path.stem}-audit"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("run", help="the run file (run.pt) to audit")
+    p.add_argument("--out", default=None,
+                   help="output directory (default: <run dir>/<run stem>-audit)")
+    p.add_argument("--strict", action="store_true",
+                   help="exit with status 1 when a threshold check fails")
+    p.add_argument("--compare", nargs="+", default=[], metavar="OTHER.pt",
+                   help="other runs of the same task whose policies join the dt sweep")
+    p.add_argument("--states", type=int, default=512,
+                   help="states per distribution (trajectory, box); default 512")
+    p.add_argument("--seed", type=int, default=0, help="seed of the audit's draws (default 0)")
+    p.add_argument("--dt-grid", default=",".join(f"{d:g}" for d in DEFAULT_DT_GRID),
+                   help="comma-separated dt values of the contraction table and dt sweep")
+    p.add_argument("--slice", default=None, metavar="I,J",
+                   help="the two state coordinates of the maps (default: the first two "
+                        "positions, velocities at 0)")
+    p.add_argument("--threshold", action="append", default=[], metavar="KEY=VALUE",
+                   help="set a check's threshold (repeatable); defaults: "
+                        + ", ".join(f"{k}={v:g}" for k, v in DEFAULT_THRESHOLDS.items()))
+    p.add_argument("--cache-dir", default=None,
+                   help="ground-truth cache directory (default $HJBCHECK_CACHE or "
+                        "~/.cache/hjbcheck)")
+    p.add_argument("--no-cache", action="store_true",
+                   help="neither read nor write the ground-truth cache")
+    p.add_argument("--device", default="cpu", help="torch device of the networks (default cpu)")
+
+
+def _floats(text: str, option: str) -> list:
+    try:
+        values = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise UserError(f"{option} {text!r}: expected comma-separated numbers") from None
+    if not values:
+        raise UserError(f"{option} {text!r}: expected at least one number")
+    return values
+
+
+def _slice(text):
+    if text is None:
+        return None
+    try:
+        dims = [int(v) for v in text.split(",")]
+    except ValueError:
+        raise UserError(f"--slice {text!r}: expected two coordinates I,J") from None
+    if len(dims) != 2:
+        raise UserError(f"--slice {text!r}: expected two coordinates I,J")
+    return dims
+
+
+def _device(name: str):
+    import torch
+
+    try:
+        device = torch.device(name)
+    except (RuntimeError, TypeError):
+        raise UserError(f"--device {name!r} is not a torch device (e.g. cpu, cuda:0)") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise UserError(f"--device {name}: CUDA is not available on this machine")
+    return device
+
+
+def _policy_and_models(run):
+    algo = run.algo
+    policy = getattr(algo, "policy", None)
+    models = getattr(algo, "models", None)
+    return policy, models
+
+
+def run(args) -> int:
+    # Every option is checked and every file loaded before anything is computed or written.
+    from hjbcheck.run import load_run
+
+    dt_grid = _floats(args.dt_grid, "--dt-grid")
+    slice_dims = _slice(args.slice)
+    thresholds = parse_thresholds(args.threshold)
+    device = _device(args.device)
+    main = load_run(args.run, device=device)
+    others = {}
+    for path in args.compare:
+        other = load_run(path, device=device)
+        if other.task.params() != main.task.params():
+            raise UserError(f"{path}: a run of another task (or other task parameters) than "
+                            f"{args.run}; --compare needs runs of the same task")
+        label = f"{other.algo_name} ({Path(path).name})"
+        if label in others:
+            label = f"{other.algo_name} ({path})"
+        others[label] = _policy_and_models(other)[0]
+    policy, models = _policy_and_models(main)
+    result = audit_critic(
+        main.critic, main.task, policy, models, states=args.states, seed=args.seed,
+        thresholds=thresholds, dt_grid=dt_grid, slice_dims=slice_dims,
+        cache_dir=args.cache_dir, cache=not args.no_cache, device=str(device),
+        compare=others, source=f"{args.run} ({main.algo_name}, seed {main.seed}, "
+                               f"{main.steps} steps)",
+    )
+    out_dir = Path(args.out) if args.out else default_out_dir(args.run)
+    written = result.write(out_dir)
+    print(result.summary_table())
+    print(f"\nwrote {written['audit']}, {written['report']} and "
+          f"{len(written) - 2} figures in {out_dir}")
+    if args.strict and not result.passed:
+        sys.stderr.write("hjbcheck audit: --strict: failed " + ", ".join(result.failed_checks)
+                         + "\n")
+        return 1
+    return 0

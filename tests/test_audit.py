@@ -1,0 +1,335 @@
+"""hjbcheck.audit_critic: exact critics pass, planted defects fail, numbers match hand computations."""
+
+import json
+
+import numpy as np
+import pytest
+import scipy.linalg
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import hjbcheck
+from analytic import lqr
+from hjbcheck.audit import cache as audit_cache
+from hjbcheck.audit import contraction, metrics
+from hjbcheck.audit.callables import BatchFunction
+from hjbcheck.audit.result import FIGURES, SCHEMA
+from hjbcheck.errors import UserError
+from hjbcheck.models import TrueModel
+from hjbcheck.tasks import make
+
+torch.set_num_threads(1)
+FEW = settings(max_examples=20, deadline=None)
+
+# Small but complete audits: every part runs, on few states and a coarse slice.
+SMALL = {"states": 64, "slice_resolution": 9, "dt_grid": (0.01, 0.15, 1.0)}
+
+
+class QuadraticCritic(torch.nn.Module):
+    """V(x) = -x'Px (the exact LQR critic when P solves the shifted CARE)."""
+
+    def __init__(self, P):
+        super().__init__()
+        self.register_buffer("P", torch.as_tensor(np.asarray(P), dtype=torch.float64))
+
+    def forward(self, x):
+        return -torch.einsum("mi,ij,mj->m", x, self.P.to(x.dtype), x)
+
+
+def lqr_policy(sol):
+    K = torch.as_tensor(sol.K)
+
+    def policy(x, dt):
+        return -x @ K.to(x.dtype).T
+
+    return policy
+
+
+@pytest.fixture(scope="module")
+def task():
+    return make("oscillator")
+
+
+@pytest.fixture(scope="module")
+def sol(task):
+    return lqr.solve_problem(task)
+
+
+@pytest.fixture(scope="module")
+def cache_dir(tmp_path_factory):
+    return tmp_path_factory.mktemp("gt-cache")
+
+
+@pytest.fixture(scope="module")
+def exact(task, sol, cache_dir):
+    """The exact critic, the LQR policy and the task's exact models: the audit must pass."""
+    return hjbcheck.audit_critic(QuadraticCritic(sol.P), task, lqr_policy(sol), TrueModel(task),
+                                 cache_dir=cache_dir, **SMALL)
+
+
+def test_exact_lqr_critic_passes(exact):
+    d = exact.to_dict()
+    assert exact.passed, exact.failed_checks
+    assert d["schema"] == SCHEMA
+    for key in ("task", "ground_truth", "value", "gradient", "policy", "hjb_residual", "model",
+                "vgi_contraction", "dt_sweep", "verdict", "timings"):
+        assert key in d
+    assert d["critic"]["differentiation"] == "autograd"
+    assert d["gradient"]["rel_l2"] < 1e-10 and d["value"]["rel_l2"] < 1e-10
+    assert d["gradient"]["cosine_mean"] == pytest.approx(1.0)
+    assert d["policy"]["rel_l2"] < 1e-10
+    assert d["hjb_residual"]["rel_mean_abs"] < 1e-10
+    # the exact models are the true ones
+    assert d["model"]["dynamics_rel_l2"] < 1e-10 and d["model"]["jacobian_rel_l2"] < 1e-8
+    # every number carries its distribution, count and seed
+    for section in ("value", "gradient", "policy"):
+        assert d[section]["distribution"] == "trajectory"
+        assert d[section]["count"] == d["ground_truth"]["n_states"] and d[section]["seed"] == 0
+    # on the paper's initial states the bound is inactive: LQR is the ground truth throughout
+    assert d["ground_truth"]["methods"] == {"lqr": d["ground_truth"]["n_states"]}
+    # on the box it is active at some states, where trajectory optimisation takes over
+    assert d["ground_truth"]["by_distribution"]["box"]["method"].get("trajopt", 0) > 0
+    json.dumps(d, allow_nan=False)
+
+
+def test_the_clipped_lqr_law_is_not_the_ground_truth_where_the_bound_is_active(exact):
+    d = exact.to_dict()
+    # -x'Px is the unconstrained value; off the trajectories, where the bound is active, the
+    # audit compares it with the constrained optimum and finds it wrong there.
+    assert d["value"]["by_distribution"]["box"]["rel_l2"] > 1e-3
+
+
+def test_exact_return_is_near_optimal_and_degrades_with_dt(exact):
+    s = exact.to_dict()["dt_sweep"]
+    gaps = s["policies"]["audited"]["return_gap"]
+    assert 0 <= gaps[0] < 0.005  # dt 0.01: the sampled-data LQR law is nearly optimal
+    assert gaps[0] < gaps[1] < gaps[2]
+
+
+def test_scaled_gradient_fails(task, sol, cache_dir):
+    res = hjbcheck.audit_critic(QuadraticCritic(1.3 * sol.P), task, lqr_policy(sol),
+                                cache_dir=cache_dir, **SMALL)
+    assert not res.passed
+    assert "gradient.rel_l2" in res.failed_checks
+    assert res.to_dict()["gradient"]["rel_l2"] == pytest.approx(0.3, rel=1e-6)
+    assert res.to_dict()["ground_truth"]["cache"]["status"] == "hit"
+
+
+def test_rotated_gradient_fails(task, sol, cache_dir):
+    # A P with the right eigenvalues and the wrong eigenvectors: a wrong gradient direction.
+    w, V = np.linalg.eigh(sol.P)
+    R = scipy.linalg.expm(0.3 * (np.triu(np.ones((4, 4)), 1) - np.tril(np.ones((4, 4)), -1)))
+    P_rot = (R @ V) @ np.diag(w) @ (R @ V).T
+    res = hjbcheck.audit_critic(QuadraticCritic(P_rot), task, cache_dir=cache_dir, **SMALL)
+    d = res.to_dict()
+    assert "gradient.rel_l2" in res.failed_checks
+    assert d["gradient"]["cosine_mean"] < 0.99
+
+
+def test_unshifted_care_ground_truth_is_flagged(task, sol, cache_dir):
+    unshifted = lqr.solve(task.A, task.B, task.Q, task.R, rho=0.0)
+    res = hjbcheck.audit_critic(QuadraticCritic(sol.P), task, ground_truth=unshifted,
+                                cache_dir=cache_dir, **SMALL)
+    d = res.to_dict()
+    assert "ground_truth.hjb_residual_rel" in res.failed_checks
+    assert d["ground_truth"]["method"] == "override:LQRSolution"
+    assert d["ground_truth"]["self_check"]["hjb_residual"]["rel_mean_abs"] > 0.1
+    # ... and the correctly shifted solution, injected the same way, passes the self-check
+    shifted = lqr.solve(task.A, task.B, task.Q, task.R, rho=task.rho)
+    ok = hjbcheck.audit_critic(QuadraticCritic(sol.P), task, ground_truth=shifted,
+                               cache_dir=cache_dir, **SMALL)
+    assert "ground_truth.hjb_residual_rel" not in ok.failed_checks
+
+
+def test_reward_scale_mismatch_is_flagged(task, sol, cache_dir):
+    # A CARE on ten times the reward the task trains with (the paper's unnormalised reward).
+    other = lqr.solve(task.A, task.B, 10 * task.Q, 10 * task.R, rho=task.rho)
+    res = hjbcheck.audit_critic(QuadraticCritic(sol.P), task, ground_truth=other,
+                                cache_dir=cache_dir, **SMALL)
+    assert "ground_truth.hjb_residual_rel" in res.failed_checks
+
+
+def test_numpy_critic_gets_central_differences(task, sol, cache_dir):
+    P = sol.P
+
+    def critic(x):
+        return -np.einsum("mi,ij,mj->m", x, P, x)
+
+    res = hjbcheck.audit_critic(critic, task, cache_dir=cache_dir, **SMALL)
+    d = res.to_dict()
+    assert d["critic"]["differentiation"] == "central_difference"
+    assert d["critic"]["input"] == "numpy"
+    assert d["gradient"]["rel_l2"] < 1e-7
+    assert res.passed
+
+
+def test_sections_without_policy_or_models_are_skipped(task, sol, cache_dir):
+    d = hjbcheck.audit_critic(QuadraticCritic(sol.P), task, cache_dir=cache_dir,
+                              **SMALL).to_dict()
+    assert "skipped" in d["policy"] and "skipped" in d["dt_sweep"] and "skipped" in d["model"]
+    assert "skipped" in d["vgi_contraction"]["learned"]
+    assert "skipped" in d["hjb_residual"]["learned_model"]
+    assert d["hjb_residual"]["action"].startswith("u*")
+    status = {c["name"]: c["status"] for c in d["verdict"]["checks"]}
+    assert status["policy.rel_l2"] == "skipped" and status["policy.return_gap"] == "skipped"
+    assert d["verdict"]["pass"]
+
+
+def test_thresholds_are_settable_and_checked(task, sol, cache_dir):
+    res = hjbcheck.audit_critic(QuadraticCritic(sol.P), task, cache_dir=cache_dir,
+                                thresholds={"box.value.rel_l2": 1e-6}, **SMALL)
+    assert res.failed_checks == ["box.value.rel_l2"]
+    with pytest.raises(UserError, match="unknown threshold"):
+        hjbcheck.audit_critic(QuadraticCritic(sol.P), task, cache_dir=cache_dir,
+                              thresholds={"gradient.rel_l3": 0.1}, **SMALL)
+
+
+def test_cache_is_keyed_by_settings(task, sol, tmp_path):
+    tiny = {"states": 16, "slice_resolution": 3, "dt_grid": (0.05,)}
+    critic = QuadraticCritic(sol.P)
+    first = hjbcheck.audit_critic(critic, task, cache_dir=tmp_path, **tiny).to_dict()
+    entries = sorted(p.name for p in (tmp_path / "audit-reference").iterdir())
+    again = hjbcheck.audit_critic(critic, task, cache_dir=tmp_path, **tiny).to_dict()
+    reseeded = hjbcheck.audit_critic(critic, task, cache_dir=tmp_path, seed=1, **tiny).to_dict()
+    off = hjbcheck.audit_critic(critic, task, cache=False, **tiny).to_dict()
+    status = [d["ground_truth"]["cache"]["status"] for d in (first, again, reseeded, off)]
+    assert status == ["miss", "hit", "miss", "off"]
+    assert entries == [f"{first['ground_truth']['cache']['key']}.{ext}" for ext in ("json", "npz")]
+    assert reseeded["ground_truth"]["cache"]["key"] != first["ground_truth"]["cache"]["key"]
+    assert again["gradient"] == first["gradient"] == off["gradient"]
+    assert len(list((tmp_path / "audit-reference").iterdir())) == 4  # nothing from cache=False
+    other = make("oscillator", rho=1.2).params()
+    assert audit_cache.cache_key({"task": other}) != audit_cache.cache_key({"task": task.params()})
+
+
+def test_write_files(exact, tmp_path):
+    written = exact.write(tmp_path / "out")
+    names = sorted(p.name for p in (tmp_path / "out").iterdir())
+    assert names == sorted(["audit.json", "report.md", *FIGURES.values()])
+    d = json.loads(written["audit"].read_text())
+    assert d["schema"] == SCHEMA and d["figures"]["dt_sweep"] == "dt_sweep.png"
+    report = written["report"].read_text()
+    for png in FIGURES.values():
+        assert f"]({png})" in report
+    assert "**Verdict: PASS**" in report
+    assert (tmp_path / "out" / "residual_map.png").read_bytes()[:4] == b"\x89PNG"
+
+
+# ---------------------------------------------------------------------------------------------
+# VGI contraction and fixed point against hand computations
+# ---------------------------------------------------------------------------------------------
+
+
+def test_contraction_against_hand_computation(exact, task):
+    c = exact.to_dict()["vgi_contraction"]
+    rho, A = task.rho, task.A
+    for i, dt in enumerate(c["dt_grid"]):
+        # exact one-step map of x' = Ax + Bu: dx'/dx = expm(A dt), the same at every state
+        exact_mod = np.exp(-rho * dt) * np.linalg.svd(scipy.linalg.expm(A * dt))[1][0]
+        first = np.exp(-rho * dt) * np.linalg.svd(np.eye(4) + A * dt)[1][0]
+        assert c["true"]["max"][i] == pytest.approx(exact_mod, rel=1e-9)
+        assert c["true"]["p95"][i] == pytest.approx(exact_mod, rel=1e-9)
+        assert c["first_order"]["max"][i] == pytest.approx(first, rel=1e-9)
+        bound = np.exp(-rho * dt) * (1 + np.linalg.svd(A)[1][0] * dt)
+        assert c["paper_bound"][i] == pytest.approx(bound, rel=1e-9)
+    # DESIGN.md's numbers for the first-order map at rho 0.95: 0.99, 0.88, 0.58
+    assert np.round(c["first_order"]["max"], 2).tolist() == [0.99, 0.88, 0.58]
+    # the paper's bound exceeds 1 at small dt here (L_f = ||A|| > rho): it proves nothing
+    # there, while the log-norm condition holds (mu_2(A) = 0 < rho) and the exact map contracts
+    assert c["paper_bound"][0] > 1 and c["paper_bound"][1] > 1
+    assert c["log_norm"]["mu2_max"] == pytest.approx(0.0, abs=1e-12)
+    assert c["log_norm"]["condition_holds"]
+    assert c["true"]["largest_contracting_dt"] == 1.0
+    assert c["learned"]["max"] == pytest.approx(c["true"]["max"], rel=1e-9)  # exact models
+
+
+def test_first_order_map_stops_contracting_at_small_rho():
+    # DESIGN.md: at rho 0.05 the first-order modulus exceeds 1 from dt 0.1
+    A = make("oscillator").A
+    dts = np.array([0.05, 0.1, 0.2])
+    jac = np.eye(4)[None] + dts[:, None, None] * A[None]
+    mod = contraction.contraction_modulus(jac, 0.05, dts)
+    assert mod[0] < 1 < mod[1] < mod[2]
+
+
+def test_fixed_point_tends_to_the_true_gradient(exact):
+    rows = exact.to_dict()["vgi_contraction"]["fixed_point"]["by_dt"]
+    err = [r["true_rel_l2"] for r in rows]
+    assert err[0] < 0.03  # dt 0.01
+    assert err[0] < err[1] < err[2]  # the VGI target's bias grows with dt
+    assert [r["learned_rel_l2"] for r in rows] == pytest.approx(err, rel=1e-9)
+
+
+def test_vgi_fixed_point_matches_a_loop():
+    rng = np.random.default_rng(3)
+    A = 0.4 * rng.normal(size=(3, 7, 4, 4))
+    b = rng.normal(size=(3, 7, 4))
+    g = contraction.vgi_fixed_point(A, b)
+    for j in range(3):
+        nxt = np.zeros(4)
+        for k in range(6, -1, -1):
+            nxt = b[j, k] + A[j, k] @ nxt
+            assert np.allclose(g[j, k], nxt)
+
+
+@FEW
+@given(st.integers(1, 5), st.floats(0.0, 2.0), st.floats(1e-3, 1.0))
+def test_contraction_modulus_is_the_spectral_norm(n, rho, dt):
+    J = np.random.default_rng(n).normal(size=(5, n, n))
+    mod = contraction.contraction_modulus(J, rho, dt)
+    ref = [np.exp(-rho * dt) * np.linalg.svd(Jm, compute_uv=False)[0] for Jm in J]
+    assert np.allclose(mod, ref)
+    # the log norm bounds the spectral norm of the exact flow: ||e^{J dt}|| <= e^{mu dt}
+    E = np.stack([scipy.linalg.expm(Jm * dt) for Jm in J])
+    assert np.all(np.linalg.norm(E, 2, axis=(1, 2)) <= np.exp(contraction.log_norm(J) * dt)
+                  * (1 + 1e-9))
+
+
+@FEW
+@given(st.floats(0.01, 100.0))
+def test_rel_l2_and_cosine_are_scale_invariant(scale):
+    rng = np.random.default_rng(0)
+    g, g_true = rng.normal(size=(20, 3)), rng.normal(size=(20, 3))
+    a = metrics.gradient_errors(g, g_true)
+    b = metrics.gradient_errors(scale * g, scale * g_true)
+    assert a["rel_l2"] == pytest.approx(b["rel_l2"])
+    assert a["cosine_mean"] == pytest.approx(b["cosine_mean"])
+
+
+# ---------------------------------------------------------------------------------------------
+# Callables
+# ---------------------------------------------------------------------------------------------
+
+
+def test_batch_function_kinds():
+    x = np.random.default_rng(1).normal(size=(6, 3))
+    W = np.arange(9.0).reshape(3, 3) / 10
+
+    net = torch.nn.Sequential(torch.nn.Linear(3, 8), torch.nn.Tanh(), torch.nn.Linear(8, 1))
+    f32 = BatchFunction(net, "critic", (x[:2],))
+    assert (f32.kind, f32.dtype, f32.differentiation) == ("torch", torch.float32, "autograd")
+    out, jac = f32.value_and_jacobian(x)
+    assert out.shape == (6, 1) and jac.shape == (6, 1, 3)
+
+    tfun = BatchFunction(lambda x: (x @ torch.as_tensor(W, dtype=x.dtype)) ** 2, "f", (x[:2],))
+    assert (tfun.kind, tfun.dtype) == ("torch", torch.float64)
+    nfun = BatchFunction(lambda x: (x @ W) ** 2, "f", (x[:2],))
+    assert (nfun.kind, nfun.differentiation) == ("numpy", "central_difference")
+    _, jt = tfun.value_and_jacobian(x)
+    _, jn = nfun.value_and_jacobian(x)
+    exact = 2 * (x @ W)[:, :, None] * W.T[None]
+    assert np.allclose(jt, exact, atol=1e-12) and np.allclose(jn, exact, atol=1e-7)
+
+    with pytest.raises(UserError, match="the critic failed"):
+        BatchFunction(lambda x: x.no_such_method(), "critic", (x[:2],))
+
+
+def test_bad_arguments(task, sol, cache_dir):
+    critic = QuadraticCritic(sol.P)
+    with pytest.raises(UserError, match="slice dims"):
+        hjbcheck.audit_critic(critic, task, slice_dims=(1, 1), cache_dir=cache_dir)
+    with pytest.raises(UserError, match="dt grid"):
+        hjbcheck.audit_critic(critic, task, dt_grid=(0.1, -1.0), cache_dir=cache_dir)
+    with pytest.raises(UserError, match="policy returns shape"):
+        hjbcheck.audit_critic(critic, task, lambda x, dt: x, cache_dir=cache_dir, **SMALL)
