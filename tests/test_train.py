@@ -406,3 +406,28 @@ def test_cli_help_says_what_steps_count(train_cli, capsys):
         cli.main(["train", "--help"])
     text = " ".join(capsys.readouterr().out.split())
     assert "environment steps in total" in text and "train.updates_per_step" in text
+
+
+# --------------------------------------------------------------------------------------------
+# VIP itself: training must bring grad V towards the LQR gradient
+# --------------------------------------------------------------------------------------------
+
+
+def _vip_grad_errors(tmp_path, steps):
+    """grad V error against LQR along a VIP run with the paper's settings, from step 0."""
+    config = RunConfig(train=TrainConfig(n_envs=8, log_every=steps // 4, probe_states=128),
+                       algo=ALGORITHMS["vip"].make_config())
+    run = train(tasks.make("oscillator"), "vip", config, seed=111, steps=steps,
+                out=tmp_path / "vip.pt", progress=False)
+    return run.curves["grad_rel_l2_lqr"]
+
+
+def test_short_vip_run_lowers_the_gradient_error_against_lqr(tmp_path):
+    errors = _vip_grad_errors(tmp_path, 400)
+    assert errors[-1] < errors[0], errors
+
+
+@pytest.mark.slow
+def test_vip_run_halves_the_gradient_error_against_lqr(tmp_path):
+    errors = _vip_grad_errors(tmp_path, 5000)
+    assert errors[-1] < min(0.5 * errors[0], 1.0), errors
