@@ -348,22 +348,29 @@ class _Grid:
         max_{s in [0, h]} |u_j(t + s)| <= max(|u_j|, |u_j + h K_j F x|) + margin_j ||x||.
     """
 
-    def __init__(self, F, K, h):
+    def __init__(self, F, K, h, extra=None):
         self.h = h
-        self.phi_t = scipy.linalg.expm(F * h).T  # rows propagate as x <- x exp(F h)'
-        self.kf_t = (K @ F).T
+        self.n, self.m = F.shape[0], K.shape[0]
+        phi_t = scipy.linalg.expm(F * h).T  # rows propagate as x <- x exp(F h)'
+        # One matrix product per step gives u, du/dt, the next x and the next u (and x @ extra).
+        blocks = [K.T, (K @ F).T, phi_t, phi_t @ K.T] + ([] if extra is None else [extra])
+        self.fused = np.hstack(blocks)
         self.margin = (
             np.linalg.norm(K @ F @ F, axis=1) * h**2 * np.exp(np.linalg.norm(F, 2) * h) / 2
         )
 
-    def step_upper(self, x, u):
-        """Upper bound of |u_j| over the step starting at x (rows), u = x K': (k, m)."""
-        du = x @ self.kf_t
-        ends = np.maximum(np.abs(u), np.abs(u + self.h * du))
-        return ends + np.linalg.norm(x, axis=1)[:, None] * self.margin[None, :]
+    def step(self, x):
+        """One step from the rows x (k, n): the bound of |u| over the step (k, m), the state at
+        its end (k, n), |u| there (k, m) and x @ extra."""
+        n, m = self.n, self.m
+        Y = x @ self.fused
+        u, du = Y[:, :m], Y[:, m : 2 * m]
+        upper = np.maximum(np.abs(u), np.abs(u + self.h * du))
+        upper += np.sqrt(np.einsum("ki,ki->k", x, x))[:, None] * self.margin[None, :]
+        return upper, Y[:, 2 * m : 2 * m + n], np.abs(Y[:, 2 * m + n : 3 * m + n]), Y[:, 3 * m + n :]
 
 
-def _refine(grids, level, x, t0, K_t, u_max):
+def _refine(grids, level, x, t0, u_max):
     """Re-check one step of grids[level - 1], starting from the states x (k, n) at time t0,
     on the finer grids[level], recursively.
 
@@ -374,12 +381,10 @@ def _refine(grids, level, x, t0, K_t, u_max):
     count = x.shape[0]
     violation = np.full(count, np.nan)
     ambiguous = np.zeros(count, dtype=bool)
-    running = np.zeros((count, K_t.shape[1]))
+    running = np.zeros((count, g.m))
     open_ = np.ones(count, dtype=bool)
     for i in range(round(grids[level - 1].h / g.h)):
-        upper = g.step_upper(x, x @ K_t)
-        x_next = x @ g.phi_t
-        u_next = np.abs(x_next @ K_t)
+        upper, x_next, u_next, _ = g.step(x)
         running = np.maximum(running, u_next)
         hit = open_ & np.any(u_next > u_max, axis=1)
         violation[hit] = t0 + (i + 1) * g.h
@@ -388,7 +393,7 @@ def _refine(grids, level, x, t0, K_t, u_max):
         if unsure.any():
             idx = np.flatnonzero(unsure)
             if level + 1 < len(grids):
-                v, a, r = _refine(grids, level + 1, x[idx], t0 + i * g.h, K_t, u_max)
+                v, a, r = _refine(grids, level + 1, x[idx], t0 + i * g.h, u_max)
                 violation[idx], ambiguous[idx] = v, a
                 running[idx] = np.maximum(running[idx], r)
                 open_[idx] = np.isnan(v) & ~a
@@ -478,7 +483,8 @@ def bound_validity(
     if not (np.isfinite(t_max) and t_max >= 0):
         raise ProblemError(f"t_max must be finite and >= 0, got {t_max}")
     steps = min(int(np.ceil(t_max / h)), int(max_steps))
-    grids = [_Grid(F, sol.K, h / refine**level) for level in range(int(refine_levels) + 1)]
+    grids = [_Grid(F, sol.K, h, extra=S if stable else None)]
+    grids += [_Grid(F, sol.K, h / refine**level) for level in range(1, int(refine_levels) + 1)]
 
     count = X0.shape[0]
     max_abs_u = np.abs(X0 @ K_t)
@@ -492,18 +498,17 @@ def bound_validity(
     t = 0.0
     taken = 0
     for taken in range(steps + 1):
+        upper, x_next, u_next, xS = grids[0].step(x)
         if stable:
-            tail = np.sqrt(np.einsum("mi,ij,mj->m", x, S, x))[:, None] * k_S
+            tail = np.sqrt(np.maximum(np.einsum("ki,ki->k", xS, x), 0.0))[:, None] * k_S
             done = np.all(tail <= np.maximum(running, negligible), axis=1)
             if done.any():
                 max_abs_u[idx[done]] = running[done]
                 keep = ~done
                 idx, x, running, violated = idx[keep], x[keep], running[keep], violated[keep]
+                upper, x_next, u_next = upper[keep], x_next[keep], u_next[keep]
         if idx.size == 0 or taken == steps:
             break
-        upper = grids[0].step_upper(x, x @ K_t)
-        x_next = x @ grids[0].phi_t
-        u_next = np.abs(x_next @ K_t)
         running = np.maximum(running, u_next)
         hit = ~violated & np.any(u_next > u_max, axis=1)
         first_violation[idx[hit]] = t + h
@@ -511,7 +516,7 @@ def bound_validity(
         violated |= hit
         if unsure.size:
             if len(grids) > 1:
-                v, a, r = _refine(grids, 1, x[unsure], t, K_t, u_max)
+                v, a, r = _refine(grids, 1, x[unsure], t, u_max)
             else:
                 v, a, r = np.full(unsure.size, np.nan), np.ones(unsure.size, bool), 0.0
             running[unsure] = np.maximum(running[unsure], r)
