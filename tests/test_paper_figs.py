@@ -1,0 +1,153 @@
+"""paper_figs/: every script turns tiny runs into a non-empty PNG; bad input exits with status 2."""
+
+import importlib
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import scipy.linalg
+import torch
+
+from analytic import lqr
+from hjbcheck.config import RunConfig, TrainConfig
+from hjbcheck.run import get_algorithm
+from hjbcheck.tasks import Simulator, make
+from hjbcheck.train import train
+
+FIGS = Path(__file__).resolve().parents[1] / "paper_figs"
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def scripts():
+    sys.path.insert(0, str(FIGS))
+    try:
+        yield {name: importlib.import_module(name) for name in
+               ("_common", "fig_value_contours", "fig_gradient_surface", "fig_dt_sensitivity")}
+    finally:
+        sys.path.remove(str(FIGS))
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """Runs of a few environment steps of each algorithm on the paper's oscillator."""
+    root = tmp_path_factory.mktemp("runs")
+    task = make("oscillator")
+    paths = {}
+    for algo in ("vip", "vip-novgi", "maddpg"):
+        paths[algo] = root / f"{algo}.pt"
+        train(task, algo, tiny_config(algo), seed=0, steps=3, out=paths[algo], progress=False)
+    return paths
+
+
+def tiny_config(algo):
+    """The defaults with a small LQR probe (the probe's matrix exponentials dominate tiny runs)."""
+    return RunConfig(train=TrainConfig(probe_states=4), algo=get_algorithm(algo).make_config())
+
+
+def assert_png(path):
+    data = Path(path).read_bytes()
+    assert data.startswith(PNG_SIGNATURE) and len(data) > 1000
+
+
+def test_value_contours(scripts, runs, tmp_path, capsys):
+    out = tmp_path / "figs" / "contours.png"
+    argv = ["--vip", str(runs["vip"]), "--novgi", str(runs["vip-novgi"]), "--out", str(out),
+            "--resolution", "9"]
+    assert scripts["_common"].run_main(scripts["fig_value_contours"].main, argv) == 0
+    assert_png(out)
+    printed = capsys.readouterr().out
+    assert "VIP w/ VGI: V rel. L2 error" in printed and "valid slice states" in printed
+
+
+def test_slice_is_the_d1_d2_frame_and_lqr_is_blank_where_the_bound_is_active(scripts):
+    common = scripts["_common"]
+    task = make("oscillator")
+    axes, X = common.slice_states(task, task.position_dims[:2], 5)
+    assert task.position_dims[:2] == (0, 2)
+    np.testing.assert_array_equal(X[:, [1, 3]], 0.0)
+    np.testing.assert_array_equal(X[1 * 5 + 3, [0, 2]], [axes[0][1], axes[1][3]])
+    value, grad, valid = common.lqr_truth(task, X)
+    assert 0 < valid.mean() < 1  # u_max = 10 is active on part of [-1, 1]^2
+    assert np.all(np.isnan(value[~valid])) and np.all(np.isfinite(grad[valid]))
+
+
+def test_gradient_surface(scripts, runs, tmp_path, capsys):
+    out = tmp_path / "surface.png"
+    argv = ["--vip", str(runs["vip"]), "--novgi", str(runs["vip-novgi"]), "--out", str(out),
+            "--steps", "6"]
+    assert scripts["_common"].run_main(scripts["fig_gradient_surface"].main, argv) == 0
+    assert_png(out)
+    assert "max |grad V - grad V*|" in capsys.readouterr().out
+
+
+def test_optimal_episode_follows_the_lqr_closed_loop(scripts):
+    task = make("oscillator")
+    X = scripts["fig_gradient_surface"].optimal_episode(task, seed=3, steps=5)
+    assert X.shape == (5, 4)
+    assert np.all((X[0, 0::2] >= 0.9) & (X[0, 0::2] <= 1.1)) and np.all(X[0, 1::2] == 0)
+    # Each step holds u = -K x_k over the dt the seeded simulator draws: x_{k+1} = Phi x_k + Gamma u.
+    sim = Simulator(task, seed=3)
+    sim.reset(1)
+    K = lqr.solve_problem(task).K
+    F = np.zeros((6, 6))
+    F[:4, :4], F[:4, 4:] = task.A, task.B
+    for k in range(4):
+        E = scipy.linalg.expm(F * sim.draw_dt(1)[0])
+        np.testing.assert_allclose(X[k + 1], E[:4, :4] @ X[k] - E[:4, 4:] @ K @ X[k], rtol=1e-10)
+
+
+def test_dt_sensitivity_from_runs(scripts, runs, tmp_path, capsys):
+    out = tmp_path / "dt.png"
+    argv = ["--vip", str(runs["vip"]), "--maddpg", str(runs["maddpg"]), "--out", str(out),
+            "--dt", "0.05", "0.2", "--states", "4"]
+    assert scripts["_common"].run_main(scripts["fig_dt_sensitivity"].main, argv) == 0
+    assert_png(out)
+    printed = capsys.readouterr().out
+    assert "VIP: mean return dt 0.05:" in printed and "MADDPG: mean return" in printed
+
+
+def test_dt_sensitivity_from_audit_json(scripts, tmp_path):
+    def audit(returns):
+        sweep = {"dt_grid": [0.05, 0.2], "mean_optimal_return": -0.07, "mean_return": returns,
+                 "random_dt_range": [0.01, 0.1],
+                 "policies": {"audited": {"mean_return": returns,
+                                          "random_dt": {"mean_return": returns[0]}}}}
+        return json.dumps({"schema": "hjbcheck.audit/1", "dt_sweep": sweep})
+
+    (tmp_path / "vip.json").write_text(audit([-0.08, -0.09]))
+    (tmp_path / "maddpg.json").write_text(audit([-0.1, None]))  # None: a diverged rollout
+    out = tmp_path / "dt.png"
+    argv = ["--vip", str(tmp_path / "vip.json"), "--maddpg", str(tmp_path / "maddpg.json"),
+            "--out", str(out)]
+    assert scripts["_common"].run_main(scripts["fig_dt_sensitivity"].main, argv) == 0
+    assert_png(out)
+    sweep = scripts["fig_dt_sensitivity"].from_audits({"a": tmp_path / "vip.json"})
+    assert sweep["returns"] == {"a": [-0.08, -0.09]} and sweep["optimal"] == -0.07
+
+
+def test_bad_input_is_one_line_and_exit_status_2(runs, tmp_path):
+    def run(script, *args):
+        return subprocess.run([sys.executable, str(FIGS / script), *map(str, args)],
+                              check=False, capture_output=True, text=True)
+
+    missing = run("fig_value_contours.py", "--vip", tmp_path / "nope.pt", "--novgi",
+                  runs["vip-novgi"], "--out", tmp_path / "x.png")
+    assert missing.returncode == 2 and "no such run file" in missing.stderr
+    assert len(missing.stderr.strip().splitlines()) == 1 and not (tmp_path / "x.png").exists()
+    mixed = run("fig_dt_sensitivity.py", "--vip", runs["vip"], "--maddpg", tmp_path / "a.json",
+                "--out", tmp_path / "y.png")
+    assert mixed.returncode == 2 and "both as run files or both as audit.json" in mixed.stderr
+
+
+def test_runs_of_different_tasks_are_refused(scripts, runs, tmp_path):
+    other = tmp_path / "other.pt"
+    train(make("oscillator", rho=0.5), "vip-novgi", tiny_config("vip-novgi"), seed=0, steps=2,
+          out=other, progress=False)
+    with pytest.raises(Exception, match="another task"):
+        scripts["_common"].load_runs({"a": runs["vip"], "b": other})
