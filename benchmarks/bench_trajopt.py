@@ -15,8 +15,14 @@ benchmarks/RESULTS.md (the other sections are left as they are).
 
 from __future__ import annotations
 
-import argparse
 import os
+
+# One BLAS thread (set before numpy loads): on the shared 2-core machine a threaded BLAS makes
+# each small matrix product wait for a busy core (batches of 4x4 exponentials took ~1000x longer).
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse
 import re
 import sys
 import time
@@ -206,8 +212,8 @@ def main(argv=None) -> int:
         ("Radau collocation (states and controls at the collocation points, the discounted "
          "reward by the Radau quadrature on the same points), LQR terminal value, IPOPT; the "
          "gradient is the multiplier of the initial-state constraint. Timings on the shared "
-         "2-core machine, one process, medians (noisy: other jobs run beside; load average "
-         f"{os.getloadavg()[0]:.1f} when this run started)."),
+         "2-core machine, one process, one BLAS thread, medians (noisy: other jobs run "
+         f"beside; load average {os.getloadavg()[0]:.1f} when this run started)."),
         "",
     ]
     print("\n".join(lines), flush=True)
