@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from threadpoolctl import threadpool_limits
 
 from analytic.problem import LinearQuadraticProblem, Problem
 from hjbcheck import io as hio
@@ -260,6 +261,26 @@ def _check_config(spec, config: RunConfig):
     spec.make_config(to_dict(config.algo))  # the variant must match the name
 
 
+def _previous_run(out: Path, task, algo: str, config: RunConfig, seed: int, steps: int,
+                  device) -> Run:
+    """The run to resume, checked against the settings given now."""
+    if not out.exists():
+        raise UserError(f"--resume: {out} does not exist; start the run without --resume")
+    previous = load_run(out, device=device)
+    for what, had, now in (("algo", previous.algo_name, algo), ("seed", previous.seed, seed)):
+        if had != now:
+            raise UserError(f"--resume: the run has {what} {had!r}, not {now!r}")
+    diff = _first_difference(task.params(), previous.task.params(), "task.") or \
+        _first_difference(to_dict(config), to_dict(previous.config))
+    if diff:
+        raise UserError(f"--resume: settings differ from the run's: {diff}")
+    if previous.resume is None:
+        raise UserError(f"--resume: {out} holds no training state to resume from")
+    if steps < previous.steps:
+        raise UserError(f"--resume: --steps {steps} is below the {previous.steps} steps done")
+    return previous
+
+
 def train(task: Problem, algo: str, config: RunConfig | None = None, seed: int = 0,
           steps: int = DEFAULT_STEPS, out="run.pt", resume: bool = False, device="cpu",
           progress: bool = True, force: bool = False) -> Run:
@@ -305,145 +326,154 @@ def train(task: Problem, algo: str, config: RunConfig | None = None, seed: int =
         raise UserError(f"{out} is a directory; --out needs a file name such as run.pt")
     if out.exists() and not (resume or force):
         raise UserError(f"{out} exists; pass --resume to continue it or --force to overwrite it")
-    tc, ac = config.train, config.algo
     device = torch.device(device)
 
-    previous = None
-    if resume:
-        if not out.exists():
-            raise UserError(f"--resume: {out} does not exist; start the run without --resume")
-        previous = load_run(out, device=device)
-        mismatch = (
-            ("algo", previous.algo_name, algo), ("seed", previous.seed, seed),
-        )
-        for what, had, now in mismatch:
-            if had != now:
-                raise UserError(f"--resume: the run has {what} {had!r}, not {now!r}")
-        diff = _first_difference(task.params(), previous.task.params(), "task.") or \
-            _first_difference(to_dict(config), to_dict(previous.config))
-        if diff:
-            raise UserError(f"--resume: settings differ from the run's: {diff}")
-        if previous.resume is None:
-            raise UserError(f"--resume: {out} holds no training state to resume from")
-        if steps < previous.steps:
-            raise UserError(f"--resume: --steps {steps} is below the {previous.steps} steps done")
+    previous = _previous_run(out, task, algo, config, seed, steps, device) if resume else None
 
-    torch.manual_seed(seed)
-    agent = previous.algo if previous is not None else spec.build(task, ac, seed=seed, device=device)
-    sim = tasks.Simulator(task, fixed_dt=spec.training_dt(ac), seed=seed)
-    buffer = ReplayBuffer(ac.replay_size, task.state_dim, task.action_dim, seed=seed, device=device)
-    probe = lqr_probe(task, tc.probe_states)
-    n = tc.n_envs
+    # Every matrix of the simulator and the probe is tiny (n + m <= a few dozen): BLAS threads
+    # only add synchronisation, which on a loaded machine makes expm ~25x slower.
+    with threadpool_limits(limits=1, user_api="blas"):
+        trainer = _Trainer(task, spec, config, seed, out, device, previous)
+        trainer.run(steps, progress)
+    return Run(task=task, algo_name=algo, algo=trainer.agent, config=config, seed=seed,
+               steps=trainer.step, curves=trainer.curves, versions=versions(),
+               created=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+               path=out, device=str(device))
 
-    # The trainer's own state; every entry is saved in a checkpoint.
-    state = {
-        "step": 0, "updates": 0, "time_s": 0.0,
-        "x": np.zeros((n, task.state_dim)), "episode_step": 0,
-        "episode_return": np.zeros(n), "episode_time": np.zeros(n),
-        "loss_sums": {}, "loss_counts": 0, "returns": [], "last_losses": {},
-    }
-    curves: dict = {}
-    if previous is not None:
+
+class _Trainer:
+    """The state of a training run (all of it goes into a checkpoint) and Algorithm 1's loop."""
+
+    def __init__(self, task, spec, config: RunConfig, seed: int, out: Path, device,
+                 previous: Run | None):
+        self.task, self.spec, self.config, self.seed, self.out = task, spec, config, seed, out
+        self.device = device
+        tc, ac = config.train, config.algo
+        n = tc.n_envs
+        torch.manual_seed(seed)  # for algorithms that draw from the global RNG
+        self.agent = previous.algo if previous else spec.build(task, ac, seed=seed, device=device)
+        self.sim = tasks.Simulator(task, fixed_dt=spec.training_dt(ac), seed=seed)
+        self.buffer = ReplayBuffer(ac.replay_size, task.state_dim, task.action_dim, seed=seed,
+                                   device=device)
+        self.probe = lqr_probe(task, tc.probe_states)
+        self.step, self.updates, self.time_s = 0, 0, 0.0
+        # The episodes in flight: states, step within the episode, return and time so far.
+        self.x = np.zeros((n, task.state_dim))
+        self.episode_step = 0
+        self.episode_return, self.episode_time = np.zeros(n), np.zeros(n)
+        # Accumulators of the current log row.
+        self.loss_sums, self.loss_counts, self.returns = {}, 0, []
+        self.last_losses: dict = {}
+        self.curves: dict = {}
+        if previous is not None:
+            self._restore(previous)
+
+    # -- checkpoints ------------------------------------------------------------------------
+    def _restore(self, previous: Run) -> None:
         r = previous.resume
-        buffer.load_state_dict(r["replay"])
-        sim.rng.bit_generator.state = r["simulator_rng"]
+        self.buffer.load_state_dict(r["replay"])
+        self.sim.rng.bit_generator.state = r["simulator_rng"]
         torch.set_rng_state(r["torch_rng"].cpu())
-        if device.type == "cuda" and "cuda_rng" in r:
-            torch.cuda.set_rng_state(r["cuda_rng"].cpu(), device)
-        state.update(
-            step=previous.steps, updates=int(r["updates"]), time_s=float(r["time_s"]),
-            x=r["x"].cpu().numpy(), episode_step=int(r["episode_step"]),
-            episode_return=r["episode_return"].cpu().numpy(),
-            episode_time=r["episode_time"].cpu().numpy(),
-            loss_sums=dict(r["loss_sums"]), loss_counts=int(r["loss_counts"]),
-            returns=list(r["returns"]), last_losses=dict(r["last_losses"]),
-        )
-        curves = {k: list(v) for k, v in previous.curves.items()}
+        if self.device.type == "cuda" and "cuda_rng" in r:
+            torch.cuda.set_rng_state(r["cuda_rng"].cpu(), self.device)
+        self.step, self.updates, self.time_s = previous.steps, int(r["updates"]), float(r["time_s"])
+        self.x = r["x"].cpu().numpy()
+        self.episode_step = int(r["episode_step"])
+        self.episode_return = r["episode_return"].cpu().numpy()
+        self.episode_time = r["episode_time"].cpu().numpy()
+        self.loss_sums, self.loss_counts = dict(r["loss_sums"]), int(r["loss_counts"])
+        self.returns, self.last_losses = list(r["returns"]), dict(r["last_losses"])
+        self.curves = {k: list(v) for k, v in previous.curves.items()}
 
-    def log_row():
-        row = {"step": state["step"], "transitions": state["step"] * n,
-               "updates": state["updates"], "time_s": state["time_s"],
-               "return_discounted": float(np.mean(state["returns"])) if state["returns"]
-               else math.nan}
-        for k, s in state["loss_sums"].items():
-            row[f"loss/{k}"] = s / state["loss_counts"]
-        if probe is not None:
-            row.update(probe.errors(agent))
-        _append_row(curves, row)
-        state["loss_sums"], state["loss_counts"], state["returns"] = {}, 0, []
-        _write_csv(curves_path(out), curves)
+    def checkpoint(self) -> None:
+        """Rewrite the run file (atomically) with the weights and everything a resume needs."""
+        resume = {
+            "replay": self.buffer.state_dict(),
+            "simulator_rng": self.sim.rng.bit_generator.state,
+            "torch_rng": torch.get_rng_state(),
+            "updates": self.updates, "time_s": self.time_s,
+            "x": torch.as_tensor(self.x), "episode_step": self.episode_step,
+            "episode_return": torch.as_tensor(self.episode_return),
+            "episode_time": torch.as_tensor(self.episode_time),
+            "loss_sums": dict(self.loss_sums), "loss_counts": self.loss_counts,
+            "returns": list(self.returns), "last_losses": dict(self.last_losses),
+        }
+        if self.device.type == "cuda":
+            resume["cuda_rng"] = torch.cuda.get_rng_state(self.device)
+        save_run(self.out, task=self.task, algo_name=self.spec.name, algo=self.agent,
+                 config=self.config, seed=self.seed, steps=self.step, curves=self.curves,
+                 resume=resume)
+
+    # -- curves -----------------------------------------------------------------------------
+    def log_row(self) -> dict:
+        """Append a row to the curves (and run.csv) and reset the row's accumulators."""
+        n = self.config.train.n_envs
+        row = {"step": self.step, "transitions": self.step * n, "updates": self.updates,
+               "time_s": self.time_s,
+               "return_discounted": float(np.mean(self.returns)) if self.returns else math.nan}
+        for k, total in self.loss_sums.items():
+            row[f"loss/{k}"] = total / self.loss_counts
+        if self.probe is not None:
+            row.update(self.probe.errors(self.agent))
+        _append_row(self.curves, row)
+        self.loss_sums, self.loss_counts, self.returns = {}, 0, []
+        _write_csv(curves_path(self.out), self.curves)
         return row
 
-    def checkpoint():
-        resume_state = {
-            "replay": buffer.state_dict(),
-            "simulator_rng": sim.rng.bit_generator.state,
-            "torch_rng": torch.get_rng_state(),
-            "updates": state["updates"], "time_s": state["time_s"],
-            "x": torch.as_tensor(state["x"]), "episode_step": state["episode_step"],
-            "episode_return": torch.as_tensor(state["episode_return"]),
-            "episode_time": torch.as_tensor(state["episode_time"]),
-            "loss_sums": dict(state["loss_sums"]), "loss_counts": state["loss_counts"],
-            "returns": list(state["returns"]), "last_losses": dict(state["last_losses"]),
-        }
-        if device.type == "cuda":
-            resume_state["cuda_rng"] = torch.cuda.get_rng_state(device)
-        save_run(out, task=task, algo_name=algo, algo=agent, config=config, seed=seed,
-                 steps=state["step"], curves=curves, resume=resume_state)
+    # -- Algorithm 1 ------------------------------------------------------------------------
+    def env_step(self) -> None:
+        """Advance every episode by one decision step, store the transitions, then update."""
+        task, tc, ac = self.task, self.config.train, self.config.algo
+        n, dtype = tc.n_envs, torch.get_default_dtype()
+        if self.episode_step == 0:
+            self.x = self.sim.reset(n)
+            self.episode_return[:] = 0.0
+            self.episode_time[:] = 0.0
+        x = self.x
+        dt = self.sim.draw_dt(n)
+        with torch.no_grad():
+            u = self.agent.act(torch.as_tensor(x, dtype=dtype, device=self.device),
+                               torch.as_tensor(dt, dtype=dtype, device=self.device), self.step)
+        u = task.clip_action(u.detach().cpu().double().numpy())
+        s = self.sim.step(x, u, dt)
+        self.buffer.add(x=x, u=u, r=s.reward_rate, R=s.discounted_reward, x_next=s.x_next, dt=dt)
+        # An episode's return is its discounted reward integral from the episode start.
+        self.episode_return += np.exp(-task.rho * self.episode_time) * s.discounted_reward
+        self.episode_time += dt
+        self.x = s.x_next
+        self.episode_step += 1
+        if self.episode_step == task.episode_steps:  # a time limit, not a terminal state
+            self.returns.extend(self.episode_return.tolist())
+            self.episode_step = 0
+        if len(self.buffer) >= ac.batch_size:
+            for _ in range(tc.updates_per_step):
+                losses = self.agent.update(self.buffer.sample(ac.batch_size))
+                self.updates += 1
+                self.last_losses = {k: float(v) for k, v in losses.items()}
+                for k, v in self.last_losses.items():
+                    self.loss_sums[k] = self.loss_sums.get(k, 0.0) + v
+                self.loss_counts += 1
+        self.step += 1
 
-    bar = _Progress(f"train {algo} {task.name}", steps, progress)
-    shown = {}
-    if state["step"] == 0:
-        shown = log_row()  # the untrained networks, for reference
-    dtype = torch.get_default_dtype()
-    try:
-        while state["step"] < steps:
-            t0 = time.perf_counter()
-            if state["episode_step"] == 0:
-                state["x"] = sim.reset(n)
-                state["episode_return"][:] = 0.0
-                state["episode_time"][:] = 0.0
-            x = state["x"]
-            dt = sim.draw_dt(n)
-            with torch.no_grad():
-                u = agent.act(torch.as_tensor(x, dtype=dtype, device=device),
-                              torch.as_tensor(dt, dtype=dtype, device=device), state["step"])
-            u = task.clip_action(u.detach().cpu().double().numpy())
-            s = sim.step(x, u, dt)
-            buffer.add(x=x, u=u, r=s.reward_rate, R=s.discounted_reward, x_next=s.x_next, dt=dt)
-            # The return of an episode is its discounted reward integral from the episode start.
-            state["episode_return"] += np.exp(-task.rho * state["episode_time"]) * s.discounted_reward
-            state["episode_time"] += dt
-            state["x"] = s.x_next
-            state["episode_step"] += 1
-            if state["episode_step"] == task.episode_steps:
-                state["returns"].extend(state["episode_return"].tolist())
-                state["episode_step"] = 0
-            if len(buffer) >= ac.batch_size:
-                for _ in range(tc.updates_per_step):
-                    losses = agent.update(buffer.sample(ac.batch_size))
-                    state["updates"] += 1
-                    for k, v in losses.items():
-                        state["loss_sums"][k] = state["loss_sums"].get(k, 0.0) + float(v)
-                    state["loss_counts"] += 1
-                    state["last_losses"] = {k: float(v) for k, v in losses.items()}
-            state["step"] += 1
-            state["time_s"] += time.perf_counter() - t0
-            logged = state["step"] % tc.log_every == 0 or state["step"] == steps
-            if logged:
-                shown = log_row()
-            if state["step"] % tc.checkpoint_every == 0 or state["step"] == steps:
-                checkpoint()
-            info = dict(state["last_losses"])
-            info["return"] = shown.get("return_discounted", math.nan)
-            info["grad_err"] = shown.get("grad_rel_l2_lqr", math.nan)
-            bar.show(state["step"], info, log_row=logged)
-    finally:
-        bar.close()
-    return Run(task=task, algo_name=algo, algo=agent, config=config, seed=seed,
-               steps=state["step"], curves=curves, versions=versions(),
-               created=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-               resume=None, path=out, device=str(device))
+    def run(self, steps: int, progress: bool) -> None:
+        tc = self.config.train
+        bar = _Progress(f"train {self.spec.name} {self.task.name}", steps, progress)
+        shown = self.log_row() if self.step == 0 else {}  # step 0: the untrained networks
+        try:
+            while self.step < steps:
+                t0 = time.perf_counter()
+                self.env_step()
+                self.time_s += time.perf_counter() - t0
+                logged = self.step % tc.log_every == 0 or self.step == steps
+                if logged:
+                    shown = self.log_row()
+                if self.step % tc.checkpoint_every == 0 or self.step == steps:
+                    self.checkpoint()
+                info = {**self.last_losses, "return": shown.get("return_discounted", math.nan),
+                        "grad_err": shown.get("grad_rel_l2_lqr", math.nan)}
+                bar.show(self.step, info, log_row=logged)
+        finally:
+            bar.close()
 
 
 # --------------------------------------------------------------------------------------------
