@@ -12,6 +12,8 @@ from hypothesis import strategies as st
 
 import hjbcheck.testing as ht
 from analytic import lqr
+from analytic.closed_form import CoupledDuffing
+from hjbcheck import groundtruth
 from hjbcheck.errors import UserError
 from hjbcheck.models import TrueModel
 from hjbcheck.tasks import LinearQuadraticTask, Oscillator, make
@@ -245,6 +247,29 @@ def test_closed_form_tasks_use_their_closed_form():
         assert_gradient_close(lambda z: 1.1 * task.value(z), task, x, rtol=0.05)
     with pytest.raises(UserError, match="pass policy="):
         assert_hjb_residual_small(task.value, task, x)
+
+
+class HiddenClosedForm(CoupledDuffing):
+    """The closed-form task with its closed form hidden: ground truth must come from trajopt."""
+
+    closed_form = False
+
+
+def test_other_tasks_get_trajectory_optimisation_ground_truth():
+    task = HiddenClosedForm()
+    x = task.sample_initial(np.random.default_rng(0), 3)
+    assert assert_gradient_close(task.value, task, x, rtol=1e-4) < 1e-4
+    with pytest.raises(AssertionError, match="ground truth: trajopt"):
+        assert_gradient_close(lambda z: 1.1 * task.value(z), task, x, rtol=0.05)
+
+
+def test_lqr_critic_fails_against_the_constrained_optimum_where_the_bound_is_active():
+    task = make("oscillator")
+    x = np.array([[1.0, 0.0, -1.0, 0.0], [-1.0, -1.0, 1.0, 1.0]])  # |u*| > u_max = 10 here
+    truth = groundtruth.compute(task, x)
+    assert set(truth.method) == {"trajopt"} and truth.valid.all()
+    with pytest.raises(AssertionError, match="ground truth: trajopt"):
+        assert_gradient_close(exact_critic(task), task, x, rtol=0.01, ground_truth=truth)
 
 
 # -- VGI ----------------------------------------------------------------------------------------
