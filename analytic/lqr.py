@@ -450,6 +450,12 @@ def bound_validity(
     Returns
     -------
     BoundValidity
+
+    Notes
+    -----
+    The work is one (M, n) x (n, 2n + 3m) product per grid step. For small n, BLAS threads only
+    add synchronisation; limit them to one (threadpoolctl) on a loaded machine, as
+    hjbcheck.groundtruth.compute does.
     """
     X0 = sol._states(X0)
     m = sol.action_dim

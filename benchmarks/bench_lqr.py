@@ -6,13 +6,15 @@ solve_continuous_are beside it) and analytic.lqr.bound_validity on states from t
 distribution and uniform in the box, and prints the results and writes them as the section
 "LQR scaling" of benchmarks/RESULTS.md (the other sections are left as they are).
 
-    OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/bench_lqr.py [--states 1000] [--seed 0]
+    .venv/bin/python benchmarks/bench_lqr.py [--states 1000] [--seed 0]
+
+BLAS is limited to one thread (threadpoolctl), as in hjbcheck.groundtruth.compute: the matrices
+are small, and on the shared machine extra BLAS threads only wait for each other.
 """
 
 from __future__ import annotations
 
 import argparse
-import os
 import re
 import sys
 import time
@@ -20,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import scipy.linalg
+from threadpoolctl import threadpool_limits
 
 from analytic import lqr
 from hjbcheck.io import write_text
@@ -92,16 +95,16 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     argv = sys.argv[1:] if argv is None else argv
-    command = " ".join(["OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/bench_lqr.py", *argv])
+    command = " ".join([".venv/bin/python benchmarks/bench_lqr.py", *argv])
     rows = []
     for n_agents in AGENTS:
-        rows.append(measure(n_agents, args.states, args.seed))
+        with threadpool_limits(limits=1, user_api="blas"):
+            rows.append(measure(n_agents, args.states, args.seed))
         r = rows[-1]
         print(f"N={r['N']:2d}: solve {1e3 * r['solve'][0]:.2f} ms (scipy {1e3 * r['scipy'][0]:.2f} ms) "
               f"CPU, residual {r['residual']:.1e}; bound validity {r['initial']['cpu']:.3f} s "
               f"(initial), {r['box']['cpu']:.3f} s (box) CPU", flush=True)
 
-    threads = {v: os.environ.get(v, "unset") for v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")}
     lines = [
         f"## {SECTION}",
         "",
@@ -111,8 +114,7 @@ def main(argv=None) -> int:
          "analytic.lqr.solve (input checks, PBH stabilisability test, CARE of (A - rho/2 I, B), "
          "residuals, closed-loop eigenvalues); `scipy` is solve_continuous_are alone. Medians of "
          "CPU time (process time) and wall time on the shared 2-core machine; wall times are "
-         "noisy because other jobs run beside. BLAS threads: "
-         + ", ".join(f"{k}={v}" for k, v in threads.items()) + "."),
+         "noisy because other jobs run beside. BLAS limited to one thread (threadpoolctl)."),
         "",
         "| agents N | state dim | solve CPU (ms) | solve wall (ms) | scipy CARE CPU (ms) | CARE residual | max Re eig(A-BK) |",
         "|---|---|---|---|---|---|---|",

@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from analytic import lqr
 from analytic.problem import LinearQuadraticProblem, Problem, ProblemError
@@ -227,6 +228,14 @@ def compute(
     -------
     GroundTruth
     """
+    # The matrices are small (n + m up to a few dozen): BLAS threads only add synchronisation,
+    # which on a loaded machine made bound_validity for 1000 states of the 16-agent chain take
+    # 25 s instead of 1.5 s.
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _compute(problem, X, method, trajopt_options, processes)
+
+
+def _compute(problem, X, method, trajopt_options, processes) -> GroundTruth:
     if method not in METHODS:
         raise UserError(f"unknown ground-truth method {method!r}; choose one of {', '.join(METHODS)}")
     if int(processes) < 1:
