@@ -13,6 +13,7 @@ import torch
 
 from analytic import lqr
 from analytic.problem import LinearQuadraticProblem, ProblemError
+from hjbcheck import groundtruth
 from hjbcheck.errors import UserError
 from hjbcheck.run import load_run
 
@@ -89,6 +90,21 @@ def lqr_truth(task, X: np.ndarray):
         valid = lqr.bound_validity(sol, X, task.u_max).valid
     value = np.where(valid, sol.value(X), np.nan)
     grad = np.where(valid[:, None], sol.grad(X), np.nan)
+    return value, grad, valid
+
+
+def slice_truth(task, X: np.ndarray, method: str, processes: int = 1):
+    """Ground truth V*, grad V*, validity at X: "lqr" (`lqr_truth`) or "auto" (full).
+
+    "auto" is hjbcheck.groundtruth.compute: LQR where the bound stays inactive, CasADi
+    trajectory optimisation where it is active; states whose solve failed stay NaN.
+    """
+    if method == "lqr":
+        return lqr_truth(task, X)
+    truth = groundtruth.compute(task, X, processes=processes)
+    valid = np.asarray(truth.valid, dtype=bool)
+    value = np.where(valid, truth.value, np.nan)
+    grad = np.where(valid[:, None], truth.grad, np.nan)
     return value, grad, valid
 
 

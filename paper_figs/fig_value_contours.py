@@ -10,8 +10,10 @@ The gradient panels show the Euclidean norm of the whole gradient, |grad_x V| ov
 state coordinates (the paper's panels are scalar maps of grad_x V; the norm is the one scalar
 that counts every component). Each row shares one colour scale, so the panels compare in scale
 as well as shape. LQR is the ground truth only where the input bound stays inactive along the
-optimal trajectory (analytic.lqr.bound_validity); the rest of the ground-truth panels is blank
-and the relative L2 errors in the titles are over the valid points.
+optimal trajectory (analytic.lqr.bound_validity): with `--ground-truth lqr` (the default) the
+rest of the ground-truth panels is blank; `--ground-truth auto` fills it by CasADi trajectory
+optimisation (hjbcheck.groundtruth.compute; minutes for a fine grid, `--processes` helps).
+The relative L2 errors in the titles are over the points with a valid ground truth.
 
     python paper_figs/fig_value_contours.py --vip runs/vip.pt --novgi runs/novgi.pt \\
         --out figs/value_contours.png
@@ -23,7 +25,7 @@ import argparse
 import sys
 
 import numpy as np
-from _common import critic_on, load_runs, lqr_truth, rel_l2, run_main, slice_states
+from _common import critic_on, load_runs, rel_l2, run_main, slice_states, slice_truth
 
 from hjbcheck import figures
 from hjbcheck.audit.reference import default_slice_dims
@@ -72,15 +74,17 @@ def value_contours_figure(axes, dims, panels: dict, valid_fraction: float):
     return fig
 
 
-def build(paths: dict, resolution: int, dims=None, device="cpu"):
+def build(paths: dict, resolution: int, dims=None, ground_truth="lqr", processes=1,
+          device="cpu"):
     """Evaluate the ground truth and the runs' critics on the slice; return the figure."""
     runs = load_runs(paths, device)
     task = next(iter(runs.values())).task
     dims = default_slice_dims(task) if dims is None else tuple(dims)
     axes, X = slice_states(task, dims, resolution)
-    value, grad, valid = lqr_truth(task, X)
+    value, grad, valid = slice_truth(task, X, ground_truth, processes)
     shape = (resolution, resolution)
-    panels = {"ground truth (LQR)": (value.reshape(shape),
+    source = "LQR" if ground_truth == "lqr" else "LQR + trajopt"
+    panels = {f"ground truth ({source})": (value.reshape(shape),
                                      np.linalg.norm(grad, axis=1).reshape(shape), None)}
     for label, run in runs.items():
         v, g = critic_on(run, X)
@@ -99,10 +103,15 @@ def main(argv=None) -> int:
     p.add_argument("--resolution", type=int, default=61, help="grid points per axis (61)")
     p.add_argument("--dims", type=int, nargs=2, metavar=("D1", "D2"),
                    help="state coordinates of the frame (default: the first two positions)")
+    p.add_argument("--ground-truth", choices=("lqr", "auto"), default="lqr",
+                   help="lqr: blank where the input bound is active (default); auto: "
+                        "trajectory optimisation there")
+    p.add_argument("--processes", type=int, default=1,
+                   help="worker processes of the trajectory optimisation (1)")
     p.add_argument("--device", default="cpu", help="torch device of the critics (cpu)")
     args = p.parse_args(argv)
     fig = build({"VIP w/ VGI": args.vip, "VIP w/o VGI": args.novgi}, args.resolution,
-                args.dims, args.device)
+                args.dims, args.ground_truth, args.processes, args.device)
     figures.save_png(fig, args.out)
     print(f"wrote {args.out}")
     return 0

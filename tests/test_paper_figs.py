@@ -65,6 +65,16 @@ def test_value_contours(scripts, runs, tmp_path, capsys):
     assert "VIP w/ VGI: V rel. L2 error" in printed and "valid slice states" in printed
 
 
+def test_value_contours_with_trajectory_optimisation_where_the_bound_is_active(scripts, runs,
+                                                                               tmp_path, capsys):
+    out = tmp_path / "contours.png"
+    argv = ["--vip", str(runs["vip"]), "--novgi", str(runs["vip-novgi"]), "--out", str(out),
+            "--resolution", "5", "--ground-truth", "auto"]
+    assert scripts["_common"].run_main(scripts["fig_value_contours"].main, argv) == 0
+    assert_png(out)
+    assert "over 25 valid slice states" in capsys.readouterr().out  # LQR alone: fewer
+
+
 def test_slice_is_the_d1_d2_frame_and_lqr_is_blank_where_the_bound_is_active(scripts):
     common = scripts["_common"]
     task = make("oscillator")
