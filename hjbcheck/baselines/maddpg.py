@@ -15,7 +15,8 @@ where R = integral_0^dt e^{-rho s} r ds is the discounted reward over the step (
 the discounted integral, Q(x, u) = R(x, u) + e^{-rho dt} V(x') is the one-step Q of the
 continuous-time problem (paper, Lemma "Instantaneous Advantage"), so Q(x, pi(x)) approximates
 the value V(x) itself on the same scale (not V / dt): `value` returns it and can be audited
-against V* directly.
+against V* directly. Its fixed point is the value of the sampled-data problem (actions held
+for dt_fixed), which differs from the continuous-time V by O(dt_fixed).
 
 The actors see observations only, never dt: a discrete-time policy is blind to the interval it
 is applied at. The audit evaluates it under other dt, which is the point of the comparison.
@@ -144,7 +145,7 @@ class MADDPG:
         self.u_scale = scale.to(self.device)
         self.bounded = bounded
         n_critics = 1 if config.shared_critic else task.n_agents
-        init = torch.Generator().manual_seed(int(seed))
+        init = torch.Generator(device=self.device).manual_seed(int(seed))
         self.actors = nn.ModuleList(
             mlp(len(o), config.actor_hidden, len(a), config.activation, init, self.device)
             for o, a in zip(self.observations, self.agent_actions)
