@@ -80,6 +80,15 @@ class Oscillator(LinearQuadraticProblem):
         """The state coordinates of the agents' positions x_i (the paper's d1-d2 frame)."""
         return tuple(range(0, self.state_dim, 2))
 
+    @property
+    def local_observations(self) -> tuple[tuple[int, ...], ...]:
+        """Per agent, the state coordinates it observes locally: (x_j, v_j) of j = i-1, i, i+1."""
+        last = self.n_agents - 1
+        return tuple(
+            tuple(k for j in range(max(i - 1, 0), min(i + 1, last) + 1) for k in (2 * j, 2 * j + 1))
+            for i in range(self.n_agents)
+        )
+
     def params(self) -> dict:
         return {
             "kind": "oscillator",
