@@ -22,11 +22,13 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg
+import torch
 from hypothesis import assume
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from analytic import lqr
+from hjbcheck import groundtruth, vip
 from hjbcheck.audit import contraction, residual_map
 from hjbcheck.audit.callables import BatchFunction
 from hjbcheck.errors import UserError
@@ -49,6 +51,10 @@ __all__ = [
     "oscillator_chains",
     "states",
 ]
+
+# --------------------------------------------------------------------------------------------
+# Strategies
+# --------------------------------------------------------------------------------------------
 
 # A drawn LQ problem must have its CARE solved to this relative residual by scipy; problems
 # whose Riccati equation is that badly conditioned are not the ones users mean to test.
@@ -138,10 +144,6 @@ def lq_problems(
         u_max = draw(st.lists(st.floats(0.5, 10), min_size=m, max_size=m))
     return LinearQuadraticTask(A, B, Q, R, rho=rho_value, u_max=u_max)
 
-
-# --------------------------------------------------------------------------------------------
-# Strategies
-# --------------------------------------------------------------------------------------------
 
 # rho >= 1 keeps |u*| = |K x(t)| below the paper's u_max = 10 along the optimal trajectories
 # from every initial state of chains of 2..6 agents (worst 9.92 at rho = 1, six agents), so LQR
@@ -301,8 +303,6 @@ def _ground_truth(task: Problem, x: np.ndarray, ground_truth) -> tuple[_Truth, n
         return _Truth(np.asarray(task.value(x)), np.asarray(task.grad(x)), "closed_form"), np.ones(
             x.shape[0], bool
         )
-    from hjbcheck import groundtruth
-
     gt = groundtruth.compute(task, x)
     return _Truth(np.asarray(gt.value), np.asarray(gt.grad), _method_name(gt.method)), np.asarray(
         gt.valid, bool
@@ -463,10 +463,6 @@ def _true_vgi_target(critic, task: Problem, x, u, dt, device) -> np.ndarray:
     hjbcheck.vip.vgi_target with the task's exact one-step map and reward (TrueModel); the
     critic must be a torch function, since VIP differentiates V(x') by autograd.
     """
-    import torch
-
-    from hjbcheck import vip
-
     fn = BatchFunction(critic, "critic", (x[:1],), device)
     if fn.differentiation != "autograd":
         raise UserError(
