@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 
 from analytic import lqr
 from analytic.problem import LinearQuadraticProblem, ProblemError
+from hjbcheck import testing
 from hjbcheck.tasks import Simulator, make
 
 SETTINGS = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -28,11 +29,12 @@ def _pbh_margin(A_s, B):
 
 
 @st.composite
-def lq_problems(draw, max_n=4, max_m=3):
-    """Random stabilisable LQ problems: dict(A, B, Q, R, rho); Q may be rank deficient."""
+def semidefinite_q_problems(draw, max_n=4, max_m=3):
+    """Stabilisable LQ problems with a singular Q (rank 0..n-1), where P may be only PSD
+    (hjbcheck.testing.lq_problems draws Q positive definite)."""
     n = draw(st.integers(1, max_n))
     m = draw(st.integers(1, max_m))
-    rank_q = draw(st.integers(0, n))
+    rank_q = draw(st.integers(0, n - 1))
     rho = draw(st.one_of(st.just(0.0), st.floats(0.0, 2.0)))
     rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
     A = rng.normal(size=(n, n))
@@ -47,6 +49,14 @@ def lq_problems(draw, max_n=4, max_m=3):
     assume(_pbh_margin(A_s, B) > 1e-2)
     assume(np.min(np.abs(np.linalg.eigvals(A_s).real)) > 1e-2)
     return {"A": A, "B": B, "Q": Q, "R": R, "rho": rho}
+
+
+def lq_problems(max_n=4, max_m=3):
+    """dict(A, B, Q, R, rho): the project's strategy (Q positive definite) or a singular Q."""
+    definite = testing.lq_problems(max_state_dim=max_n, max_action_dim=max_m).map(
+        lambda t: {"A": t.A, "B": t.B, "Q": t.Q, "R": t.R, "rho": t.rho}
+    )
+    return st.one_of(definite, semidefinite_q_problems(max_n, max_m))
 
 
 def _shifted(prob):
