@@ -310,12 +310,13 @@ class BoundValidity:
         Proved: |K x(t)|_j <= u_max_j for all t >= 0 and all j. LQR is then the constrained
         optimum from that state.
     undetermined : ndarray (M,) bool
-        No violation found, but none could be excluded either (the trajectory passes within
-        rounding of the bound, A - BK is unstable, or the step budget ran out); not valid.
+        No violation found, but none could be excluded either (the trajectory comes within
+        the finest Taylor margin of the bound, ~1e-8 |K_j| |x| by default, A - BK is unstable,
+        or the step budget ran out); not valid.
     max_abs_u : ndarray (M, m)
         Largest |u_j| over the time grid (and its refinements), over the whole trajectory
         unless the state is undetermined; the supremum between grid points is larger by at
-        most the Taylor margin of one step.
+        most twice the Taylor margin of one step (see `_Grid`), ~1e-3 |K_j| |x| by default.
     first_violation_time : ndarray (M,)
         Earliest grid time at which some |u_j| > u_max_j (nan if none), to within one step
         (a refined step where the violation lies between grid points).

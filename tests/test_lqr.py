@@ -333,6 +333,41 @@ def test_bound_validity_matches_dense_reference():
                 assert abs(bv.first_violation_time[i] - ref_first) <= bv.dt + 1e-3
 
 
+def test_refinement_finds_a_violation_between_grid_points():
+    problem = make("oscillator")
+    sol = lqr.solve_problem(problem)
+    x0 = 5.0 * scipy.linalg.null_space(sol.K)[:, :1].T  # u(0) = 0, |u| peaks later
+    coarse = lqr.bound_validity(sol, x0, 1e6)
+    fine = lqr.bound_validity(sol, x0, 1e6, dt=coarse.dt / 50)
+    assert coarse.valid[0] and fine.valid[0]
+    # The peak of u_1 lies between the coarse grid points; put the bound below it.
+    gap = fine.max_abs_u[0] - coarse.max_abs_u[0]
+    assert gap.max() > 0
+    j = int(np.argmax(gap))
+    u_max = np.full(2, 1e6)
+    u_max[j] = coarse.max_abs_u[0, j] + 0.5 * gap[j]
+    bv = lqr.bound_validity(sol, x0, u_max)
+    assert not bv.valid[0] and not bv.undetermined[0]
+    t_peak = _reference_max_u(sol, x0[0], u_max)[1]
+    assert abs(bv.first_violation_time[0] - t_peak) <= coarse.dt
+    # Without refinement the ambiguous step can only be reported undetermined.
+    unrefined = lqr.bound_validity(sol, x0, u_max, refine_levels=0)
+    assert unrefined.undetermined[0] and np.isnan(unrefined.first_violation_time[0])
+
+
+def test_trajectory_touching_the_bound_is_undetermined():
+    problem = make("oscillator")
+    sol = lqr.solve_problem(problem)
+    x0 = np.array([[1.0, 0.0, 1.0, 0.0]])  # |u| = 7.24 at t = 0, then decreasing
+    u0 = np.abs(sol.control(x0))[0]
+    touching = lqr.bound_validity(sol, x0, u0)
+    assert touching.undetermined[0] and not touching.valid[0]
+    assert np.isnan(touching.first_violation_time[0])
+    # A relative slack of 1e-6 is resolved by the refined margins.
+    assert lqr.bound_validity(sol, x0, u0 * (1 + 1e-6)).valid[0]
+    assert lqr.bound_validity(sol, x0, u0 * (1 - 1e-9)).first_violation_time[0] == 0.0
+
+
 @SETTINGS
 @given(lq_problems(max_n=3, max_m=2), st.integers(0, 2**32 - 1))
 def test_valid_states_never_leave_the_bound(prob, seed):
