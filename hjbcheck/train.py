@@ -33,9 +33,11 @@ import time
 from pathlib import Path
 
 import numpy as np
+import scipy.linalg
 import torch
 from threadpoolctl import threadpool_limits
 
+from analytic import lqr
 from analytic.problem import LinearQuadraticProblem, Problem
 from hjbcheck import io as hio
 from hjbcheck import tasks
@@ -121,28 +123,26 @@ class LQRProbe:
     """
 
     def __init__(self, task: LinearQuadraticProblem, count: int):
-        from analytic import lqr
-
         self.solution = lqr.solve_problem(task)
         rng = np.random.default_rng(PROBE_SEED)
         x0 = task.sample_initial(rng, count)
         horizon = task.episode_steps * float(np.mean(task.dt_range))
         t = rng.uniform(0.0, horizon, size=count)
         F = self.solution.A - self.solution.B @ self.solution.K
-        X = np.einsum("mij,mj->mi", _expm_batch(F, t), x0)
+        X = np.einsum("mij,mj->mi", scipy.linalg.expm(t[:, None, None] * F[None]), x0)
         if task.u_max is None:
             keep = np.ones(count, dtype=bool)
         else:
             keep = lqr.bound_validity(self.solution, x0, task.u_max).valid
-        self.valid_fraction = float(np.mean(keep))
         self.states = X[keep]
         self.value = self.solution.value(self.states)
         self.grad = self.solution.grad(self.states)
 
     def errors(self, algo) -> dict:
-        """Relative L2 errors of the learned value and gradient at the probe states."""
+        """Relative L2 errors of the learned value and gradient at the probe states, and their
+        count (the trajectories on which LQR is the constrained optimum)."""
         if len(self.states) == 0:
-            return {}
+            return {"lqr_probe_states": 0}
         dtype = torch.get_default_dtype()
         device = getattr(algo, "device", "cpu")
         x = torch.as_tensor(self.states, dtype=dtype, device=device)
@@ -150,15 +150,10 @@ class LQRProbe:
             v = algo.value(x).detach().cpu().double().numpy()
         g = algo.value_grad(x).detach().cpu().double().numpy()
         return {
+            "lqr_probe_states": len(self.states),
             "value_rel_l2_lqr": float(np.linalg.norm(v - self.value) / np.linalg.norm(self.value)),
             "grad_rel_l2_lqr": float(np.linalg.norm(g - self.grad) / np.linalg.norm(self.grad)),
         }
-
-
-def _expm_batch(F, t):
-    import scipy.linalg
-
-    return scipy.linalg.expm(t[:, None, None] * F[None])
 
 
 def lqr_probe(task: Problem, count: int) -> LQRProbe | None:

@@ -233,7 +233,7 @@ def test_replay_buffer_is_a_ring_and_sampling_is_seeded():
 def test_lqr_probe_matches_the_lqr_value_on_valid_states():
     task = _osc()
     probe = lqr_probe(task, 64)
-    assert probe.valid_fraction == 1.0  # the paper's initial states keep |Kx| < u_max
+    assert len(probe.states) == 64  # the paper's initial states keep |Kx| < u_max
     P = probe.solution.P
 
     class Exact:
@@ -245,6 +245,10 @@ def test_lqr_probe_matches_the_lqr_value_on_valid_states():
 
     err = probe.errors(Exact())
     assert err["grad_rel_l2_lqr"] < 1e-6 and err["value_rel_l2_lqr"] < 1e-6
+    assert err["lqr_probe_states"] == 64
+    # Under a tight bound the trajectories that would saturate are left out.
+    tight = lqr_probe(tasks.make("oscillator", u_max=7.0), 64)
+    assert 0 < len(tight.states) < 64
     assert lqr_probe(tasks.make("coupled_duffing"), 8) is None
 
 
