@@ -102,7 +102,9 @@ def contraction_figure(dt_grid, curves: dict, bound=None, dt_range=None) -> Figu
     dt = np.asarray(dt_grid, dtype=float)
     for i, (label, (mx, p95)) in enumerate(curves.items()):
         color = f"C{i}"
-        ax.plot(dt, _floats(mx), "-o", color=color, label=f"{label} (max)")
+        # later curves thinner, so that coinciding ones (an exact model) stay visible
+        ax.plot(dt, _floats(mx), "-o", color=color, lw=3.0 - 0.8 * i, ms=8 - 2 * i,
+                label=f"{label} (max)")
         ax.plot(dt, _floats(p95), "--", color=color, alpha=0.7, label=f"{label} (p95)")
     if bound is not None:
         ax.plot(dt, _floats(bound), ":", color="k", label="paper bound e^{-ρdt}(1+L_f dt)")

@@ -40,6 +40,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--slice", default=None, metavar="I,J",
                    help="the two state coordinates of the maps (default: the first two "
                         "positions, velocities at 0)")
+    p.add_argument("--slice-resolution", type=int, default=31,
+                   help="grid points per axis of the maps (default 31)")
     p.add_argument("--threshold", action="append", default=[], metavar="KEY=VALUE",
                    help="set a check's threshold (repeatable); defaults: "
                         + ", ".join(f"{k}={v:g}" for k, v in DEFAULT_THRESHOLDS.items()))
@@ -115,7 +117,7 @@ def run(args) -> int:
     result = audit_critic(
         main.critic, main.task, policy, models, states=args.states, seed=args.seed,
         thresholds=thresholds, dt_grid=dt_grid, slice_dims=slice_dims,
-        cache_dir=args.cache_dir, cache=not args.no_cache, device=str(device),
+        slice_resolution=args.slice_resolution, cache_dir=args.cache_dir, cache=not args.no_cache, device=str(device),
         compare=others, source=f"{args.run} ({main.algo_name}, seed {main.seed}, "
                                f"{main.steps} steps)",
     )

@@ -98,6 +98,25 @@ class _Policy:
         return self.task.clip_action(np.asarray(u, dtype=float).reshape(x.shape[0], -1))
 
 
+@contextmanager
+def _one_thread():
+    """BLAS and torch on one CPU thread for the duration of the audit (restored afterwards).
+
+    Every matrix of an audit is small (states of a few dozen dimensions, networks of width
+    ~128, batches of a few thousand): extra threads only add synchronisation, and on a loaded
+    machine that makes scipy's expm and torch's linear layers 25 to 100 times slower.
+    """
+    import torch
+
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with threadpool_limits(limits=1, user_api="blas"):
+            yield
+    finally:
+        torch.set_num_threads(previous)
+
+
 def _check_task(task) -> Problem:
     if isinstance(task, str):
         return tasks.make(task)
@@ -195,6 +214,7 @@ def _ground_truth_section(task, ref, self_check) -> dict:
         "self_check": self_check,
         "cache": ref.meta.get("cache"),
         "uncached_cost_s": ref.meta.get("cost_s"),
+        "all_states_method": ref.meta.get("ground_truth_methods"),
     }
 
 
@@ -276,9 +296,7 @@ def audit_critic(critic, task, policy=None, models=None, *, states: int = 512, s
     -------
     AuditResult
     """
-    # Every matrix here is tiny (n + m <= a few dozen): BLAS threads only add synchronisation,
-    # which on a loaded machine makes scipy's expm ~25x slower than single-threaded.
-    with threadpool_limits(limits=1, user_api="blas"):
+    with _one_thread():
         return _audit(critic, task, policy, models, states=states, seed=seed,
                       thresholds=thresholds, dt_grid=dt_grid, slice_dims=slice_dims,
                       slice_resolution=slice_resolution, cache_dir=cache_dir, cache=cache,

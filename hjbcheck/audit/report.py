@@ -5,7 +5,7 @@ from __future__ import annotations
 __all__ = ["report_markdown", "summary_table"]
 
 
-def _fmt(x, digits: int = 3) -> str:
+def _fmt(x, digits: int = 4) -> str:
     if x is None:
         return "-"
     if isinstance(x, bool):
@@ -22,9 +22,12 @@ def _fmt(x, digits: int = 3) -> str:
 
 
 def _table(header, rows) -> list:
-    """Markdown table lines."""
+    """Markdown table lines (a '|' inside a cell is escaped)."""
+    def cell(c):
+        return _fmt(c).replace("|", "\\|")
+
     out = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
-    out += ["| " + " | ".join(_fmt(c) for c in row) + " |" for row in rows]
+    out += ["| " + " | ".join(cell(c) for c in row) + " |" for row in rows]
     return out
 
 
@@ -213,10 +216,10 @@ def report_markdown(d: dict) -> str:
     out += _table(["dt", "true model", *(["learned model"] if has_learned else [])],
                   [[r["dt"], r["true_rel_l2"], *([r["learned_rel_l2"]] if has_learned else [])]
                    for r in fp["by_dt"]])
-    out += ["", f"![contraction]({d['figures'].get('contraction', '')})"
-            if "contraction" in d.get("figures", {}) else ""]
+    if "contraction" in d.get("figures", {}):
+        out += ["", f"![contraction]({d['figures']['contraction']})"]
 
-    out += ["## dt sensitivity", ""]
+    out += ["", "## dt sensitivity", ""]
     s = _section(d, "dt_sweep")
     if s is None:
         out.append(f"Skipped ({d['dt_sweep']['skipped']}).")
