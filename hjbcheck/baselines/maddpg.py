@@ -65,8 +65,11 @@ class MADDPGConfig:
     lr_critic: float = 1e-3
     """Adam learning rate of the critics (paper: 0.001)."""
 
-    tau: float = 0.001
-    """Soft update rate of the target networks (paper: 0.001)."""
+    tau: float = 0.01
+    """Soft update rate of the target networks: 0.01 as in Lowe et al. (2017). (The paper's
+    0.001 is VIP's; with it the fixed-dt Bellman iteration, horizon 1/(1 - gamma) ~ 21 steps at
+    dt 0.05, needs ~1/tau updates per sweep and is far from converged after 3000 updates on
+    the oscillator: value error vs LQR 8.5 against 2.1 with 0.01.)"""
 
     batch_size: int = 256
     """Minibatch size of each update."""
