@@ -53,7 +53,7 @@ class _Timer:
 class _Models:
     """The learned models behind one interface: next_state, rate, reward (BatchFunctions)."""
 
-    def __init__(self, models, probe_x, probe_u, device):
+    def __init__(self, models, probe_x, probe_u, probe_dt, device):
         if isinstance(models, (tuple, list)) and len(models) == 2:
             dynamics, reward = models
         else:
@@ -64,7 +64,7 @@ class _Models:
                     f"models must have next_state(x, u, dt), rate(x, u, dt) and reward(x, u) "
                     f"(or be a (dynamics, reward) pair); {type(obj).__name__} has no {attr}()"
                 )
-        dt = np.full(probe_x.shape[0], 0.05)
+        dt = np.full(probe_x.shape[0], probe_dt)
         self.next_state = BatchFunction(dynamics.next_state, "dynamics model",
                                         (probe_x, probe_u, dt), device)
         self.rate = BatchFunction(dynamics.rate, "dynamics model rate", (probe_x, probe_u, dt),
@@ -129,7 +129,7 @@ def _check_task(task) -> Problem:
 def _check_settings(task, states, dt_grid, slice_dims):
     if int(states) < _MIN_STATES:
         raise UserError(f"states must be >= {_MIN_STATES}, got {states}")
-    grid = tuple(sorted(float(d) for d in (DEFAULT_DT_GRID if dt_grid is None else dt_grid)))
+    grid = tuple(sorted({float(d) for d in (DEFAULT_DT_GRID if dt_grid is None else dt_grid)}))
     if not grid or any(not (np.isfinite(d) and d > 0) for d in grid):
         raise UserError(f"the dt grid must be positive numbers, got {list(dt_grid)}")
     dims = default_slice_dims(task) if slice_dims is None else tuple(int(d) for d in slice_dims)
@@ -146,7 +146,7 @@ def _how(distribution, count, seed, method) -> dict:
             "method": method}
 
 
-def _true_jacobians(task, true_next, X, U, dt):
+def _true_jacobians(true_next, X, U, dt):
     """dx'/dx of the exact one-step map at (X, U, dt): (M, n, n)."""
     dts = np.broadcast_to(np.asarray(dt, float), (X.shape[0],))
     return true_next.value_and_jacobian(X, U, dts)[1]
@@ -233,13 +233,6 @@ def _value_gradient(critic, ref, seed):
     return value, gradient
 
 
-def _actions(ref, truth: Truth, policy, dt_policy):
-    """The action at each state: the policy's (clipped) or, without a policy, u*."""
-    if policy is None:
-        return truth.control
-    return policy(truth.states, dt_policy)
-
-
 def audit_critic(critic, task, policy=None, models=None, *, states: int = 512, seed: int = 0,
                  thresholds: dict | None = None, dt_grid=None, slice_dims=None,
                  slice_resolution: int = 31, cache_dir=None, cache: bool = True,
@@ -316,6 +309,19 @@ def _audit(critic, task, policy, models, *, states, seed, thresholds, dt_grid, s
         raise UserError(f"slice resolution must be >= 3, got {slice_resolution}")
     settings = ReferenceSettings(states=int(states), seed=int(seed), slice_dims=dims,
                                  slice_resolution=int(slice_resolution), dt_grid=grid)
+    # The user's functions are tried on two initial states before any ground truth is computed,
+    # so that a critic, policy or model that cannot run fails at once.
+    probe_x = task.sample_initial(np.random.default_rng(seed), 2)
+    probe_u = np.zeros((2, task.action_dim))
+    dt_policy = float(np.mean(task.dt_range))
+    true_next = BatchFunction(_true_model(task).next_state, "true model",
+                              (probe_x, probe_u, np.full(2, dt_policy)), "cpu")
+    critic_fn = BatchFunction(critic, "critic", (probe_x,), device)
+    pol = None if policy is None else _Policy(policy, task, probe_x, device)
+    mod = None if models is None else _Models(models, probe_x, probe_u, dt_policy, device)
+    compare_fns = {label: _Policy(p, task, probe_x, device)
+                   for label, p in dict(compare or {}).items()}
+
     with timer.part("ground_truth"):
         try:
             ref = build_reference(task, settings, cache=cache, cache_dir=cache_dir,
@@ -327,17 +333,6 @@ def _audit(critic, task, policy, models, *, states, seed, thresholds, dt_grid, s
     traj = ref.distributions["trajectory"]
     if not traj.valid.any():
         raise UserError("no trajectory state has valid ground truth; nothing to compare with")
-    probe_x = traj.states[:2]
-    probe_u = traj.control[:2]
-    dt_policy = float(np.mean(task.dt_range))
-
-    true_next = BatchFunction(_true_model(task).next_state, "true model",
-                              (probe_x, probe_u, np.full(2, dt_policy)), "cpu")
-    critic_fn = BatchFunction(critic, "critic", (probe_x,), device)
-    pol = None if policy is None else _Policy(policy, task, probe_x, device)
-    mod = None if models is None else _Models(models, probe_x, probe_u, device)
-    compare = dict(compare or {})
-    compare_fns = {label: _Policy(p, task, probe_x, device) for label, p in compare.items()}
 
     with timer.part("ground_truth_check"):
         self_check = _gt_self_check(task, ref)
@@ -550,7 +545,7 @@ def _contraction_section(task, ref, pol, mod, true_next, grid, dt_policy, seed) 
     eye = np.eye(task.state_dim)[None]
     true_mod, first_mod, learned_mod = [], [], []
     for dt in grid:
-        true_mod.append(vgi.contraction_modulus(_true_jacobians(task, true_next, X, U, dt),
+        true_mod.append(vgi.contraction_modulus(_true_jacobians(true_next, X, U, dt),
                                                 task.rho, dt))
         first_mod.append(vgi.contraction_modulus(eye + dt * f_x, task.rho, dt))
         if mod is not None:
