@@ -41,14 +41,20 @@ def optimal_episode(task, seed: int, steps: int | None = None) -> np.ndarray:
 
 
 def gradient_surface_figure(grads: dict, component_names) -> object:
-    """{title: grad V along the trajectory (K, n)} as side-by-side 3-D surfaces, one z-range."""
+    """{title: grad V along the trajectory (K, n)} as side-by-side 3-D surfaces.
+
+    All panels share one z-range (errors show as heights); the colours span the ground
+    truth's range (the first entry), so its ridges stay visible beside a critic far off.
+    """
     fig = figures.new_figure(5.0 * len(grads), 4.6)
     lo = min(float(np.min(g)) for g in grads.values())
     hi = max(float(np.max(g)) for g in grads.values())
+    truth = next(iter(grads.values()))
+    c_lo, c_hi = float(np.min(truth)), float(np.max(truth))
     for col, (title, g) in enumerate(grads.items()):
         ax = fig.add_subplot(1, len(grads), col + 1, projection="3d")
         steps, comps = np.meshgrid(np.arange(g.shape[0]), np.arange(g.shape[1]), indexing="ij")
-        ax.plot_surface(steps, comps, g, cmap="viridis", vmin=lo, vmax=hi, linewidth=0.2,
+        ax.plot_surface(steps, comps, g, cmap="viridis", vmin=c_lo, vmax=c_hi, linewidth=0.2,
                         edgecolor="k", antialiased=True)
         ax.set_zlim(lo, hi)
         ax.set_xlabel("step k")

@@ -8,11 +8,11 @@ Two rows of three contour panels over the d1-d2 frame, the plane of the two agen
 
 The gradient panels show the Euclidean norm of the whole gradient, |grad_x V| over all four
 state coordinates (the paper's panels are scalar maps of grad_x V; the norm is the one scalar
-that counts every component). Each row shares one colour scale, so the panels compare in scale
-as well as shape. LQR is the ground truth only where the input bound stays inactive along the
+that counts every component). Each panel has its own colour bar, so that a critic's shape shows
+however far off its scale is, and the scales compare on the bars. LQR is the ground truth only where the input bound stays inactive along the
 optimal trajectory (analytic.lqr.bound_validity): with `--ground-truth lqr` (the default) the
 rest of the ground-truth panels is blank; `--ground-truth auto` fills it by CasADi trajectory
-optimisation (hjbcheck.groundtruth.compute; minutes for a fine grid, `--processes` helps).
+optimisation (hjbcheck.groundtruth.compute; `--processes` spreads it over workers).
 The relative L2 errors in the titles are over the points with a valid ground truth.
 
     python paper_figs/fig_value_contours.py --vip runs/vip.pt --novgi runs/novgi.pt \\
@@ -36,7 +36,7 @@ LEVELS = 15
 def contour_panel(ax, axes, values, levels, title, dims):
     """Filled contours of a (R, R) slice map (NaN blank) on `ax`; returns the contour set."""
     data = np.ma.masked_invalid(np.asarray(values, dtype=float))
-    cs = ax.contourf(axes[0], axes[1], data.T, levels=levels, cmap="viridis", extend="both")
+    cs = ax.contourf(axes[0], axes[1], data.T, levels=levels, cmap="viridis")
     ax.contour(axes[0], axes[1], data.T, levels=levels, colors="k", linewidths=0.3)
     ax.set_title(title, fontsize=9)
     ax.set_xlabel(f"d1 = x[{dims[0]}]")
@@ -61,17 +61,21 @@ def value_contours_figure(axes, dims, panels: dict, valid_fraction: float):
     fig = figures.new_figure(4.0 * len(panels), 7.2)
     grid = fig.subplots(2, len(panels), squeeze=False)
     for row, (quantity, index) in enumerate((("V", 0), ("|grad V|", 1))):
-        maps = [p[index] for p in panels.values()]
-        finite = np.concatenate([m[np.isfinite(m)] for m in maps])
-        levels = np.linspace(finite.min(), finite.max(), LEVELS) if finite.size else LEVELS
-        if finite.size and finite.min() == finite.max():
-            levels = LEVELS
         for col, (title, p) in enumerate(panels.items()):
             note = f"valid on {100 * valid_fraction:.0f}%" if col == 0 else p[2][index]
-            cs = contour_panel(grid[row, col], axes, p[index], levels,
+            ax = grid[row, col]
+            cs = contour_panel(ax, axes, p[index], _levels(p[index]),
                                f"{quantity}: {title}\n({note})", dims)
-        fig.colorbar(cs, ax=list(grid[row]), label=quantity, shrink=0.9)
+            fig.colorbar(cs, ax=ax, shrink=0.8)
     return fig
+
+
+def _levels(values):
+    """Contour levels over a map's finite range (a constant map gets matplotlib's default)."""
+    finite = values[np.isfinite(values)]
+    if finite.size and finite.min() < finite.max():
+        return np.linspace(finite.min(), finite.max(), LEVELS)
+    return LEVELS
 
 
 def build(paths: dict, resolution: int, dims=None, ground_truth="lqr", processes=1,
