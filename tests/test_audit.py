@@ -333,3 +333,24 @@ def test_bad_arguments(task, sol, cache_dir):
         hjbcheck.audit_critic(critic, task, dt_grid=(0.1, -1.0), cache_dir=cache_dir)
     with pytest.raises(UserError, match="policy returns shape"):
         hjbcheck.audit_critic(critic, task, lambda x, dt: x, cache_dir=cache_dir, **SMALL)
+
+
+def test_nonlinear_closed_form_task(tmp_path):
+    # The coupled Duffing chain: ground truth from its closed form, the true one-step map by
+    # RK4 (TrueModel), trajectories by integrating the optimal closed loop.
+    duffing = make("coupled_duffing")
+    res = hjbcheck.audit_critic(duffing.value, duffing, lambda x, dt: duffing.control(x),
+                                TrueModel(duffing), states=16, slice_resolution=3,
+                                dt_grid=(0.05, 0.1), cache_dir=tmp_path)
+    d = res.to_dict()
+    assert res.passed, res.failed_checks
+    assert d["ground_truth"]["methods"] == {"closed_form": 16}
+    assert d["ground_truth"]["trajectories"]["method"] == {"closed_form": 2}
+    assert d["gradient"]["rel_l2"] < 1e-12 and d["critic"]["differentiation"] == "autograd"
+    c = d["vgi_contraction"]
+    # the first-order map agrees with the exact one up to O(dt^2)
+    gap = [abs(f - t) for f, t in zip(c["first_order"]["max"], c["true"]["max"])]
+    assert gap[0] < 0.02 * c["true"]["max"][0] and gap[0] < gap[1]
+    # the VGI fixed point with the exact model approaches grad V* as dt shrinks
+    fp = [r["true_rel_l2"] for r in c["fixed_point"]["by_dt"]]
+    assert fp[0] < fp[1] < 0.1

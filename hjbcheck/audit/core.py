@@ -338,6 +338,7 @@ def _audit(critic, task, policy, models, *, states, seed, thresholds, dt_grid, s
         self_check = _gt_self_check(task, ref)
     out = {
         "schema": SCHEMA,
+        "hjbcheck_version": _version(),
         "task": _task_section(task),
         "critic": {"source": source or type(critic).__name__,
                    "differentiation": critic_fn.differentiation,
@@ -376,6 +377,15 @@ def _audit(critic, task, policy, models, *, states, seed, thresholds, dt_grid, s
     if timings:
         out["timings"] = {k: round(v, 4) for k, v in timer.seconds.items()}
     return AuditResult(out, arrays)
+
+
+def _version() -> str:
+    import importlib.metadata
+
+    try:
+        return importlib.metadata.version("hjbcheck")
+    except importlib.metadata.PackageNotFoundError:
+        return "unknown"
 
 
 def _true_model(task):
@@ -485,7 +495,8 @@ def _residual_section(task, ref, critic_fn, pol, mod, dt_policy, seed, arrays) -
         "max_abs_true": metrics.finite_or_none(np.max(np.abs(res))),
         "max_abs_learned": (metrics.finite_or_none(np.max(np.abs(res_l)))
                             if res_l is not None else None),
-        "gradient_error_max": metrics.finite_or_none(np.nanmax(err)),
+        "gradient_error_max": (metrics.finite_or_none(err[np.isfinite(err)].max())
+                               if np.isfinite(err).any() else None),
         "gradient_error_scale": "|grad V - grad V*| / rms |grad V*| over the slice",
         "other_coordinates": 0.0,
     }
