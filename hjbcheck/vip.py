@@ -1,0 +1,737 @@
+"""VIP, Value Iteration via PINN (paper Section 3 and Algorithm 1), equation by equation.
+
+Interface notes for the trainer (hjbcheck.train) and the audit
+----------------------------------------------------------------
+- `VIP(task, config, seed, device)` has the shared algorithm interface: `name`, `device`,
+  `act`, `update`, `value`, `value_grad`, `policy`, `models`, `state_dict`, `load_state_dict`
+  (see the class). `update` is also available in its three parts, `update_models`,
+  `update_critic` (with the soft target update) and `update_actor`, in Algorithm 1's order.
+- The number of updates per environment step is the trainer's `TrainConfig.updates_per_step`;
+  VIPConfig holds `batch_size` and `replay_size`, which the trainer reads.
+- `hjb_residual(value_net, x, f, r, rho)` takes the rate f(x, u) (M, n) and reward r (M,) as
+  tensors (whichever model produced them), not u and two callables.
+- `vgi_target(..., x_next=None, ...)`: grad V is taken at the observed next states when they
+  are given (training) and at the model's prediction otherwise.
+
+Conventions: rewards, not costs; V(x) = max integral e^{-rho t} r dt; the HJB equation is
+-rho V + max_u [grad V' f(x, u) + r(x, u)] = 0 (paper eq. fh-hjb). rho is the task's.
+
+The critic (Section 3.2.1, 3.3, 3.4.2)
+--------------------------------------
+    R_theta(x)   = -rho V(x) + grad V(x)' f(x, u) + r(x, u)                  (paper eq. res)
+    L_res        = mean |R_theta|
+    R_t          = R + e^{-rho dt} V_target(x')                              (anchor target)
+    L_anchor     = mean (V(x) - R_t)^2                                       (eq. anchor_loss)
+    g            = grad_x r(x, u) dt + e^{-rho dt} J' grad V(x'),  J = dx'/dx (eq. vgi_eq)
+    L_vgi        = mean ||grad V(x) - g||^2                       (eq. vgi_consistency_loss)
+
+f is the model's instantaneous rate, `dynamics.rate(x, u, 0)`; r in the residual is the
+observed reward rate; R is the observed discounted reward over the step,
+integral_0^dt e^{-rho s} r ds (the paper writes r dt, see `anchor_target`); J is the Jacobian
+of the learned one-step map, so it contains the identity; g is a constant (no gradient flows
+through it) built from the online critic, as in the paper's eq. vgi_consistency_loss.
+
+Loss scaling (config.loss_scale)
+--------------------------------
+The three terms have different units and, worse, different degrees: L_res is an L1 norm of a
+rate, L_anchor and L_vgi are squares of a value and of a gradient. On the oscillator |grad V|^2
+is ~1e-3 where |R| is ~0.1, so with the paper's form and lambda_g = 1 VGI does nothing, and the
+weight that makes it work (~300) is a property of the task's scales, not of the method. And a
+squared term's gradient shrinks with its error while the L1 term's does not, so even a
+well-chosen weight fades as training proceeds. With ``loss_scale = "relative"`` (default) each
+term is made a dimensionless relative error of degree one:
+
+    L = L_res / s_r  +  lambda_anchor sqrt(L_anchor / s_V^2)  +  lambda_g sqrt(L_vgi / s_g^2)
+
+with s_V^2 = mean R_t^2, s_r = mean |r| + rho s_V (the sizes of the terms that the residual
+balances; the second keeps s_r > 0 on a batch where r = 0) and s_g^2 = mean ||g||^2, all over
+the batch and without gradient. Each term's gradient then has a
+size set by the network, not by the task's units or by how far that term has converged, and
+the unit weights are the balanced setting the paper recommends ("all loss terms properly
+balanced"). ``loss_scale = "paper"`` is eq. critic_loss as written,
+L = L_res + lambda_anchor L_anchor + lambda_g L_vgi.
+
+The actor (Section 3.2.2)
+-------------------------
+Each agent i has a Gaussian policy pi_i(u_i | o_i, dt) (o_i the full state or its local
+observation) whose state-independent standard deviation is the exploration schedule
+(`exploration_std`). Agent i minimises (paper eq. agent_i_loss)
+
+    L_pi_i = -mean A_i log pi_i(u_i | o_i, dt),   A(x, u) = -rho V + grad V' f(x, u) + r(x, u),
+
+the paper's instantaneous advantage (Lemma "Instantaneous Advantage") with f and r from the
+models, at joint actions u drawn afresh from the current policies at the batch states
+(Algorithm 1 computes A on the current rollout, i.e. for on-policy actions; our batches come
+from a replay buffer, and the models give A for any u). A_i is A minus the counterfactual
+A(x, (mu_i, u_-i)), agent i's action replaced by its mean, then divided by its batch RMS. The
+subtracted term does not depend on u_i, so the expected gradient is unchanged
+(E[grad log pi_i] = 0), but it removes the state-to-state spread of A (the -rho V term, the
+critic's error and the other agents' noise), which is far larger than the part that u_i
+changes.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import torch
+from torch import nn
+from torch.func import vjp
+
+from analytic.problem import Problem
+from hjbcheck.errors import UserError
+from hjbcheck.models import DynamicsModel, RewardModel, TrueModel, ValueNetwork, mlp
+
+__all__ = [
+    "VIP",
+    "GaussianActor",
+    "VIPConfig",
+    "anchor_target",
+    "critic_loss",
+    "exploration_std",
+    "hjb_residual",
+    "instantaneous_advantage",
+    "value_and_grad",
+    "vgi_target",
+]
+
+
+# --------------------------------------------------------------------------------------------
+# Configuration
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class VIPConfig:
+    """VIP's settings; defaults from the paper's hyper-parameter and architecture tables."""
+
+    variant: Literal["vip", "vip-novgi"] = "vip"
+    """"vip": the full critic loss; "vip-novgi": the ablation without VGI (no VGI target is
+    computed at all, whatever lambda_g says)."""
+
+    lambda_anchor: float = 1.0
+    """Weight of the TD anchor loss (paper eq. critic_loss)."""
+
+    lambda_g: float = 1.0
+    """Weight of the VGI consistency loss (paper eq. critic_loss); > 0 for variant "vip"."""
+
+    loss_scale: Literal["relative", "paper"] = "relative"
+    """"relative": each critic term a dimensionless relative error of degree one (see the
+    module docstring); "paper": eq. critic_loss as written."""
+
+    activation: Literal["tanh", "relu"] = "tanh"
+    """Activation of the value network (the paper uses tanh; its ablation compares ReLU)."""
+
+    critic_hidden: tuple[int, ...] = (128, 128)
+    """Hidden widths of the value network (paper: FC 128 - FC 128 - FC 1)."""
+
+    model_hidden: tuple[int, ...] = (128, 128)
+    """Hidden widths of the dynamics and reward networks (paper: FC 128 - FC 128, ReLU)."""
+
+    actor_hidden: tuple[int, ...] = (128, 128, 64)
+    """Hidden widths of each agent's policy network (paper: FC 128 - FC 128 - FC 64, ReLU)."""
+
+    lr_critic: float = 1e-3
+    """Adam learning rate of the value network (paper: 0.001)."""
+
+    lr_actor: float = 1e-4
+    """Adam learning rate of the policy networks (paper: 0.0001)."""
+
+    lr_dynamics: float = 1e-3
+    """Adam learning rate of the dynamics model (paper: 0.001)."""
+
+    lr_reward: float = 1e-3
+    """Adam learning rate of the reward model (paper: 0.001)."""
+
+    tau: float = 0.001
+    """Soft update rate of the target value network used by the anchor (paper: 0.001)."""
+
+    batch_size: int = 256
+    """Transitions per update, drawn by the trainer from the replay buffer."""
+
+    replay_size: int = 10_000
+    """Replay buffer capacity in transitions (paper: 1e4); read by the trainer."""
+
+    exploration_steps: int = 1000
+    """Environment steps during which the exploration noise stays at exploration_std (paper:
+    1000); it decays afterwards."""
+
+    exploration_std: float = 0.3
+    """Standard deviation of the policies during the first exploration_steps, as a fraction
+    of u_max (in action units for unbounded inputs)."""
+
+    exploration_std_final: float = 0.05
+    """The level the standard deviation decays to, same units."""
+
+    exploration_decay_steps: float = 2000.0
+    """Time constant (environment steps) of the exponential decay after exploration_steps."""
+
+    oracle: bool = False
+    """Use the task's exact model (TrueModel) instead of learned dynamics and reward models;
+    no models are trained."""
+
+    vgi_jacobian: Literal["one_step", "rate"] = "one_step"
+    """Jacobian in the VGI target: "one_step", dx'/dx of the one-step map (correct); "rate",
+    the Jacobian of (x' - x)/dt (the published code's defect, kept for negative tests)."""
+
+    vgi_reward_sign: float = 1.0
+    """Sign of the reward gradient in the VGI target: +1 (correct); -1 plants the known
+    wrong-sign defect, for negative tests."""
+
+    observation: Literal["full", "local"] = "full"
+    """What each actor sees besides dt: "full", the whole state (the oscillator's optimum
+    couples the agents); "local", the task's `local_observations` (oscillator chain: agents
+    i-1, i, i+1)."""
+
+    def __post_init__(self):
+        self.critic_hidden = tuple(int(h) for h in self.critic_hidden)
+        self.model_hidden = tuple(int(h) for h in self.model_hidden)
+        self.actor_hidden = tuple(int(h) for h in self.actor_hidden)
+        choices = {
+            "variant": ("vip", "vip-novgi"), "loss_scale": ("relative", "paper"),
+            "activation": ("tanh", "relu"), "vgi_jacobian": ("one_step", "rate"),
+            "observation": ("full", "local"),
+        }
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise UserError(f"algo.{name} must be one of {', '.join(allowed)}, "
+                                f"got {getattr(self, name)!r}")
+        for name in ("lr_critic", "lr_actor", "lr_dynamics", "lr_reward", "exploration_std",
+                     "exploration_decay_steps"):
+            if not getattr(self, name) > 0:
+                raise UserError(f"algo.{name} must be > 0, got {getattr(self, name)}")
+        for name in ("lambda_anchor", "lambda_g", "exploration_std_final"):
+            if not getattr(self, name) >= 0:
+                raise UserError(f"algo.{name} must be >= 0, got {getattr(self, name)}")
+        if not 0 < self.tau <= 1:
+            raise UserError(f"algo.tau must be in (0, 1], got {self.tau}")
+        for name in ("batch_size", "replay_size"):
+            if getattr(self, name) < 1:
+                raise UserError(f"algo.{name} must be >= 1, got {getattr(self, name)}")
+        if self.exploration_steps < 0:
+            raise UserError(f"algo.exploration_steps must be >= 0, got {self.exploration_steps}")
+        if self.vgi_reward_sign not in (1.0, -1.0):
+            raise UserError(f"algo.vgi_reward_sign must be 1 or -1, got {self.vgi_reward_sign}")
+        if self.variant == "vip" and self.lambda_g == 0:
+            raise UserError("algo.lambda_g = 0 turns VGI off: use the variant vip-novgi instead")
+        for name in ("critic_hidden", "model_hidden", "actor_hidden"):
+            if not getattr(self, name) or min(getattr(self, name)) < 1:
+                raise UserError(f"algo.{name} needs at least one positive width")
+
+    @property
+    def use_vgi(self) -> bool:
+        return self.variant == "vip"
+
+
+# --------------------------------------------------------------------------------------------
+# The value, its gradient and the HJB residual (Section 3.2.1)
+# --------------------------------------------------------------------------------------------
+
+
+def value_and_grad(value_net, x: torch.Tensor, create_graph: bool = False):
+    """V(x) (M,) and grad V(x) (M, n) by autograd.
+
+    With create_graph the gradient is itself differentiable with respect to the network's
+    weights (the residual and the VGI loss train through it). V acts on each row on its own,
+    so the gradient of sum V is every sample's own gradient.
+    """
+    with torch.enable_grad():
+        x = x.detach().requires_grad_(True)
+        V = value_net(x)
+        (grad_V,) = torch.autograd.grad(V.sum(), x, create_graph=create_graph)
+    if not create_graph:
+        V, grad_V = V.detach(), grad_V.detach()
+    return V, grad_V
+
+
+def instantaneous_advantage(V, grad_V, f, r, rho: float) -> torch.Tensor:
+    """A = -rho V + grad V' f + r (paper Lemma "Instantaneous Advantage"; the HJB residual).
+
+    Parameters
+    ----------
+    V : (M,)
+    grad_V, f : (M, n)
+        grad V(x) and the rate f(x, u).
+    r : (M,)
+        The reward rate r(x, u).
+    rho : float
+    """
+    return -rho * V + (grad_V * f).sum(dim=-1) + r
+
+
+def hjb_residual(value_net, x, f, r, rho: float, create_graph: bool = True) -> torch.Tensor:
+    """The HJB residual R_theta(x) = -rho V(x) + grad V(x)' f(x, u) + r(x, u) (paper eq. res).
+
+    Parameters
+    ----------
+    value_net : callable (M, n) -> (M,)
+    x : (M, n)
+    f : (M, n)
+        The rate f(x, u) at the actions u of interest (true or model).
+    r : (M,)
+        The reward rate r(x, u) at the same actions.
+    rho : float
+    create_graph : bool
+        Keep the graph so that the residual can be trained through (default); False gives a
+        detached residual.
+
+    Returns
+    -------
+    (M,) tensor
+    """
+    V, grad_V = value_and_grad(value_net, x, create_graph=create_graph)
+    return instantaneous_advantage(V, grad_V, f, r, rho)
+
+
+# --------------------------------------------------------------------------------------------
+# The anchor (Section 3.4.2)
+# --------------------------------------------------------------------------------------------
+
+
+@torch.no_grad()
+def anchor_target(target_value_net, x_next, step_reward, dt, rho: float) -> torch.Tensor:
+    """The one-step return R_t = R + e^{-rho dt} V_target(x') (paper eq. anchor_loss), detached.
+
+    The paper writes the first term as r(x, u) dt, a left-point rule for the discounted reward
+    over the step, R = integral_0^dt e^{-rho s} r(x(s), u) ds, with an O(dt^2) error per step.
+    Summed over a horizon that is an O(dt) bias of the anchor's fixed point, and a bias that
+    the HJB residual, a continuous-time equation, does not share: the two terms would pull the
+    critic towards different values. The simulator returns R exactly, so pass R; r dt is the
+    paper's approximation of the same quantity.
+
+    Parameters
+    ----------
+    target_value_net : callable (M, n) -> (M,)
+        The target network (a soft-updated copy of the critic, rate tau).
+    x_next : (M, n)
+    step_reward : (M,)
+        The discounted reward over the step, R.
+    dt : (M,)
+    rho : float
+    """
+    return step_reward + torch.exp(-rho * dt) * target_value_net(x_next)
+
+
+# --------------------------------------------------------------------------------------------
+# Value Gradient Iteration (Section 3.3)
+# --------------------------------------------------------------------------------------------
+
+
+def vgi_target(value_net, one_step, reward_fn, x, u, dt, rho: float, x_next=None,
+               jacobian: str = "one_step", reward_sign: float = 1.0) -> torch.Tensor:
+    """The VGI target g = grad_x r(x, u) dt + e^{-rho dt} J' grad V(x') (paper eq. vgi_eq).
+
+    J = dx'/dx is the Jacobian of the one-step map x' = one_step(x, u, dt), so J = I + dt df/dx
+    to first order; the identity is what makes the target propagate the gradient (paper proof
+    of Theorem "Convergence of VGI", contraction modulus e^{-rho dt} ||J||). J' grad V(x') is a
+    vector-Jacobian product: one `torch.func.vjp` of the whole batch gives it for every sample
+    (one_step and reward_fn act on each row on its own), without forming J.
+
+    Parameters
+    ----------
+    value_net : callable (M, n) -> (M,)
+        The critic; g is a constant (no gradient flows into the critic or the models).
+    one_step : callable (x, u, dt) -> x'
+        The one-step map (learned `DynamicsModel.next_state` or `TrueModel.next_state`).
+    reward_fn : callable (x, u) -> (M,)
+        The reward rate model.
+    x : (M, n)
+    u : (M, m)
+    dt : (M,)
+    rho : float
+    x_next : (M, n), optional
+        The observed next states, where grad V is taken; by default the model's prediction.
+    jacobian : "one_step" or "rate"
+        "rate" uses the Jacobian of (x' - x)/dt (about df/dx, without the identity): the
+        published code's defect, for negative tests.
+    reward_sign : float
+        +1; -1 plants the wrong-sign reward gradient defect, for negative tests.
+
+    Returns
+    -------
+    (M, n) tensor, detached
+    """
+    if jacobian not in ("one_step", "rate"):
+        raise ValueError(f"jacobian must be 'one_step' or 'rate', got {jacobian!r}")
+    with torch.no_grad():
+        u, dt = u.detach(), dt.detach()
+        if jacobian == "one_step":
+            x_pred, pullback = vjp(lambda z: one_step(z, u, dt), x.detach())
+        else:
+            rate, pullback = vjp(lambda z: (one_step(z, u, dt) - z) / dt[:, None], x.detach())
+            x_pred = x + dt[:, None] * rate
+        where = x_pred if x_next is None else x_next.detach()
+        _, value_pullback = vjp(value_net, where)
+        (grad_V_next,) = value_pullback(torch.ones_like(dt))
+        _, reward_pullback = vjp(lambda z: reward_fn(z, u), x.detach())
+        (grad_r,) = reward_pullback(torch.ones_like(dt))
+        (propagated,) = pullback(grad_V_next)
+        return reward_sign * grad_r * dt[:, None] + torch.exp(-rho * dt)[:, None] * propagated
+
+
+# --------------------------------------------------------------------------------------------
+# The critic loss (paper eq. critic_loss)
+# --------------------------------------------------------------------------------------------
+
+
+def critic_loss(value_net, target_value_net, dynamics, reward_model, batch: dict, rho: float,
+                config: VIPConfig):
+    """L = L_res + lambda_anchor L_anchor + lambda_g L_vgi, scaled as config.loss_scale says.
+
+    Parameters
+    ----------
+    value_net, target_value_net : ValueNetwork
+    dynamics : object with rate(x, u, dt) and next_state(x, u, dt)
+    reward_model : object with reward(x, u)
+    batch : dict of tensors x, u, r, R, x_next, dt
+    rho : float
+    config : VIPConfig
+
+    Returns
+    -------
+    loss : scalar tensor
+    parts : dict of str -> float
+        The raw terms (res, anchor, vgi) and their scales (s_r, s_V, s_g).
+    """
+    x, u, r, R, x_next, dt = (batch[k] for k in ("x", "u", "r", "R", "x_next", "dt"))
+    V, grad_V = value_and_grad(value_net, x, create_graph=True)
+    with torch.no_grad():
+        f = dynamics.rate(x, u, torch.zeros_like(dt))
+    l_res = instantaneous_advantage(V, grad_V, f, r, rho).abs().mean()             # eq. res
+    R_t = anchor_target(target_value_net, x_next, R, dt, rho)
+    l_anchor = ((V - R_t) ** 2).mean()                                              # eq. anchor_loss
+    parts = {"res": l_res.item(), "anchor": l_anchor.item()}
+    tiny = torch.finfo(V.dtype).tiny
+    if config.loss_scale == "relative":
+        s_V2 = (R_t ** 2).mean().clamp_min(tiny)
+        s_r = (r.abs().mean() + rho * torch.sqrt(s_V2)).clamp_min(tiny)
+        loss = l_res / s_r + config.lambda_anchor * torch.sqrt(l_anchor / s_V2 + tiny)
+        parts.update(s_r=s_r.item(), s_V=math.sqrt(s_V2.item()))
+    else:
+        loss = l_res + config.lambda_anchor * l_anchor
+    if config.use_vgi:
+        g = vgi_target(value_net, dynamics.next_state, reward_model.reward, x, u, dt, rho,
+                       x_next=x_next, jacobian=config.vgi_jacobian,
+                       reward_sign=config.vgi_reward_sign)
+        l_vgi = ((grad_V - g) ** 2).sum(dim=1).mean()                   # eq. vgi_consistency_loss
+        parts["vgi"] = l_vgi.item()
+        if config.loss_scale == "relative":
+            s_g2 = (g ** 2).sum(dim=1).mean().clamp_min(tiny)
+            loss = loss + config.lambda_g * torch.sqrt(l_vgi / s_g2 + tiny)
+            parts["s_g"] = math.sqrt(s_g2.item())
+        else:
+            loss = loss + config.lambda_g * l_vgi
+    return loss, parts
+
+
+# --------------------------------------------------------------------------------------------
+# Policies (Section 3.2.2)
+# --------------------------------------------------------------------------------------------
+
+
+def exploration_std(config: VIPConfig, step: int) -> float:
+    """The policies' standard deviation at environment step `step` (fraction of u_max).
+
+    Constant, config.exploration_std, for the first config.exploration_steps steps (paper:
+    "the exploration schedule remains fixed" for 1000 steps), then an exponential decay with
+    time constant config.exploration_decay_steps towards config.exploration_std_final.
+    """
+    if step < config.exploration_steps:
+        return config.exploration_std
+    decay = math.exp(-(step - config.exploration_steps) / config.exploration_decay_steps)
+    return config.exploration_std_final + (config.exploration_std - config.exploration_std_final) * decay
+
+
+class GaussianActor(nn.Module):
+    """One agent's policy pi_i(u_i | o_i, dt) = N(mu_i(o_i, dt), sigma^2 I).
+
+    mu is FC 128 - FC 128 - FC 64 - FC a with ReLU (paper architecture table) on the
+    observation and dt / dt_scale, squashed by u_max tanh when the input is bounded. sigma is
+    state-independent and given by the caller (the exploration schedule).
+
+    Parameters
+    ----------
+    obs_dim, action_dim : int
+    u_max : array (action_dim,) or None
+    dt_scale : float
+        dt enters as dt / dt_scale (VIP uses the task's largest training dt): an O(1) input
+        that stays proportional to dt when the policy is run at other dt.
+    hidden : sequence of int
+    generator : torch.Generator, optional
+    device : optional
+    """
+
+    def __init__(self, obs_dim: int, action_dim: int, u_max=None, dt_scale: float = 1.0,
+                 hidden: Sequence[int] = (128, 128, 64), generator=None, device=None):
+        super().__init__()
+        self.net = mlp(obs_dim + 1, hidden, action_dim, "relu", generator, device)
+        self.dt_scale = float(dt_scale)
+        self.bounded = u_max is not None
+        if self.bounded:
+            self.register_buffer("u_max", torch.as_tensor(np.asarray(u_max, dtype=float),
+                                                          dtype=torch.get_default_dtype(),
+                                                          device=device))
+
+    def forward(self, obs, dt) -> torch.Tensor:
+        """The mean action mu(o, dt): (M, action_dim)."""
+        z = self.net(torch.cat([obs, (dt / self.dt_scale)[:, None]], dim=1))
+        return self.u_max * torch.tanh(z) if self.bounded else z
+
+    def log_prob(self, obs, dt, u, std) -> torch.Tensor:
+        """log pi(u | o, dt) for std (action_dim,): (M,)."""
+        mean = self(obs, dt)
+        z = (u - mean) / std
+        return (-0.5 * z ** 2 - torch.log(std) - 0.5 * math.log(2 * math.pi)).sum(dim=1)
+
+
+# --------------------------------------------------------------------------------------------
+# The algorithm
+# --------------------------------------------------------------------------------------------
+
+
+class VIP:
+    """VIP on a task: learned (or exact) models, an HJB critic with anchor and VGI, one
+    decentralised Gaussian actor per agent (Algorithm 1).
+
+    Parameters
+    ----------
+    task : Problem
+    config : VIPConfig, optional
+    seed : int
+        Seeds the one torch.Generator that all of VIP's randomness comes from (initial weights,
+        exploration noise, the actor update's samples).
+    device : str or torch.device
+
+    Attributes
+    ----------
+    name : "vip" or "vip-novgi"
+    device : torch.device
+    critic, critic_target : ValueNetwork
+    actors : nn.ModuleList of GaussianActor, one per agent
+    models : (dynamics, reward)
+        Objects with next_state(x, u, dt), rate(x, u, dt) and reward(x, u): the learned
+        DynamicsModel and RewardModel, or the task's TrueModel twice in oracle mode.
+    """
+
+    def __init__(self, task: Problem, config: VIPConfig | None = None, seed: int = 0,
+                 device="cpu"):
+        self.task = task
+        self.config = config = config if config is not None else VIPConfig()
+        self.name = config.variant
+        self.device = torch.device(device)
+        self.rho = float(task.rho)
+        self.dtype = torch.get_default_dtype()
+        n, m = task.state_dim, task.action_dim
+        self.generator = torch.Generator(device=self.device)
+        self.generator.manual_seed(int(seed))
+        g, dev = self.generator, self.device
+
+        self.critic = ValueNetwork(n, config.critic_hidden, config.activation, g, dev)
+        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+
+        self.observations = self._observation_indices(task, config.observation)
+        self._obs_index = [torch.tensor(o, device=dev) for o in self.observations]
+        self._act_index = [torch.tensor(a, device=dev) for a in task.agent_actions]
+        self.actors = nn.ModuleList(
+            GaussianActor(len(obs), len(acts), None if task.u_max is None else task.u_max[list(acts)],
+                          task.dt_range[1], config.actor_hidden, g, dev)
+            for obs, acts in zip(self.observations, task.agent_actions)
+        )
+        self.u_scale = torch.as_tensor(np.ones(m) if task.u_max is None else task.u_max,
+                                       dtype=self.dtype, device=dev)
+
+        if config.oracle:
+            true = TrueModel(task)
+            self.dynamics, self.reward_model = true, true
+            self._model_optim = {}
+        else:
+            self.dynamics = DynamicsModel(n, m, config.model_hidden, "relu", g, dev)
+            self.reward_model = RewardModel(n, m, config.model_hidden, "relu", g, dev)
+            self._model_optim = {
+                "dynamics": torch.optim.Adam(self.dynamics.parameters(), lr=config.lr_dynamics),
+                "reward": torch.optim.Adam(self.reward_model.parameters(), lr=config.lr_reward),
+            }
+        self.critic_optim = torch.optim.Adam(self.critic.parameters(), lr=config.lr_critic)
+        # One Adam over all actors: its steps are per parameter, so this is the same as one
+        # optimiser per agent on the sum of the agents' losses.
+        self.actor_optim = torch.optim.Adam(self.actors.parameters(), lr=config.lr_actor)
+        self.updates = 0
+        self.env_step = 0
+
+    # -- observation --------------------------------------------------------------------------
+    @staticmethod
+    def _observation_indices(task: Problem, observation: str) -> tuple[tuple[int, ...], ...]:
+        if observation == "full":
+            return tuple(tuple(range(task.state_dim)) for _ in range(task.n_agents))
+        local = getattr(task, "local_observations", None)
+        if local is None:
+            raise UserError(f"task {task.name!r} defines no local observations; "
+                            "use algo.observation = full")
+        return tuple(tuple(int(i) for i in idx) for idx in local)
+
+    def _tensor(self, v) -> torch.Tensor:
+        return torch.as_tensor(v, dtype=self.dtype, device=self.device)
+
+    def _mean_action(self, x, dt) -> torch.Tensor:
+        """The joint mean action (M, m), each agent's block in its input positions."""
+        u = x.new_zeros(x.shape[0], self.task.action_dim)
+        for actor, obs, acts in zip(self.actors, self._obs_index, self._act_index):
+            u = u.index_copy(1, acts, actor(x.index_select(1, obs), dt))
+        return u
+
+    def _std(self, step: int) -> torch.Tensor:
+        return exploration_std(self.config, step) * self.u_scale
+
+    # -- the interface ---------------------------------------------------------------------
+    @property
+    def models(self):
+        return self.dynamics, self.reward_model
+
+    def value(self, x) -> torch.Tensor:
+        """V(x): (M,), differentiable with respect to a tensor x that requires grad."""
+        return self.critic(self._tensor(x))
+
+    def value_grad(self, x) -> torch.Tensor:
+        """grad V(x): (M, n), detached."""
+        return value_and_grad(self.critic, self._tensor(x))[1]
+
+    @torch.no_grad()
+    def policy(self, x, dt) -> torch.Tensor:
+        """The deterministic joint action, the policies' means: (M, m)."""
+        return self._mean_action(self._tensor(x), self._tensor(dt))
+
+    @torch.no_grad()
+    def act(self, x, dt, step: int | None) -> torch.Tensor:
+        """The joint action at environment step `step`: (M, m), clipped to u_max.
+
+        Sampled from the policies with the exploration schedule's standard deviation at
+        `step`, which the next actor updates also use; step None gives the mean.
+        """
+        mean = self._mean_action(self._tensor(x), self._tensor(dt))
+        if step is None:
+            return self.task.clip_action(mean)
+        self.env_step = int(step)
+        noise = torch.randn(mean.shape, generator=self.generator, device=self.device,
+                            dtype=self.dtype)
+        return self.task.clip_action(mean + self._std(self.env_step) * noise)
+
+    def update(self, batch: dict) -> dict:
+        """One update of the models, the critic (and its target) and the actors, in
+        Algorithm 1's order, on a batch with keys x, u, r, R, x_next, dt.
+
+        Returns the losses and diagnostics as floats.
+        """
+        batch = {k: self._tensor(batch[k]) for k in ("x", "u", "r", "R", "x_next", "dt")}
+        out = self.update_models(batch)
+        out.update(self.update_critic(batch))
+        out.update(self.update_actor(batch))
+        self.updates += 1
+        return out
+
+    def update_models(self, batch: dict) -> dict:
+        """Fit the dynamics (paper eq. dyna) and reward (eq. reward) models: one step each.
+
+        The first batch sets the models' input and output standardisation.
+        """
+        if self.config.oracle:
+            return {}
+        x, u, r, x_next, dt = (batch[k] for k in ("x", "u", "r", "x_next", "dt"))
+        if not self.dynamics.fitted:
+            self.dynamics.fit_normalisation(x, u, dt, x_next)
+            self.reward_model.fit_normalisation(x, u, r)
+        losses = {"dynamics": self.dynamics.loss(x, u, dt, x_next),
+                  "reward": self.reward_model.loss(x, u, r)}
+        for key, loss in losses.items():
+            self._model_optim[key].zero_grad(set_to_none=True)
+            loss.backward()
+            self._model_optim[key].step()
+        return {f"model_{k}": v.item() for k, v in losses.items()}
+
+    def update_critic(self, batch: dict) -> dict:
+        """One critic step on eq. critic_loss, then the soft target update (rate tau)."""
+        loss, parts = critic_loss(self.critic, self.critic_target, self.dynamics,
+                                  self.reward_model, batch, self.rho, self.config)
+        self.critic_optim.zero_grad(set_to_none=True)
+        loss.backward()
+        self.critic_optim.step()
+        with torch.no_grad():
+            for p, q in zip(self.critic.parameters(), self.critic_target.parameters()):
+                q.lerp_(p, self.config.tau)
+        out = {f"critic_{k}": v for k, v in parts.items()}
+        out["critic"] = loss.item()
+        return out
+
+    def update_actor(self, batch: dict) -> dict:
+        """One step of every agent's eq. agent_i_loss at on-policy joint actions."""
+        x, dt = batch["x"], batch["dt"]
+        B = x.shape[0]
+        V, grad_V = value_and_grad(self.critic, x)
+        std = self._std(self.env_step)
+        mean = self._mean_action(x, dt)
+        with torch.no_grad():
+            u = mean + std * torch.randn(mean.shape, generator=self.generator,
+                                         device=self.device, dtype=self.dtype)
+            taken = self.task.clip_action(u)
+            # The joint action, then agent i's part replaced by its mean, for every i.
+            candidates = [taken]
+            for acts in self._act_index:
+                cf = taken.clone()
+                cf[:, acts] = self.task.clip_action(mean)[:, acts]
+                candidates.append(cf)
+            U = torch.cat(candidates)
+            X = x.repeat(len(candidates), 1)
+            f = self.dynamics.rate(X, U, X.new_zeros(X.shape[0]))
+            A = instantaneous_advantage(V.repeat(len(candidates)), grad_V.repeat(len(candidates), 1),
+                                        f, self.reward_model.reward(X, U), self.rho).view(-1, B)
+            adv = A[0] - A[1:]  # (n_agents, B)
+            adv = adv / adv.pow(2).mean(dim=1, keepdim=True).sqrt().clamp_min(1e-12)
+        loss = x.new_zeros(())
+        for i, (actor, obs, acts) in enumerate(zip(self.actors, self._obs_index,
+                                                   self._act_index)):
+            logp = actor.log_prob(x.index_select(1, obs), dt, u[:, acts], std[acts])
+            loss = loss - (adv[i] * logp).mean()                        # eq. agent_i_loss
+        self.actor_optim.zero_grad(set_to_none=True)
+        loss.backward()
+        self.actor_optim.step()
+        return {"actor": loss.item(), "advantage_mean": A[0].mean().item(),
+                "exploration_std": exploration_std(self.config, self.env_step)}
+
+    # -- persistence -------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        """Everything an exact resume needs, as tensors and plain python (weights_only-safe)."""
+        state = {
+            "critic": self.critic.state_dict(),
+            "critic_target": self.critic_target.state_dict(),
+            "actors": self.actors.state_dict(),
+            "critic_optim": self.critic_optim.state_dict(),
+            "actor_optim": self.actor_optim.state_dict(),
+            "updates": self.updates,
+            "env_step": self.env_step,
+            "generator": self.generator.get_state(),
+        }
+        if not self.config.oracle:
+            state["dynamics"] = self.dynamics.state_dict()
+            state["reward"] = self.reward_model.state_dict()
+            state["model_optim"] = {k: o.state_dict() for k, o in self._model_optim.items()}
+        return state
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore a `state_dict`; missing or ill-fitting entries raise KeyError/RuntimeError."""
+        self.critic.load_state_dict(state["critic"])
+        self.critic_target.load_state_dict(state["critic_target"])
+        self.actors.load_state_dict(state["actors"])
+        self.critic_optim.load_state_dict(state["critic_optim"])
+        self.actor_optim.load_state_dict(state["actor_optim"])
+        if not self.config.oracle:
+            self.dynamics.load_state_dict(state["dynamics"])
+            self.reward_model.load_state_dict(state["reward"])
+            for k, o in self._model_optim.items():
+                o.load_state_dict(state["model_optim"][k])
+        self.updates = int(state["updates"])
+        self.env_step = int(state["env_step"])
+        self.generator.set_state(state["generator"].cpu())

@@ -1,0 +1,465 @@
+"""hjbcheck.vip: every loss against a per-sample reference, the LQR fixed points, the interface."""
+
+import io
+import itertools
+import math
+
+import numpy as np
+import pytest
+import scipy.linalg
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from hjbcheck import tasks
+from hjbcheck.errors import UserError
+from hjbcheck.models import DynamicsModel, RewardModel, TrueModel, ValueNetwork
+from hjbcheck.vip import (
+    VIP,
+    GaussianActor,
+    VIPConfig,
+    anchor_target,
+    critic_loss,
+    exploration_std,
+    hjb_residual,
+    instantaneous_advantage,
+    value_and_grad,
+    vgi_target,
+)
+
+torch.set_num_threads(1)
+F64 = torch.float64
+
+
+def _generator(seed=0):
+    return torch.Generator().manual_seed(seed)
+
+
+def _lqr(task):
+    n = task.state_dim
+    P = scipy.linalg.solve_continuous_are(task.A - 0.5 * task.rho * np.eye(n), task.B, task.Q, task.R)
+    return P, np.linalg.solve(task.R, task.B.T @ P)
+
+
+class ExactValue(torch.nn.Module):
+    """V*(x) = -x'Px as a torch module."""
+
+    def __init__(self, P, dtype=F64):
+        super().__init__()
+        self.register_buffer("P", torch.as_tensor(P, dtype=dtype))
+
+    def forward(self, x):
+        return -((x @ self.P) * x).sum(dim=1)
+
+
+@pytest.fixture(scope="module")
+def oscillator():
+    return tasks.make("oscillator")
+
+
+def _random_batch(task, count, seed=0, dtype=F64):
+    rng = np.random.default_rng(seed)
+    x = task.sample_box(rng, count)
+    u = rng.uniform(-10, 10, (count, task.action_dim))
+    s = tasks.Simulator(task, seed=seed).step(x, u)
+    t = lambda a: torch.as_tensor(np.asarray(a), dtype=dtype)
+    return {"x": t(x), "u": t(u), "r": t(s.reward_rate), "R": t(s.discounted_reward), "x_next": t(s.x_next),
+            "dt": t(s.dt)}
+
+
+def _learned(task, seed=0, dtype=F64):
+    g = _generator(seed)
+    value = ValueNetwork(task.state_dim, (32, 32), "tanh", g).to(dtype)
+    dyn = DynamicsModel(task.state_dim, task.action_dim, (32, 32), "relu", g).to(dtype)
+    rew = RewardModel(task.state_dim, task.action_dim, (32, 32), "relu", g).to(dtype)
+    return value, dyn, rew
+
+
+def _grad(fn, x):
+    """Per-sample gradient of a scalar function of one state (the slow reference)."""
+    x = x.detach().clone().requires_grad_(True)
+    (g,) = torch.autograd.grad(fn(x), x)
+    return g
+
+
+# --------------------------------------------------------------------------------------------
+# The losses against per-sample references
+# --------------------------------------------------------------------------------------------
+
+
+def test_hjb_residual_matches_a_per_sample_loop(oscillator):
+    value, _dyn, _rew = _learned(oscillator)
+    b = _random_batch(oscillator, 32)
+    f = oscillator.dynamics(b["x"], b["u"])
+    res = hjb_residual(value, b["x"], f, b["r"], oscillator.rho)
+    for k in range(32):
+        gk = _grad(lambda z: value(z[None])[0], b["x"][k])
+        ref = -oscillator.rho * value(b["x"][k:k + 1])[0] + gk @ f[k] + b["r"][k]
+        assert torch.allclose(res[k], ref, rtol=1e-12, atol=1e-14)
+    # create_graph: the residual trains the weights, like the per-sample one does
+    res.abs().mean().backward()
+    batched = [p.grad.clone() for p in value.parameters()]
+    value.zero_grad()
+    total = 0
+    for k in range(32):
+        xk = b["x"][k:k + 1].clone().requires_grad_(True)
+        vk = value(xk)
+        (gk,) = torch.autograd.grad(vk.sum(), xk, create_graph=True)
+        total = total + (-oscillator.rho * vk[0] + gk[0] @ f[k] + b["r"][k]).abs() / 32
+    total.backward()
+    for p, ref in zip(value.parameters(), batched):
+        assert torch.allclose(p.grad, ref, rtol=1e-10, atol=1e-13)
+    assert not hjb_residual(value, b["x"], f, b["r"], oscillator.rho, create_graph=False).requires_grad
+
+
+def test_anchor_target_matches_its_formula(oscillator):
+    value, _, _ = _learned(oscillator)
+    b = _random_batch(oscillator, 16)
+    target = anchor_target(value, b["x_next"], b["R"], b["dt"], oscillator.rho)
+    for k in range(16):
+        ref = b["R"][k] + math.exp(-oscillator.rho * b["dt"][k].item()) * value(b["x_next"][k:k + 1])[0]
+        assert torch.allclose(target[k], ref.detach())
+    assert not target.requires_grad
+
+
+@pytest.mark.parametrize("jacobian", ["one_step", "rate"])
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+@pytest.mark.parametrize("observed_next", [True, False])
+def test_vgi_target_matches_a_per_sample_jacobian_loop(oscillator, jacobian, sign, observed_next):
+    value, dyn, rew = _learned(oscillator)
+    b = _random_batch(oscillator, 24)
+    dyn.fit_normalisation(b["x"], b["u"], b["dt"], b["x_next"])
+    rew.fit_normalisation(b["x"], b["u"], b["r"])
+    g = vgi_target(value, dyn.next_state, rew.reward, b["x"], b["u"], b["dt"], oscillator.rho,
+                   x_next=b["x_next"] if observed_next else None, jacobian=jacobian,
+                   reward_sign=sign)
+    assert g.shape == (24, 4) and not g.requires_grad
+    for k in range(24):
+        uk, dtk = b["u"][k:k + 1], b["dt"][k:k + 1]
+
+        def one_step(z, uk=uk, dtk=dtk):
+            return dyn.next_state(z[None], uk, dtk)[0]
+
+        J = torch.autograd.functional.jacobian(one_step, b["x"][k])
+        if jacobian == "rate":
+            J = (J - torch.eye(4, dtype=F64)) / dtk
+        x_next = b["x_next"][k] if observed_next else one_step(b["x"][k]).detach()
+        grad_v = _grad(lambda z: value(z[None])[0], x_next)
+        grad_r = _grad(lambda z, uk=uk: rew.reward(z[None], uk)[0], b["x"][k])
+        ref = sign * grad_r * dtk + torch.exp(-oscillator.rho * dtk) * (J.T @ grad_v)
+        assert torch.allclose(g[k], ref, rtol=1e-9, atol=1e-12)
+
+
+def test_critic_loss_matches_its_terms(oscillator):
+    value, dyn, rew = _learned(oscillator)
+    target, _, _ = _learned(oscillator, seed=1)
+    b = _random_batch(oscillator, 20)
+    dyn.fit_normalisation(b["x"], b["u"], b["dt"], b["x_next"])
+    rew.fit_normalisation(b["x"], b["u"], b["r"])
+    rho = oscillator.rho
+    for scale in ("relative", "paper"):
+        config = VIPConfig(loss_scale=scale, lambda_anchor=0.7, lambda_g=3.0)
+        loss, parts = critic_loss(value, target, dyn, rew, b, rho, config)
+        res, anc, vgi, r_abs, tv2, g2 = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+        g = vgi_target(value, dyn.next_state, rew.reward, b["x"], b["u"], b["dt"], rho,
+                       x_next=b["x_next"])
+        for k in range(20):
+            xk, uk = b["x"][k:k + 1], b["u"][k:k + 1]
+            vk, gk = value(xk)[0], _grad(lambda z: value(z[None])[0], b["x"][k])
+            fk = dyn.rate(xk, uk, torch.zeros(1, dtype=F64))[0]
+            res += abs((-rho * vk + gk @ fk + b["r"][k]).item()) / 20
+            tk = b["R"][k] + math.exp(-rho * b["dt"][k].item()) * target(b["x_next"][k:k + 1])[0]
+            anc += ((vk - tk) ** 2).item() / 20
+            vgi += ((gk - g[k]) ** 2).sum().item() / 20
+            r_abs += abs(b["r"][k].item()) / 20
+            tv2 += tk.item() ** 2 / 20
+            g2 += (g[k] ** 2).sum().item() / 20
+        assert parts["res"] == pytest.approx(res, rel=1e-9)
+        assert parts["anchor"] == pytest.approx(anc, rel=1e-9)
+        assert parts["vgi"] == pytest.approx(vgi, rel=1e-9)
+        if scale == "paper":
+            expected = res + 0.7 * anc + 3.0 * vgi
+        else:
+            s_r = r_abs + rho * math.sqrt(tv2)
+            expected = res / s_r + 0.7 * math.sqrt(anc / tv2) + 3.0 * math.sqrt(vgi / g2)
+        assert loss.item() == pytest.approx(expected, rel=1e-9)
+
+
+def test_novgi_computes_no_vgi_target(oscillator, monkeypatch):
+    from hjbcheck import vip
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("vip-novgi computed a VGI target")
+
+    monkeypatch.setattr(vip, "vgi_target", refuse)
+    value, dyn, rew = _learned(oscillator)
+    b = _random_batch(oscillator, 8)
+    _, parts = critic_loss(value, value, dyn, rew, b, oscillator.rho, VIPConfig(variant="vip-novgi"))
+    assert "vgi" not in parts
+    with pytest.raises(AssertionError, match="VGI"):
+        critic_loss(value, value, dyn, rew, b, oscillator.rho, VIPConfig())
+
+
+# --------------------------------------------------------------------------------------------
+# Fixed points with the exact model and the LQR value
+# --------------------------------------------------------------------------------------------
+
+
+def _lqr_states(task, count, seed):
+    P, K = _lqr(task)
+    rng = np.random.default_rng(seed)
+    x = torch.as_tensor(task.sample_box(rng, count), dtype=F64)
+    return P, K, x, x @ torch.as_tensor(-K.T)
+
+
+def _vgi_error(task, dt, jacobian="one_step", sign=1.0, seed=0):
+    P, _K, x, u = _lqr_states(task, 256, seed)
+    model = TrueModel(task)
+    dt = torch.full((256,), dt, dtype=F64)
+    g = vgi_target(ExactValue(P), model.next_state, model.reward, x, u, dt, task.rho,
+                   jacobian=jacobian, reward_sign=sign)
+    true = -2 * x @ torch.as_tensor(P)
+    return ((g - true).norm() / true.norm()).item()
+
+
+def test_vgi_target_of_the_exact_value_is_the_true_gradient_to_second_order(oscillator):
+    # The exact gradient is a fixed point of the VGI target up to O(dt^2) (left-point reward
+    # gradient, action held over the step): the error shrinks 4x when dt halves.
+    errors = [_vgi_error(oscillator, dt) for dt in (0.02, 0.01, 0.005)]
+    assert errors[1] < 3e-3
+    for coarse, fine in itertools.pairwise(errors):
+        assert 3.3 < coarse / fine < 4.7
+    # The planted defects do not have the true gradient as a fixed point.
+    assert _vgi_error(oscillator, 0.01, jacobian="rate") > 0.5
+    assert _vgi_error(oscillator, 0.01, sign=-1.0) > 0.05
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 10_000), n_agents=st.integers(2, 3), scale=st.floats(0.1, 3.0))
+def test_advantage_of_the_exact_value_is_zero_at_the_lqr_action_and_negative_elsewhere(
+        seed, n_agents, scale):
+    task = tasks.make("oscillator", n_agents=n_agents)
+    P, _K, x, u_star = _lqr_states(task, 32, seed)
+    model = TrueModel(task)
+    V, grad_V = value_and_grad(ExactValue(P), x)
+    a_star = instantaneous_advantage(V, grad_V, model.rate(x, u_star), model.reward(x, u_star), task.rho)
+    assert a_star.abs().max() < 1e-10 * (1 + V.abs().max())
+    du = scale * torch.as_tensor(np.random.default_rng(seed + 1).standard_normal(u_star.shape))
+    u = u_star + du
+    a = instantaneous_advantage(V, grad_V, model.rate(x, u), model.reward(x, u), task.rho)
+    # A(x, u) = -(u - u*)' R (u - u*) exactly
+    expected = -((du @ torch.as_tensor(task.R)) * du).sum(1)
+    assert torch.allclose(a, expected, rtol=1e-8, atol=1e-12)
+    assert (a < 0).all()
+
+
+# --------------------------------------------------------------------------------------------
+# Config, exploration, actors
+# --------------------------------------------------------------------------------------------
+
+
+def test_config_defaults_follow_the_paper_and_bad_values_are_user_errors():
+    c = VIPConfig()
+    assert (c.replay_size, c.tau, c.lr_actor, c.lr_critic, c.lr_dynamics, c.lr_reward,
+            c.exploration_steps) == (10_000, 0.001, 1e-4, 1e-3, 1e-3, 1e-3, 1000)
+    assert c.critic_hidden == (128, 128) and c.actor_hidden == (128, 128, 64)
+    assert c.activation == "tanh" and c.use_vgi and not VIPConfig(variant="vip-novgi").use_vgi
+    for bad in ({"variant": "vipp"}, {"tau": 0.0}, {"lr_critic": -1.0}, {"lambda_g": 0.0},
+                {"vgi_reward_sign": 0.5}, {"observation": "partial"}, {"batch_size": 0},
+                {"critic_hidden": ()}, {"loss_scale": "auto"}, {"exploration_steps": -1}):
+        with pytest.raises(UserError):
+            VIPConfig(**bad)
+
+
+def test_config_reads_from_a_dict_with_the_project_loader():
+    from hjbcheck.config import from_dict, to_dict
+
+    c = from_dict(VIPConfig, {"critic_hidden": [64, 64], "activation": "relu", "lambda_g": 300},
+                  "algo")
+    assert c.critic_hidden == (64, 64) and c.lambda_g == 300.0
+    assert from_dict(VIPConfig, to_dict(c), "algo") == c
+    with pytest.raises(UserError):
+        from_dict(VIPConfig, {"lambda_gg": 1.0}, "algo")
+
+
+def test_exploration_schedule_is_fixed_then_decays():
+    c = VIPConfig(exploration_steps=100, exploration_std=0.4, exploration_std_final=0.1,
+                  exploration_decay_steps=50.0)
+    assert exploration_std(c, 0) == exploration_std(c, 99) == 0.4
+    values = [exploration_std(c, s) for s in range(100, 1000, 25)]
+    assert all(a > b for a, b in itertools.pairwise(values))
+    assert exploration_std(c, 150) == pytest.approx(0.1 + 0.3 * math.exp(-1))
+    assert exploration_std(c, 10**6) == pytest.approx(0.1)
+
+
+def test_gaussian_actor_log_prob_and_squashing():
+    actor = GaussianActor(4, 2, u_max=np.array([10.0, 2.0]), dt_scale=0.1, hidden=(16, 16, 8),
+                          generator=_generator())
+    obs, dt = torch.randn(50, 4) * 100, torch.rand(50) * 0.1
+    mean = actor(obs, dt)
+    assert (mean.abs() <= torch.tensor([10.0, 2.0])).all()
+    u, std = torch.randn(50, 2), torch.tensor([0.5, 0.2])
+    ref = torch.distributions.Normal(mean, std).log_prob(u).sum(1)
+    assert torch.allclose(actor.log_prob(obs, dt, u, std), ref, atol=1e-5)
+
+
+# --------------------------------------------------------------------------------------------
+# The VIP interface
+# --------------------------------------------------------------------------------------------
+
+
+def _rollout_batch(task, agent, count=64, seed=0, step=0):
+    rng = np.random.default_rng(seed)
+    sim = tasks.Simulator(task, seed=seed)
+    x = task.sample_box(rng, count)
+    dt = sim.draw_dt(count)
+    u = agent.act(torch.as_tensor(x, dtype=torch.float32), torch.as_tensor(dt, dtype=torch.float32),
+                  step).numpy()
+    s = sim.step(x, u, dt)
+    t = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32)
+    return {"x": t(x), "u": t(u), "r": t(s.reward_rate), "R": t(s.discounted_reward),
+            "x_next": t(s.x_next), "dt": t(dt)}
+
+
+SMALL = {"critic_hidden": (32, 32), "model_hidden": (32, 32), "actor_hidden": (32, 32, 16)}
+
+
+@pytest.mark.parametrize("oracle", [False, True])
+def test_vip_interface_shapes_and_clipping(oscillator, oracle):
+    agent = VIP(oscillator, VIPConfig(oracle=oracle, **SMALL), seed=3)
+    assert agent.name == "vip" and agent.device == torch.device("cpu")
+    assert VIP(oscillator, VIPConfig(variant="vip-novgi", **SMALL)).name == "vip-novgi"
+    x, dt = torch.randn(10, 4) * 5, torch.full((10,), 0.05)
+    u = agent.act(x, dt, 0)
+    assert u.shape == (10, 2) and (u.abs() <= 10).all()
+    assert torch.equal(agent.act(x, dt, None), agent.policy(x, dt))
+    assert agent.value(x).shape == (10,) and agent.value_grad(x).shape == (10, 4)
+    dyn, rew = agent.models
+    assert dyn.next_state(x, u, dt).shape == (10, 4) and rew.reward(x, u).shape == (10,)
+    assert isinstance(dyn, TrueModel) == oracle
+    out = agent.update(_rollout_batch(oscillator, agent))
+    expected = {"critic", "critic_res", "critic_anchor", "critic_vgi", "actor"}
+    expected |= set() if oracle else {"model_dynamics", "model_reward"}
+    assert expected <= set(out) and all(math.isfinite(v) for v in out.values())
+
+
+def test_value_is_differentiable_for_the_audit(oscillator):
+    agent = VIP(oscillator, VIPConfig(**SMALL), seed=0)
+    x = torch.randn(5, 4, requires_grad=True)
+    (g,) = torch.autograd.grad(agent.value(x).sum(), x)
+    assert torch.allclose(g, agent.value_grad(x.detach()))
+
+
+def _params(agent):
+    nets = [agent.critic, agent.critic_target, agent.actors]
+    nets += [m for m in agent.models if isinstance(m, torch.nn.Module)]
+    return torch.cat([p.detach().flatten() for m in nets for p in m.parameters()])
+
+
+def test_same_seed_same_weights_and_updates(oscillator):
+    a, b = (VIP(oscillator, VIPConfig(**SMALL), seed=11) for _ in range(2))
+    c = VIP(oscillator, VIPConfig(**SMALL), seed=12)
+    assert torch.equal(_params(a), _params(b)) and not torch.equal(_params(a), _params(c))
+    for agent in (a, b):
+        for k in range(3):
+            agent.update(_rollout_batch(oscillator, agent, seed=k, step=k))
+    assert torch.equal(_params(a), _params(b))
+
+
+def _roundtrip(state):
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    buf.seek(0)
+    return torch.load(buf, weights_only=True)
+
+
+@pytest.mark.parametrize("oracle", [False, True])
+def test_state_dict_round_trip_and_resume_equals_an_uninterrupted_run(oscillator, oracle):
+    config = VIPConfig(oracle=oracle, **SMALL)
+    straight = VIP(oscillator, config, seed=5)
+    for k in range(3):
+        straight.update(_rollout_batch(oscillator, straight, seed=k, step=1000 + k))
+    saved = _roundtrip(straight.state_dict())
+    resumed = VIP(oscillator, config, seed=99)  # another seed: everything comes from the state
+    resumed.load_state_dict(saved)
+    x, dt = torch.randn(8, 4), torch.full((8,), 0.03)
+    assert torch.equal(resumed.value(x), straight.value(x))
+    assert torch.equal(resumed.policy(x, dt), straight.policy(x, dt))
+    assert torch.equal(_params(resumed), _params(straight))
+    for agent in (straight, resumed):
+        for k in range(3, 5):
+            agent.update(_rollout_batch(oscillator, agent, seed=k, step=1000 + k))
+    assert torch.equal(_params(resumed), _params(straight))
+    assert torch.equal(resumed.act(x, dt, 2000), straight.act(x, dt, 2000))
+
+
+def test_local_observations(oscillator):
+    chain = tasks.make("oscillator", n_agents=3)
+    agent = VIP(chain, VIPConfig(observation="local", **SMALL), seed=0)
+    assert agent.observations == ((0, 1, 2, 3), (0, 1, 2, 3, 4, 5), (2, 3, 4, 5))
+    assert agent.actors[0].net[0].in_features == 5  # 4 states + dt
+    x, dt = torch.randn(6, 6), torch.full((6,), 0.05)
+    u = agent.policy(x, dt)
+    x2 = x.clone()
+    x2[:, 4:] += 1.0  # agent 0 does not see agent 2
+    assert torch.equal(agent.policy(x2, dt)[:, 0], u[:, 0])
+    lq = tasks.make("linear_quadratic", A=[[0.0]], B=[[1.0]], Q=[[1.0]], R=[[1.0]], rho=0.5)
+    with pytest.raises(UserError, match="local observations"):
+        VIP(lq, VIPConfig(observation="local", **SMALL))
+
+
+# --------------------------------------------------------------------------------------------
+# Learning
+# --------------------------------------------------------------------------------------------
+
+
+def _lqr_data(task, episodes, seed=0):
+    _, K = _lqr(task)
+    sim = tasks.Simulator(task, seed=seed)
+    x = sim.reset(episodes)
+    rows = []
+    for _ in range(task.episode_steps):
+        u = task.clip_action(-x @ K.T)
+        s = sim.step(x, u)
+        rows.append((x, u, s.reward_rate, s.discounted_reward, s.x_next, s.dt))
+        x = s.x_next
+    keys = ("x", "u", "r", "R", "x_next", "dt")
+    return {k: torch.as_tensor(np.concatenate([row[i] for row in rows]), dtype=torch.float32)
+            for i, k in enumerate(keys)}
+
+
+def test_oracle_critic_updates_on_lqr_data_lower_the_gradient_error(oscillator):
+    P, _ = _lqr(oscillator)
+    data = _lqr_data(oscillator, 100)
+    probe = data["x"][::5]
+    true = -2 * probe @ torch.as_tensor(P, dtype=torch.float32)
+    agent = VIP(oscillator, VIPConfig(oracle=True), seed=0)
+
+    def error():
+        return ((agent.value_grad(probe) - true).norm() / true.norm()).item()
+
+    before = error()
+    g = _generator(0)
+    for _ in range(300):
+        idx = torch.randint(len(data["x"]), (256,), generator=g)
+        agent.update_critic({k: v[idx] for k, v in data.items()})
+    assert error() < 0.5 * before
+
+
+def test_actor_updates_with_the_exact_critic_move_the_policy_towards_lqr(oscillator):
+    P, K = _lqr(oscillator)
+    agent = VIP(oscillator, VIPConfig(oracle=True, lr_actor=1e-3, **SMALL), seed=0)
+    agent.critic = ExactValue(P, torch.float32)
+    rng = np.random.default_rng(0)
+    x = torch.as_tensor(oscillator.sample_box(rng, 512) * 0.5, dtype=torch.float32)
+    dt = torch.full((512,), 0.05)
+    u_star = oscillator.clip_action(x @ torch.as_tensor(-K.T, dtype=torch.float32))
+
+    def error():
+        return ((agent.policy(x, dt) - u_star).norm() / u_star.norm()).item()
+
+    before = error()
+    batch = {"x": x, "dt": dt}
+    for k in range(300):
+        agent.update_actor(batch)
+    assert error() < 0.5 * before
