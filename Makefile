@@ -5,6 +5,7 @@ PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 RUN_DIR ?= runs/oscillator-vip
+STEPS ?= 5000
 
 .PHONY: demo test test-slow bench venv clean
 
@@ -18,8 +19,10 @@ $(VENV)/.installed: pyproject.toml
 	$(BIN)/pip install -q -e '.[dev]'
 	touch $@
 
+# A second `make demo` (or one after an interruption) resumes the run from its checkpoint.
 demo: venv
-	$(BIN)/hjbcheck train oscillator --algo vip --seed 111 --out $(RUN_DIR)/run.pt
+	$(BIN)/hjbcheck train oscillator --algo vip --seed 111 --steps $(STEPS) --out $(RUN_DIR)/run.pt \
+		$$(test -f $(RUN_DIR)/run.pt && echo --resume)
 	$(BIN)/hjbcheck audit $(RUN_DIR)/run.pt
 
 test: venv
