@@ -17,16 +17,17 @@ true Jacobians and the CasADi trajectory optimisation all come from.
 from __future__ import annotations
 
 import functools
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
 __all__ = [
-    "ProblemError",
-    "Ops",
-    "ops_for",
-    "Problem",
     "LinearQuadraticProblem",
+    "Ops",
+    "Problem",
+    "ProblemError",
+    "ops_for",
 ]
 
 
@@ -119,7 +120,7 @@ class _CasadiOps(Ops):
         return self._ca.mtimes(x, self._ca.DM(np.asarray(c, dtype=float)))
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _ops(name: str) -> Ops:
     return {"numpy": _NumpyOps, "torch": _TorchOps, "casadi": _CasadiOps}[name]()
 

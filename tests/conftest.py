@@ -7,6 +7,6 @@ import os
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
-import torch  # noqa: E402  (after the environment above, so its thread pools read it)
+import torch
 
 torch.set_num_threads(1)

@@ -47,6 +47,13 @@ def from_params(params: dict) -> Problem:
 
 
 __all__ = [
-    "Problem", "ProblemError", "LinearQuadraticTask", "Oscillator", "Simulator", "Step",
-    "TASKS", "make", "from_params",
+    "TASKS",
+    "LinearQuadraticTask",
+    "Oscillator",
+    "Problem",
+    "ProblemError",
+    "Simulator",
+    "Step",
+    "from_params",
+    "make",
 ]
