@@ -33,23 +33,34 @@ through it) built from the online critic, as in the paper's eq. vgi_consistency_
 
 Loss scaling (config.loss_scale)
 --------------------------------
-The three terms have different units and, worse, different degrees: L_res is an L1 norm of a
-rate, L_anchor and L_vgi are squares of a value and of a gradient. On the oscillator |grad V|^2
-is ~1e-3 where |R| is ~0.1, so with the paper's form and lambda_g = 1 VGI does nothing, and the
-weight that makes it work (~300) is a property of the task's scales, not of the method. And a
-squared term's gradient shrinks with its error while the L1 term's does not, so even a
-well-chosen weight fades as training proceeds. With ``loss_scale = "relative"`` (default) each
-term is made a dimensionless relative error of degree one:
+The three terms differ in units and in degree: L_res is an L1 norm of a rate, L_anchor and
+L_vgi are squares of a value and of a gradient. In the paper's form the weights that work are
+properties of the task's scales (on the oscillator |grad V|^2 ~ 1e-3 against |R| ~ 0.1, so
+lambda_g = 1 barely acts and ~300 is needed), and a squared term's pull on the weights shrinks
+with its error while the L1 term's does not. With ``loss_scale = "relative"`` (default) every
+term is a dimensionless relative error:
 
-    L = L_res / s_r  +  lambda_anchor sqrt(L_anchor / s_V^2)  +  lambda_g sqrt(L_vgi / s_g^2)
+    L = L_res / s_r  +  lambda_anchor L_anchor / s_V^2  +  lambda_g sqrt(L_vgi / s_g^2)
 
-with s_V^2 = mean R_t^2, s_r = mean |r| + rho s_V (the sizes of the terms that the residual
-balances; the second keeps s_r > 0 on a batch where r = 0) and s_g^2 = mean ||g||^2, all over
-the batch and without gradient. Each term's gradient then has a
-size set by the network, not by the task's units or by how far that term has converged, and
-the unit weights are the balanced setting the paper recommends ("all loss terms properly
-balanced"). ``loss_scale = "paper"`` is eq. critic_loss as written,
-L = L_res + lambda_anchor L_anchor + lambda_g L_vgi.
+with s_V^2 = mean R_t^2, s_r = mean |r| + rho s_V (the sizes of the terms the residual
+balances; the second keeps s_r > 0 on a batch where r = 0) and s_g^2 = mean ||g||^2, over the
+batch and without gradient.
+
+- VGI is of degree one, like the residual: its pull has a size set by the network, not by the
+  gradient's units or by how far it has converged, so it keeps pinning the direction of grad V
+  that the residual leaves free (the residual constrains grad V' f only) down to small errors.
+  lambda_g = 1 balances it against the residual.
+- The anchor is of degree two, a tie-breaker that fades as it converges, with
+  lambda_anchor = 0.01. When the target network is current its error is about dt times the
+  residual, so it adds little that the residual lacks beyond the value level; but the target
+  trails the critic by ~1/tau = 1000 updates, and a strong pull towards a stale target holds the
+  critic back (weight 1 on the relative squared error, or any degree-one anchor, left 35-70%
+  value error where 0.01 reached a few per cent).
+
+benchmarks/bench_vip_loss_scale.py measures the choice (critic alone, exact model, the LQR
+policy on the paper's data; benchmarks/RESULTS.md, section "VIP critic loss scaling").
+``loss_scale = "paper"`` is eq. critic_loss as written, L = L_res + lambda_anchor L_anchor +
+lambda_g L_vgi; set lambda_anchor = lambda_g = 1 for the paper's balanced weights.
 
 The actor (Section 3.2.2)
 -------------------------
@@ -114,15 +125,17 @@ class VIPConfig:
     """"vip": the full critic loss; "vip-novgi": the ablation without VGI (no VGI target is
     computed at all, whatever lambda_g says)."""
 
-    lambda_anchor: float = 1.0
-    """Weight of the TD anchor loss (paper eq. critic_loss)."""
+    lambda_anchor: float = 0.01
+    """Weight of the TD anchor loss (paper eq. critic_loss). The default is for
+    loss_scale "relative" (a weak tie-breaker, see the module docstring); the paper's balanced
+    setting with loss_scale "paper" is 1."""
 
     lambda_g: float = 1.0
     """Weight of the VGI consistency loss (paper eq. critic_loss); > 0 for variant "vip"."""
 
     loss_scale: Literal["relative", "paper"] = "relative"
-    """"relative": each critic term a dimensionless relative error of degree one (see the
-    module docstring); "paper": eq. critic_loss as written."""
+    """"relative": each critic term a dimensionless relative error (see the module docstring);
+    "paper": eq. critic_loss as written."""
 
     activation: Literal["tanh", "relu"] = "tanh"
     """Activation of the value network (the paper uses tanh; its ablation compares ReLU)."""
@@ -410,7 +423,7 @@ def critic_loss(value_net, target_value_net, dynamics, reward_model, batch: dict
     if config.loss_scale == "relative":
         s_V2 = (R_t ** 2).mean().clamp_min(tiny)
         s_r = (r.abs().mean() + rho * torch.sqrt(s_V2)).clamp_min(tiny)
-        loss = l_res / s_r + config.lambda_anchor * torch.sqrt(l_anchor / s_V2 + tiny)
+        loss = l_res / s_r + config.lambda_anchor * l_anchor / s_V2
         parts.update(s_r=s_r.item(), s_V=math.sqrt(s_V2.item()))
     else:
         loss = l_res + config.lambda_anchor * l_anchor

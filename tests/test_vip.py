@@ -181,7 +181,7 @@ def test_critic_loss_matches_its_terms(oscillator):
             expected = res + 0.7 * anc + 3.0 * vgi
         else:
             s_r = r_abs + rho * math.sqrt(tv2)
-            expected = res / s_r + 0.7 * math.sqrt(anc / tv2) + 3.0 * math.sqrt(vgi / g2)
+            expected = res / s_r + 0.7 * anc / tv2 + 3.0 * math.sqrt(vgi / g2)
         assert loss.item() == pytest.approx(expected, rel=1e-9)
 
 
