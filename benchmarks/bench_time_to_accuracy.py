@@ -125,8 +125,13 @@ def lqr_rollout_states(task, solution, seed: int, count: int) -> np.ndarray:
 
 
 def supervised_fit(task, solution, probe: LQRProbe, sampler, seed: int, budget_s: float,
-                   eval_every: int) -> Progress:
-    """Fit VIP's value network to V* and grad V* on batches from `sampler()` (numpy (B, n))."""
+                   eval_every: int, box_states: np.ndarray | None = None
+                   ) -> tuple[Progress, Progress | None]:
+    """Fit VIP's value network to V* and grad V* on batches from `sampler()` (numpy (B, n)).
+
+    Returns the progress on the probe states and, when `box_states` are given, the same
+    gradient error on them (against the unconstrained -2Px: DESIGN.md's measure).
+    """
     cfg = VIPConfig()
     generator = torch.Generator().manual_seed(seed)
     net = ValueNetwork(task.state_dim, cfg.critic_hidden, cfg.activation, generator)
@@ -134,7 +139,19 @@ def supervised_fit(task, solution, probe: LQRProbe, sampler, seed: int, budget_s
     P = torch.as_tensor(solution.P, dtype=torch.get_default_dtype())
     critic = _FittedCritic(net)
     progress = Progress()
-    progress.record(probe.errors(critic)["grad_rel_l2_lqr"], 0.0, 0)
+    on_box = None if box_states is None else Progress()
+    if on_box is not None:
+        box_x = torch.as_tensor(box_states, dtype=P.dtype)
+        box_grad = solution.grad(box_states)
+
+    def evaluate(elapsed, count):
+        progress.record(probe.errors(critic)["grad_rel_l2_lqr"], elapsed, count)
+        if on_box is not None:
+            g = critic.value_grad(box_x).double().numpy()
+            on_box.record(float(np.linalg.norm(g - box_grad) / np.linalg.norm(box_grad)),
+                          elapsed, count)
+
+    evaluate(0.0, 0)
     while not progress.done and progress.time_s < budget_s:
         t0 = time.perf_counter()
         for _ in range(eval_every):
@@ -147,10 +164,8 @@ def supervised_fit(task, solution, probe: LQRProbe, sampler, seed: int, budget_s
             optim.zero_grad(set_to_none=True)
             loss.backward()
             optim.step()
-        elapsed = progress.time_s + time.perf_counter() - t0
-        progress.record(probe.errors(critic)["grad_rel_l2_lqr"], elapsed,
-                        progress.count + eval_every)
-    return progress
+        evaluate(progress.time_s + time.perf_counter() - t0, progress.count + eval_every)
+    return progress, on_box
 
 
 def vip_run(task, overrides: dict, seed: int, budget_s: float, steps_max: int, eval_every: int,
@@ -232,8 +247,8 @@ def main(argv=None) -> int:
           f"(bound valid on {validity.valid.mean():.1%} of the trajectories; largest |u| "
           f"{validity.max_abs_u.max():.2f} <= u_max {task.u_max.max():g})", flush=True)
 
-    box_grad = solution.grad(task.sample_box(np.random.default_rng(0), 4096))
-    scales = (_rms(probe.grad), _rms(box_grad))
+    box_states = task.sample_box(np.random.default_rng(0), 4096)
+    scales = (_rms(probe.grad), _rms(solution.grad(box_states)))
     rng = np.random.default_rng(args.seed)
     pool = lqr_rollout_states(task, solution, args.seed, VIPConfig().replay_size)
     samplers = {
@@ -241,10 +256,12 @@ def main(argv=None) -> int:
         f"LQR rollouts from the initial distribution ({len(pool)} states)":
             lambda: pool[rng.integers(len(pool), size=FIT_BATCH)],
     }
-    fits = {}
-    for label, sampler in samplers.items():
-        fits[label] = supervised_fit(task, solution, probe, sampler, args.seed, args.budget_s,
-                                     args.fit_eval_every)
+    fits, box_eval = {}, None
+    for i, (label, sampler) in enumerate(samplers.items()):
+        fits[label], on_box = supervised_fit(
+            task, solution, probe, sampler, args.seed, args.budget_s, args.fit_eval_every,
+            box_states=box_states if i == 0 else None)
+        box_eval = box_eval or on_box
         print(f"fit on {label}: " + ", ".join(
             f"{lv:.0%} {_time_cell(fits[label], lv, 'updates')}" for lv in THRESHOLDS), flush=True)
 
@@ -260,7 +277,7 @@ def main(argv=None) -> int:
 
     command = ".venv/bin/python benchmarks/bench_time_to_accuracy.py " + \
         shlex.join(argv if argv is not None else sys.argv[1:])
-    text = _section(command.strip(), args, load, probe, scales, fits, vips,
+    text = _section(command.strip(), args, load, probe, scales, fits, box_eval, vips,
                     time.perf_counter() - wall0)
     print(text)
     if not args.no_write:
@@ -272,7 +289,7 @@ def _rms(grad: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.sum(grad ** 2, axis=1))))
 
 
-def _section(command, args, load, probe, scales, fits, vips, wall) -> str:
+def _section(command, args, load, probe, scales, fits, box_eval, vips, wall) -> str:
     heads = " | ".join(f"{lv:.0%}" for lv in THRESHOLDS)
     lines = [
         f"## {SECTION}", "",
@@ -302,6 +319,9 @@ def _section(command, args, load, probe, scales, fits, vips, wall) -> str:
     for label, p in fits.items():
         cells = " | ".join(_time_cell(p, lv, "updates") for lv in THRESHOLDS)
         lines.append(f"| fit, {label} | {cells} | {p.best[0]:.4f} |")
+    cells = " | ".join(_time_cell(box_eval, lv, "updates") for lv in THRESHOLDS)
+    lines.append(f"| fit on the box, error on 4096 box states (DESIGN.md's measure; not the "
+                 f"evaluation set) | {cells} | {box_eval.best[0]:.4f} |")
     for label, (p, _) in vips.items():
         cells = " | ".join(_time_cell(p, lv, "steps") for lv in THRESHOLDS)
         lines.append(f"| VIP {label} | {cells} | {p.best[0]:.4f} (step {p.best[1]}) |")
