@@ -54,11 +54,15 @@ batch and without gradient.
   lambda_anchor = 0.01. When the target network is current its error is about dt times the
   residual, so it adds little that the residual lacks beyond the value level; but the target
   trails the critic by ~1/tau = 1000 updates, and a strong pull towards a stale target holds the
-  critic back (weight 1 on the relative squared error, or any degree-one anchor, left 35-70%
-  value error where 0.01 reached a few per cent).
+  critic back.
 
-benchmarks/bench_vip_loss_scale.py measures the choice (critic alone, exact model, the LQR
-policy on the paper's data; benchmarks/RESULTS.md, section "VIP critic loss scaling").
+benchmarks/bench_vip_loss_scale.py measures the choice (benchmarks/RESULTS.md, section "VIP
+critic loss scaling"): the critic alone with the exact model, evaluating the LQR policy on the
+paper's oscillator data, after 8000 updates (mean of 2 seeds, errors of grad V / V): relative
+defaults 11.6% / 6.7%; paper form with lambda_g = 1 20.9% / 11.3%, with the tuned
+lambda_g = 300 13.1% / 26.1%; relative with lambda_anchor = 1 12.2% / 54%; without VGI ~30% /
+3.5% (one direction of grad V is left free). VGI's own fixed point is 9.6% from the exact
+gradient there (O(dt), the action being held over each step).
 ``loss_scale = "paper"`` is eq. critic_loss as written, L = L_res + lambda_anchor L_anchor +
 lambda_g L_vgi; set lambda_anchor = lambda_g = 1 for the paper's balanced weights.
 
