@@ -83,6 +83,13 @@ subtracted term does not depend on u_i, so the expected gradient is unchanged
 (E[grad log pi_i] = 0), but it removes the state-to-state spread of A (the -rho V term, the
 critic's error and the other agents' noise), which is far larger than the part that u_i
 changes.
+
+The policies start with a near-zero mean (last layer scaled by 0.01). With PyTorch's default
+initialisation a policy starts as a random force of a few tenths of u_max, and an actor that
+learns from a still untrained critic saturates (on the oscillator R = 0.001, so a gradient error
+of 0.01 moves the Hamiltonian's maximiser by 5): in a default oscillator run (seed 111) the
+returns fell to -11 within 400 steps and the replay buffer kept those states; with the
+near-zero start the worst logged return was -0.48 and it reached -0.11 by step 800.
 """
 
 from __future__ import annotations
@@ -349,6 +356,11 @@ def vgi_target(value_net, one_step, reward_fn, x, u, dt, rho: float, x_next=None
     vector-Jacobian product: one `torch.func.vjp` of the whole batch gives it for every sample
     (one_step and reward_fn act on each row on its own), without forming J.
 
+    With the exact model and the exact value the target misses grad V by O(dt^2) per step (the
+    action is held over the step and the reward enters by the left-point rule), so the fixed
+    point of the iteration along a trajectory is O(dt) from grad V: 4% at dt = 0.05 and 9% at
+    dt = 0.1 on the oscillator's LQR trajectories. That bounds what VGI alone can pin.
+
     Parameters
     ----------
     value_net : callable (M, n) -> (M,)
@@ -487,6 +499,11 @@ class GaussianActor(nn.Module):
                  hidden: Sequence[int] = (128, 128, 64), generator=None, device=None):
         super().__init__()
         self.net = mlp(obs_dim + 1, hidden, action_dim, "relu", generator, device)
+        # A near-zero initial mean: early rollouts explore around the uncontrolled system
+        # instead of along a random constant force of a few u_max tenths.
+        with torch.no_grad():
+            self.net[-1].weight.mul_(0.01)
+            self.net[-1].bias.zero_()
         self.dt_scale = float(dt_scale)
         self.bounded = u_max is not None
         if self.bounded:

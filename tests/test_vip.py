@@ -295,12 +295,15 @@ def test_exploration_schedule_is_fixed_then_decays():
 def test_gaussian_actor_log_prob_and_squashing():
     actor = GaussianActor(4, 2, u_max=np.array([10.0, 2.0]), dt_scale=0.1, hidden=(16, 16, 8),
                           generator=_generator())
-    obs, dt = torch.randn(50, 4) * 100, torch.rand(50) * 0.1
-    mean = actor(obs, dt)
-    assert (mean.abs() <= torch.tensor([10.0, 2.0])).all()
+    obs, dt = torch.randn(50, 4), torch.rand(50) * 0.1
+    assert actor(obs, dt).abs().max() < 0.05 * 2.0  # near-zero initial mean
+    with torch.no_grad():
+        actor.net[-1].weight.mul_(1e4)
+    mean = actor(obs * 100, dt)
+    assert (mean.abs() <= torch.tensor([10.0, 2.0])).all() and mean.abs().max() > 1.0
     u, std = torch.randn(50, 2), torch.tensor([0.5, 0.2])
     ref = torch.distributions.Normal(mean, std).log_prob(u).sum(1)
-    assert torch.allclose(actor.log_prob(obs, dt, u, std), ref, atol=1e-5)
+    assert torch.allclose(actor.log_prob(obs * 100, dt, u, std), ref, atol=1e-5)
 
 
 # --------------------------------------------------------------------------------------------
