@@ -325,8 +325,10 @@ def anchor_target(target_value_net, x_next, step_reward, dt, rho: float) -> torc
     over the step, R = integral_0^dt e^{-rho s} r(x(s), u) ds, with an O(dt^2) error per step.
     Summed over a horizon that is an O(dt) bias of the anchor's fixed point, and a bias that
     the HJB residual, a continuous-time equation, does not share: the two terms would pull the
-    critic towards different values. The simulator returns R exactly, so pass R; r dt is the
-    paper's approximation of the same quantity.
+    critic towards different values. On the oscillator's LQR trajectories (dt from [0.01, 0.1])
+    the discounted return built from r dt is 10% off the exact one (16% at a fixed dt = 0.1),
+    while the exact return of the held-action policy is within 0.7% of V*. The simulator
+    returns R exactly, so pass R; r dt is the paper's approximation of the same quantity.
 
     Parameters
     ----------
@@ -358,8 +360,9 @@ def vgi_target(value_net, one_step, reward_fn, x, u, dt, rho: float, x_next=None
 
     With the exact model and the exact value the target misses grad V by O(dt^2) per step (the
     action is held over the step and the reward enters by the left-point rule), so the fixed
-    point of the iteration along a trajectory is O(dt) from grad V: 4% at dt = 0.05 and 9% at
-    dt = 0.1 on the oscillator's LQR trajectories. That bounds what VGI alone can pin.
+    point of the iteration along a trajectory is O(dt) from grad V: at the initial states of
+    the oscillator's LQR trajectories 4% at dt = 0.05 and 9% at dt = 0.1. That bounds what VGI
+    alone can pin.
 
     Parameters
     ----------
