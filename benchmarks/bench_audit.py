@@ -12,28 +12,16 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import re
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-from hjbcheck.io import write_text
+from results import RESULTS, write_section
 
-RESULTS = Path(__file__).with_name("RESULTS.md")
 SECTION = "Audit"
 
-
-def write_section(text: str) -> None:
-    """Replace (or append) this benchmark's section of RESULTS.md, leaving the others alone."""
-    old = RESULTS.read_text() if RESULTS.exists() else "# Benchmark results\n"
-    pattern = re.compile(rf"^## {re.escape(SECTION)}\n.*?(?=^## |\Z)", re.MULTILINE | re.DOTALL)
-    if pattern.search(old):
-        new = pattern.sub(lambda _: text, old, count=1)
-    else:
-        new = old.rstrip("\n") + "\n\n" + text
-    write_text(RESULTS, new)
 
 
 def _hjbcheck(*args) -> tuple[float, subprocess.CompletedProcess]:
@@ -113,7 +101,7 @@ def main(argv=None) -> int:
     ]
     text = "\n".join(lines)
     print(text)
-    write_section(text)
+    write_section(SECTION, text)
     print(f"wrote section {SECTION!r} of {RESULTS}")
     return 0
 

@@ -15,21 +15,18 @@ are small, and on the shared machine extra BLAS threads only wait for each other
 from __future__ import annotations
 
 import argparse
-import re
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import scipy.linalg
+from results import RESULTS, write_section
 from threadpoolctl import threadpool_limits
 
 from analytic import lqr
-from hjbcheck.io import write_text
 from hjbcheck.tasks import make
 
 SECTION = "LQR scaling"
-RESULTS = Path(__file__).with_name("RESULTS.md")
 AGENTS = (2, 4, 8, 16, 32)
 
 
@@ -77,16 +74,6 @@ def measure(n_agents: int, states: int, seed: int) -> dict:
         "box": _bound_row(sol, task.sample_box(rng, states), task.u_max),
     }
 
-
-def write_section(text: str) -> None:
-    """Replace (or append) this benchmark's section of RESULTS.md, leaving the others alone."""
-    old = RESULTS.read_text() if RESULTS.exists() else "# Benchmark results\n"
-    pattern = re.compile(rf"^## {re.escape(SECTION)}\n.*?(?=^## |\Z)", re.MULTILINE | re.DOTALL)
-    if pattern.search(old):
-        new = pattern.sub(lambda _: text, old, count=1)
-    else:
-        new = old.rstrip("\n") + "\n\n" + text
-    write_text(RESULTS, new)
 
 
 def main(argv=None) -> int:
@@ -147,7 +134,7 @@ def main(argv=None) -> int:
     text = "\n".join(lines) + "\n"
     print()
     print(text)
-    write_section(text)
+    write_section(SECTION, text)
     print(f"wrote section {SECTION!r} of {RESULTS}")
     return 0
 

@@ -23,20 +23,17 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 import argparse
-import re
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import scipy.linalg
+from results import RESULTS, write_section
 
 from analytic import trajopt
-from hjbcheck.io import write_text
 from hjbcheck.tasks import make
 
 SECTION = "Trajectory optimisation"
-RESULTS = Path(__file__).with_name("RESULTS.md")
 
 
 def exact_lqr(p):
@@ -186,16 +183,6 @@ def scaling(args, lines):
     ]
 
 
-def write_section(text: str) -> None:
-    """Replace (or append) this benchmark's section of RESULTS.md, leaving the others alone."""
-    old = RESULTS.read_text() if RESULTS.exists() else "# Benchmark results\n"
-    pattern = re.compile(rf"^## {re.escape(SECTION)}\n.*?(?=^## |\Z)", re.MULTILINE | re.DOTALL)
-    if pattern.search(old):
-        new = pattern.sub(lambda _: text, old, count=1)
-    else:
-        new = old.rstrip("\n") + "\n\n" + text
-    write_text(RESULTS, new)
-
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -222,7 +209,7 @@ def main(argv=None) -> int:
         part(args, lines)
         print("\n".join(lines[start:]), flush=True)
     text = "\n".join(lines).rstrip("\n") + "\n\n"
-    write_section(text)
+    write_section(SECTION, text)
     print(f"wrote section {SECTION!r} of {RESULTS}")
     return 0
 

@@ -19,21 +19,18 @@ checks that the fast and slow results agree, prints a table and writes it as the
 from __future__ import annotations
 
 import argparse
-import re
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
+from results import RESULTS, write_section
 from torch.func import jacrev, vmap
 
 from hjbcheck import tasks
-from hjbcheck.io import write_text
 from hjbcheck.models import DynamicsModel, RewardModel, ValueNetwork
 from hjbcheck.vip import hjb_residual, vgi_target
 
 SECTION = "Batched VGI target and HJB residual"
-RESULTS = Path(__file__).with_name("RESULTS.md")
 
 
 def _timed(fn, min_time=0.3, max_repeats=30):
@@ -186,16 +183,6 @@ def report(result: dict, command: str) -> str:
     return "\n".join(lines)
 
 
-def write_section(text: str) -> None:
-    """Replace (or append) this benchmark's section of RESULTS.md, leaving the others alone."""
-    old = RESULTS.read_text() if RESULTS.exists() else "# Benchmark results\n"
-    pattern = re.compile(rf"^## {re.escape(SECTION)}\n.*?(?=^## |\Z)", re.MULTILINE | re.DOTALL)
-    if pattern.search(old):
-        new = pattern.sub(lambda _: text, old, count=1)
-    else:
-        new = old.rstrip("\n") + "\n\n" + text
-    write_text(RESULTS, new)
-
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -209,7 +196,7 @@ def main(argv=None) -> int:
         command += f" --batch {args.batch} --threads {args.threads} --seed {args.seed}"
     text = report(result, command)
     print(text)
-    write_section(text)
+    write_section(SECTION, text)
     print(f"wrote section {SECTION!r} of {RESULTS}")
     return 0
 

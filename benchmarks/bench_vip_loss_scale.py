@@ -18,22 +18,19 @@ Prints a table and writes it as the section "VIP critic loss scaling" of benchma
 from __future__ import annotations
 
 import argparse
-import re
 import time
 from concurrent.futures import ProcessPoolExecutor
-from pathlib import Path
 
 import numpy as np
 import torch
+from results import RESULTS, write_section
 
 from analytic import lqr
 from hjbcheck import tasks
-from hjbcheck.io import write_text
 from hjbcheck.models import TrueModel
 from hjbcheck.vip import VIP, VIPConfig, vgi_target
 
 SECTION = "VIP critic loss scaling"
-RESULTS = Path(__file__).with_name("RESULTS.md")
 EPISODES = 400
 
 # label -> VIPConfig keyword arguments (all with oracle=True)
@@ -159,16 +156,6 @@ def report(out: dict, command: str) -> str:
     return "\n".join(lines)
 
 
-def write_section(text: str) -> None:
-    """Replace (or append) this benchmark's section of RESULTS.md, leaving the others alone."""
-    old = RESULTS.read_text() if RESULTS.exists() else "# Benchmark results\n"
-    pattern = re.compile(rf"^## {re.escape(SECTION)}\n.*?(?=^## |\Z)", re.MULTILINE | re.DOTALL)
-    if pattern.search(old):
-        new = pattern.sub(lambda _: text, old, count=1)
-    else:
-        new = old.rstrip("\n") + "\n\n" + text
-    write_text(RESULTS, new)
-
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -182,7 +169,7 @@ def main(argv=None) -> int:
         command += f" --updates {args.updates} --seeds {args.seeds}"
     text = report(out, command)
     print(text)
-    write_section(text)
+    write_section(SECTION, text)
     print(f"wrote section {SECTION!r} of {RESULTS}")
     return 0
 
