@@ -36,6 +36,7 @@ import math
 import os
 import re
 import shlex
+import subprocess
 import sys
 import tempfile
 import time
@@ -64,6 +65,21 @@ VIP_CONFIGS = {
     "default": {},
     "oracle (algo.oracle = true: the exact model, no model learning)": {"oracle": True},
 }
+
+
+def code_version() -> str:
+    """The commit the benchmark ran on, and whether the package sources differed from it."""
+    root = Path(__file__).resolve().parent.parent
+
+    def git(*args):
+        return subprocess.run(["git", *args], cwd=root, capture_output=True, text=True,
+                              check=False).stdout
+
+    head = git("rev-parse", "--short", "HEAD").strip() or "unknown"
+    dirty = git("status", "--porcelain", "--", "hjbcheck", "analytic")
+    changed = sorted({line[3:] for line in dirty.splitlines() if line.strip()})
+    return f"commit {head}" + (f", with uncommitted changes to {', '.join(changed)}"
+                               if changed else ", package sources as committed")
 
 
 def write_section(text: str) -> None:
@@ -304,6 +320,7 @@ def _section(command, args, load, probe, scales, fits, box_eval, vips, wall) -> 
         f"average {load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f} (1 / 5 / 15 min) at the start; "
         f"whole benchmark {wall:.0f} s. Budget per method {args.budget_s:g} s of training "
         f"time, VIP at most {args.steps_max} environment steps, seed {args.seed}."), "",
+        f"Code: {code_version()}.", "",
         ("Supervised fit: VIP's value network (128-128 tanh, same init code), Adam "
         f"{VIPConfig().lr_critic:g}, batch {FIT_BATCH}, loss mean (V - V*)^2 / mean V*^2 + "
         "mean |grad V - grad V*|^2 / mean |grad V*|^2 on the exact LQR labels (on the box the "

@@ -15,7 +15,8 @@ ground truth LQR where the bound is inactive, trajectory optimisation where it i
 
 Targets (issue 3): gradient error <= 5 %, value error <= 5 %, return within 2 % of the LQR
 return. Runs already complete in OUT_DIR are audited without training again; a run file with
-fewer steps (an interrupted run) is resumed. Runs can train in parallel (--jobs); the audits
+fewer steps (an interrupted run) is resumed; one trained with other settings than the defaults
+is refused (runs are matched by settings, not by code: use a fresh OUT_DIR after a change). Runs can train in parallel (--jobs); the audits
 run one after the other.
 
 Prints the table and writes the section "VIP and VIP w/o VGI over seeds" of
@@ -33,6 +34,7 @@ import math
 import os
 import re
 import shlex
+import subprocess
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -43,8 +45,9 @@ import torch
 
 from analytic import lqr
 from hjbcheck import audit_critic, tasks
+from hjbcheck.config import RunConfig, TrainConfig, to_dict
 from hjbcheck.io import write_text
-from hjbcheck.run import load_run
+from hjbcheck.run import get_algorithm, load_run
 from hjbcheck.train import DEFAULT_STEPS, train
 
 RESULTS = Path(__file__).with_name("RESULTS.md")
@@ -60,6 +63,21 @@ METRICS = (  # key, column heading
     ("return_gap_opt", "return gap vs V*(x0)"),
     ("train_s", "training time (s)"),
 )
+
+
+def code_version() -> str:
+    """The commit the benchmark ran on, and whether the package sources differed from it."""
+    root = Path(__file__).resolve().parent.parent
+
+    def git(*args):
+        return subprocess.run(["git", *args], cwd=root, capture_output=True, text=True,
+                              check=False).stdout
+
+    head = git("rev-parse", "--short", "HEAD").strip() or "unknown"
+    dirty = git("status", "--porcelain", "--", "hjbcheck", "analytic")
+    changed = sorted({line[3:] for line in dirty.splitlines() if line.strip()})
+    return f"commit {head}" + (f", with uncommitted changes to {', '.join(changed)}"
+                               if changed else ", package sources as committed")
 
 
 def write_section(text: str) -> None:
@@ -81,7 +99,15 @@ def train_one(algo: str, seed: int, steps: int, path: str, threads: int) -> dict
     """Train (or finish) one default oscillator run; in a worker process with --jobs > 1."""
     torch.set_num_threads(threads)
     path = Path(path)
-    done = load_run(path).steps if path.exists() else 0
+    done = 0
+    if path.exists():
+        previous = load_run(path)
+        default = RunConfig(train=TrainConfig(), algo=get_algorithm(algo).make_config())
+        if to_dict(previous.config) != to_dict(default) or \
+                previous.task.params() != tasks.make("oscillator").params():
+            raise SystemExit(f"{path} was trained with other settings than today's defaults; "
+                             "use another --out-dir")
+        done = previous.steps
     if done > steps:
         raise SystemExit(f"{path} has {done} steps, more than --steps {steps}; "
                          "use another --out-dir")
@@ -236,6 +262,7 @@ def _section(command, args, algos, seeds, rows, trained, load, train_wall, wall)
          "time column is the trainer's time_s. Shared 2-core machine, load average "
          f"{load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f} at the start; whole benchmark "
          f"{wall:.0f} s."), "",
+        f"Code: {code_version()}.", "",
         "Mean ± std (sample std over seeds) [min, max]:", "",
         "| algo | " + " | ".join(h for _, h in METRICS) + " | runs meeting all targets |",
         "|---|" + "---|" * len(METRICS) + "---|",
