@@ -16,8 +16,8 @@ ground truth LQR where the bound is inactive, trajectory optimisation where it i
 Targets (issue 3): gradient error <= 5 %, value error <= 5 %, return within 2 % of the LQR
 return. Runs already complete in OUT_DIR are audited without training again; a run file with
 fewer steps (an interrupted run) is resumed; one trained with other settings than the defaults
-is refused (runs are matched by settings, not by code: use a fresh OUT_DIR after a change). Runs can train in parallel (--jobs); the audits
-run one after the other.
+is refused (runs are matched by settings, not by code: use a fresh OUT_DIR after a change).
+Runs can train in parallel (--jobs); the audits run one after the other.
 
 Prints the table and writes the section "VIP and VIP w/o VGI over seeds" of
 benchmarks/RESULTS.md (the other sections are left as they are).
