@@ -25,11 +25,32 @@ The critic (Section 3.2.1, 3.3, 3.4.2)
     g            = grad_x r(x, u) dt + e^{-rho dt} J' grad V(x'),  J = dx'/dx (eq. vgi_eq)
     L_vgi        = mean ||grad V(x) - g||^2                       (eq. vgi_consistency_loss)
 
-f is the model's instantaneous rate, `dynamics.rate(x, u, 0)`; r in the residual is the
-observed reward rate; R is the observed discounted reward over the step,
-integral_0^dt e^{-rho s} r ds (the paper writes r dt, see `anchor_target`); J is the Jacobian
-of the learned one-step map, so it contains the identity; g is a constant (no gradient flows
-through it) built from the online critic, as in the paper's eq. vgi_consistency_loss.
+f is the model's instantaneous rate, `dynamics.rate(x, u, 0)`; R is the observed discounted
+reward over the step, integral_0^dt e^{-rho s} r ds (the paper writes r dt, see
+`anchor_target`); J is the Jacobian of the learned one-step map, so it contains the identity;
+g is a constant (no gradient flows through it) built from the online critic, as in the
+paper's eq. vgi_consistency_loss.
+
+Which action u the residual and VGI evaluate (config.residual_action, config.vgi_action,
+config.vgi_quadrature). The paper's Algorithm 1 trains the critic on the current rollout, i.e.
+it evaluates the current policy; from a replay buffer the data's actions are those of older,
+noisier policies, and both terms then evaluate a mixture. By default both use the current
+deterministic policy u = pi(x) (the actors' mean) at the replay states, through the models:
+
+    R_theta(x)   = -rho V(x) + grad V(x)' f(x, pi(x)) + r(x, pi(x))        (on-policy eq. res)
+    g            = d/dx [ dt/2 (r(x, pi(x)) + e^{-rho dt} r(x', pi(x))) + e^{-rho dt} V(x') ],
+                   x' = F(x, pi(x), dt)                                     (policy VGI)
+
+g is the gradient of the policy's own one-step backup, with the policy Jacobian (as in
+Fairbank's VGL): g = r_x dt + pi_x' r_u dt + e^{-rho dt} (F_x + F_u pi_x)' grad V(x') with the
+left-point reward. Its fixed point is the gradient of the sampled-data value of pi, which for
+the optimal feedback is second-order close to V*; the paper's held-action target drops the
+pi_x terms, which vanish (envelope theorem) only for the continuous-time maximiser, and its
+fixed point is O(||K|| dt) off: 8.9% from -2Px at dt = 0.1 with the exact model and the LQR
+feedback. The trapezoid rule makes the step's reward second order too (the left-point r dt
+leaves the policy target's fixed point 25% off at dt = 0.1, the trapezoid 4.8%, the exact
+integral 4.6%). ``residual_action = vgi_action = "data"`` and ``vgi_quadrature = "left"`` is
+the paper's form (observed r in the residual, grad V at the observed x').
 
 Loss scaling (config.loss_scale)
 --------------------------------
@@ -207,6 +228,23 @@ class VIPConfig:
     """Sign of the reward gradient in the VGI target: +1 (correct); -1 plants the known
     wrong-sign defect, for negative tests."""
 
+    vgi_action: Literal["data", "policy"] = "policy"
+    """Action in the VGI target: "policy" (default), the current mean policy's own backup
+    through the model, with the policy Jacobian (see `vgi_target`: its fixed point is the
+    gradient of the policy's value, the held action's is O(dt) off); "data", the replay action
+    held over the step and grad V at the observed next state (paper eq. vgi_eq)."""
+
+    vgi_quadrature: Literal["left", "trapezoid"] = "trapezoid"
+    """The step's reward in the VGI target: "trapezoid" (default), dt/2 [r(x, u) + e^{-rho dt}
+    r(x', u)], second order like the policy target itself (see `vgi_target`); "left",
+    r(x, u) dt (paper eq. vgi_eq)."""
+
+    residual_action: Literal["data", "policy"] = "policy"
+    """Action in the HJB residual: "policy" (default), the current mean policy's action with
+    the models' rate and reward, the on-policy evaluation of Algorithm 1 at the replay states;
+    "data", the replay action with the observed reward rate (paper eq. res as applied to a
+    replay buffer: it evaluates a mixture of older, exploring policies)."""
+
     observation: Literal["full", "local"] = "full"
     """What each actor sees besides dt: "full", the whole state (the oscillator's optimum
     couples the agents); "local", the task's `local_observations` (oscillator chain: agents
@@ -219,7 +257,8 @@ class VIPConfig:
         choices = {
             "variant": ("vip", "vip-novgi"), "loss_scale": ("relative", "paper"),
             "activation": ("tanh", "relu"), "vgi_jacobian": ("one_step", "rate"),
-            "observation": ("full", "local"),
+            "observation": ("full", "local"), "vgi_action": ("data", "policy"),
+            "residual_action": ("data", "policy"), "vgi_quadrature": ("left", "trapezoid"),
         }
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
@@ -349,7 +388,8 @@ def anchor_target(target_value_net, x_next, step_reward, dt, rho: float) -> torc
 
 
 def vgi_target(value_net, one_step, reward_fn, x, u, dt, rho: float, x_next=None,
-               jacobian: str = "one_step", reward_sign: float = 1.0) -> torch.Tensor:
+               jacobian: str = "one_step", reward_sign: float = 1.0,
+               policy=None, quadrature: str = "left") -> torch.Tensor:
     """The VGI target g = grad_x r(x, u) dt + e^{-rho dt} J' grad V(x') (paper eq. vgi_eq).
 
     J = dx'/dx is the Jacobian of the one-step map x' = one_step(x, u, dt), so J = I + dt df/dx
@@ -383,24 +423,65 @@ def vgi_target(value_net, one_step, reward_fn, x, u, dt, rho: float, x_next=None
         published code's defect, for negative tests.
     reward_sign : float
         +1; -1 plants the wrong-sign reward gradient defect, for negative tests.
+    policy : callable (x, dt) -> u, optional
+        The current deterministic policy. Given, the target is that of the policy's own
+        backup, g = d/dx [r(x, pi(x)) dt + e^{-rho dt} V(F(x, pi(x), dt))] (see below): `u`
+        and `x_next` are then ignored (grad V is taken at the model's F(x, pi(x), dt)).
+    quadrature : "left" or "trapezoid"
+        The step's discounted reward in the backup: "left", r(x, u) dt (paper eq. vgi_eq);
+        "trapezoid", dt/2 [r(x, u) + e^{-rho dt} r(x', u)] with x' the model's prediction,
+        differentiated through x' too.
 
     Returns
     -------
     (M, n) tensor, detached
+
+    Notes
+    -----
+    The policy-Jacobian target (Fairbank's VGL differentiates the policy too)
+
+        g = r_x dt + pi_x' r_u dt + e^{-rho dt} (F_x + F_u pi_x)' grad V(x')
+
+    is the gradient of the policy's one-step backup, so its fixed point is the gradient of
+    the sampled-data value of pi. The held-action target drops the pi_x terms; by the envelope
+    theorem they vanish only where u is the continuous-time maximiser, and over a zero-order
+    hold step they are O(||K|| dt) (the fixed point is ~10% from -2Px on the oscillator). With
+    pi the optimal feedback, the sampled-data value differs from V* at second order only,
+    provided the step's reward is integrated to second order too: the left-point r dt is an
+    O(dt^2) error per step, O(dt) over the horizon. With the exact model and the LQR feedback
+    on the oscillator the fixed point is 25% from P at dt = 0.1 and 11% at dt = 0.05 with
+    "left", 4.8% and 1.0% with "trapezoid" (the exact integral: 4.6% and 1.0%); the
+    held-action target's fixed point is 8.9% off at dt = 0.1 (tests/test_vip.py).
     """
     if jacobian not in ("one_step", "rate"):
         raise ValueError(f"jacobian must be 'one_step' or 'rate', got {jacobian!r}")
+    if quadrature not in ("left", "trapezoid"):
+        raise ValueError(f"quadrature must be 'left' or 'trapezoid', got {quadrature!r}")
     with torch.no_grad():
-        u, dt = u.detach(), dt.detach()
-        if jacobian == "one_step":
-            x_pred, pullback = vjp(lambda z: one_step(z, u, dt), x.detach())
+        dt = dt.detach()
+        if policy is None:
+            u = u.detach()
+            action = lambda z: u
         else:
-            rate, pullback = vjp(lambda z: (one_step(z, u, dt) - z) / dt[:, None], x.detach())
+            x_next = None
+            action = lambda z: policy(z, dt)
+        step = lambda z: one_step(z, action(z), dt)
+
+        def reward(z):
+            # The step's discounted reward divided by dt.
+            a = action(z)
+            if quadrature == "left":
+                return reward_fn(z, a)
+            return 0.5 * (reward_fn(z, a) + torch.exp(-rho * dt) * reward_fn(one_step(z, a, dt), a))
+        if jacobian == "one_step":
+            x_pred, pullback = vjp(step, x.detach())
+        else:
+            rate, pullback = vjp(lambda z: (step(z) - z) / dt[:, None], x.detach())
             x_pred = x + dt[:, None] * rate
         where = x_pred if x_next is None else x_next.detach()
         _, value_pullback = vjp(value_net, where)
         (grad_V_next,) = value_pullback(torch.ones_like(dt))
-        _, reward_pullback = vjp(lambda z: reward_fn(z, u), x.detach())
+        _, reward_pullback = vjp(reward, x.detach())
         (grad_r,) = reward_pullback(torch.ones_like(dt))
         (propagated,) = pullback(grad_V_next)
         return reward_sign * grad_r * dt[:, None] + torch.exp(-rho * dt)[:, None] * propagated
@@ -412,7 +493,7 @@ def vgi_target(value_net, one_step, reward_fn, x, u, dt, rho: float, x_next=None
 
 
 def critic_loss(value_net, target_value_net, dynamics, reward_model, batch: dict, rho: float,
-                config: VIPConfig):
+                config: VIPConfig, policy=None):
     """L = L_res + lambda_anchor L_anchor + lambda_g L_vgi, scaled as config.loss_scale says.
 
     Parameters
@@ -423,6 +504,9 @@ def critic_loss(value_net, target_value_net, dynamics, reward_model, batch: dict
     batch : dict of tensors x, u, r, R, x_next, dt
     rho : float
     config : VIPConfig
+    policy : callable (x, dt) -> u, optional
+        The current deterministic policy; needed where config.residual_action or
+        config.vgi_action is "policy".
 
     Returns
     -------
@@ -431,9 +515,16 @@ def critic_loss(value_net, target_value_net, dynamics, reward_model, batch: dict
         The raw terms (res, anchor, vgi) and their scales (s_r, s_V, s_g).
     """
     x, u, r, R, x_next, dt = (batch[k] for k in ("x", "u", "r", "R", "x_next", "dt"))
+    if policy is None and "policy" in (config.residual_action, config.vgi_action):
+        raise ValueError("critic_loss needs the policy for residual_action or vgi_action 'policy'")
     V, grad_V = value_and_grad(value_net, x, create_graph=True)
     with torch.no_grad():
-        f = dynamics.rate(x, u, torch.zeros_like(dt))
+        if config.residual_action == "policy":
+            u_res = policy(x, dt)
+            r = reward_model.reward(x, u_res)
+        else:
+            u_res = u
+        f = dynamics.rate(x, u_res, torch.zeros_like(dt))
     l_res = instantaneous_advantage(V, grad_V, f, r, rho).abs().mean()             # eq. res
     R_t = anchor_target(target_value_net, x_next, R, dt, rho)
     l_anchor = ((V - R_t) ** 2).mean()                                              # eq. anchor_loss
@@ -449,7 +540,9 @@ def critic_loss(value_net, target_value_net, dynamics, reward_model, batch: dict
     if config.use_vgi:
         g = vgi_target(value_net, dynamics.next_state, reward_model.reward, x, u, dt, rho,
                        x_next=x_next, jacobian=config.vgi_jacobian,
-                       reward_sign=config.vgi_reward_sign)
+                       reward_sign=config.vgi_reward_sign,
+                       policy=policy if config.vgi_action == "policy" else None,
+                       quadrature=config.vgi_quadrature)
         l_vgi = ((grad_V - g) ** 2).sum(dim=1).mean()                   # eq. vgi_consistency_loss
         parts["vgi"] = l_vgi.item()
         if config.loss_scale == "relative":
@@ -692,7 +785,8 @@ class VIP:
     def update_critic(self, batch: dict) -> dict:
         """One critic step on eq. critic_loss, then the soft target update (rate tau)."""
         loss, parts = critic_loss(self.critic, self.critic_target, self.dynamics,
-                                  self.reward_model, batch, self.rho, self.config)
+                                  self.reward_model, batch, self.rho, self.config,
+                                  policy=self._mean_action)
         self.critic_optim.zero_grad(set_to_none=True)
         loss.backward()
         self.critic_optim.step()

@@ -29,6 +29,8 @@ from hjbcheck.vip import (
 
 torch.set_num_threads(1)
 F64 = torch.float64
+# The paper's form of the residual and the VGI target: the replay data's actions, left-point reward.
+PAPER_ACTIONS = {"residual_action": "data", "vgi_action": "data", "vgi_quadrature": "left"}
 
 
 def _generator(seed=0):
@@ -158,7 +160,7 @@ def test_critic_loss_matches_its_terms(oscillator):
     rew.fit_normalisation(b["x"], b["u"], b["r"])
     rho = oscillator.rho
     for scale in ("relative", "paper"):
-        config = VIPConfig(loss_scale=scale, lambda_anchor=0.7, lambda_g=3.0)
+        config = VIPConfig(loss_scale=scale, lambda_anchor=0.7, lambda_g=3.0, **PAPER_ACTIONS)
         loss, parts = critic_loss(value, target, dyn, rew, b, rho, config)
         res, anc, vgi, r_abs, tv2, g2 = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
         g = vgi_target(value, dyn.next_state, rew.reward, b["x"], b["u"], b["dt"], rho,
@@ -194,10 +196,11 @@ def test_novgi_computes_no_vgi_target(oscillator, monkeypatch):
     monkeypatch.setattr(vip, "vgi_target", refuse)
     value, dyn, rew = _learned(oscillator)
     b = _random_batch(oscillator, 8)
-    _, parts = critic_loss(value, value, dyn, rew, b, oscillator.rho, VIPConfig(variant="vip-novgi"))
+    _, parts = critic_loss(value, value, dyn, rew, b, oscillator.rho,
+                           VIPConfig(variant="vip-novgi", **PAPER_ACTIONS))
     assert "vgi" not in parts
     with pytest.raises(AssertionError, match="VGI"):
-        critic_loss(value, value, dyn, rew, b, oscillator.rho, VIPConfig())
+        critic_loss(value, value, dyn, rew, b, oscillator.rho, VIPConfig(**PAPER_ACTIONS))
 
 
 # --------------------------------------------------------------------------------------------
@@ -264,9 +267,11 @@ def test_config_defaults_follow_the_paper_and_bad_values_are_user_errors():
             c.exploration_steps) == (10_000, 0.001, 1e-4, 1e-3, 1e-3, 1e-3, 1000)
     assert c.critic_hidden == (128, 128) and c.actor_hidden == (128, 128, 64)
     assert c.activation == "tanh" and c.use_vgi and not VIPConfig(variant="vip-novgi").use_vgi
+    assert (c.residual_action, c.vgi_action, c.vgi_quadrature) == ("policy", "policy", "trapezoid")
     for bad in ({"variant": "vipp"}, {"tau": 0.0}, {"lr_critic": -1.0}, {"lambda_g": 0.0},
                 {"vgi_reward_sign": 0.5}, {"observation": "partial"}, {"batch_size": 0},
-                {"critic_hidden": ()}, {"loss_scale": "auto"}, {"exploration_steps": -1}):
+                {"critic_hidden": ()}, {"loss_scale": "auto"}, {"exploration_steps": -1},
+                {"vgi_action": "mean"}, {"residual_action": "greedy"}, {"vgi_quadrature": "mid"}):
         with pytest.raises(UserError):
             VIPConfig(**bad)
 
@@ -436,7 +441,8 @@ def test_oracle_critic_updates_on_lqr_data_lower_the_gradient_error(oscillator):
     data = _lqr_data(oscillator, 100)
     probe = data["x"][::5]
     true = -2 * probe @ torch.as_tensor(P, dtype=torch.float32)
-    agent = VIP(oscillator, VIPConfig(oracle=True), seed=0)
+    # The data's actions: the critic evaluates the LQR policy that made the data.
+    agent = VIP(oscillator, VIPConfig(oracle=True, **PAPER_ACTIONS), seed=0)
 
     def error():
         return ((agent.value_grad(probe) - true).norm() / true.norm()).item()
@@ -466,3 +472,115 @@ def test_actor_updates_with_the_exact_critic_move_the_policy_towards_lqr(oscilla
     for k in range(300):
         agent.update_actor(batch)
     assert error() < 0.5 * before
+
+
+# --------------------------------------------------------------------------------------------
+# The policy's own backup: the VGI target with the policy Jacobian, the on-policy residual
+# --------------------------------------------------------------------------------------------
+
+
+def _actor(task, seed=3):
+    actor = GaussianActor(task.state_dim, task.action_dim, u_max=task.u_max, dt_scale=0.1,
+                          hidden=(16, 16, 8), generator=_generator(seed)).to(F64)
+    with torch.no_grad():  # away from the near-zero start, so that pi_x matters
+        actor.net[-1].weight.mul_(100.0)
+    return actor
+
+
+def test_policy_vgi_target_matches_a_per_sample_backup_gradient(oscillator):
+    value, dyn, rew = _learned(oscillator)
+    b = _random_batch(oscillator, 16)
+    dyn.fit_normalisation(b["x"], b["u"], b["dt"], b["x_next"])
+    rew.fit_normalisation(b["x"], b["u"], b["r"])
+    actor = _actor(oscillator)
+    rho = oscillator.rho
+    g = vgi_target(value, dyn.next_state, rew.reward, b["x"], b["u"], b["dt"], rho,
+                   x_next=b["x_next"], policy=actor)
+    held = vgi_target(value, dyn.next_state, rew.reward, b["x"], b["u"], b["dt"], rho)
+    assert g.shape == (16, 4) and not g.requires_grad
+    assert not torch.allclose(g, held)
+    for k in range(16):
+        dtk = b["dt"][k:k + 1]
+
+        def backup(z, dtk=dtk):
+            # r(x, pi(x)) dt + e^{-rho dt} V(F(x, pi(x), dt)), differentiated whole.
+            zb = z[None]
+            u = actor(zb, dtk)
+            return (rew.reward(zb, u) * dtk + torch.exp(-rho * dtk) * value(dyn.next_state(zb, u, dtk)))[0]
+
+        assert torch.allclose(g[k], _grad(backup, b["x"][k]), rtol=1e-9, atol=1e-12)
+    # The trapezoid rule: dt/2 [r(x, u) + e^{-rho dt} r(x', u)] in place of r(x, u) dt.
+    g = vgi_target(value, dyn.next_state, rew.reward, b["x"], b["u"], b["dt"], rho,
+                   policy=actor, quadrature="trapezoid")
+    for k in range(16):
+        dtk = b["dt"][k:k + 1]
+
+        def backup(z, dtk=dtk):
+            zb = z[None]
+            u = actor(zb, dtk)
+            zn = dyn.next_state(zb, u, dtk)
+            c = torch.exp(-rho * dtk)
+            return (dtk / 2 * (rew.reward(zb, u) + c * rew.reward(zn, u)) + c * value(zn))[0]
+
+        assert torch.allclose(g[k], _grad(backup, b["x"][k]), rtol=1e-9, atol=1e-12)
+
+
+def test_policy_vgi_fixed_point_is_near_the_lqr_gradient_and_the_held_action_one_is_not(oscillator):
+    # Exact model, fixed dt, LQR feedback u = -Kx. With the policy Jacobian and the trapezoid
+    # reward the target's fixed point is -2 P_d x, P_d the sampled-data value of the feedback
+    # (a discrete Lyapunov equation); with the action held (left-point reward, the paper's
+    # form) it is -2 M x, M = Q dt + c E' M Phi_K (not even a gradient field).
+    task, dt = oscillator, 0.05
+    n, m = task.state_dim, task.action_dim
+    P, K = _lqr(task)
+    c = math.exp(-task.rho * dt)
+    F = np.zeros((n + m, n + m))
+    F[:n, :n], F[:n, n:] = task.A, task.B
+    Phi = scipy.linalg.expm(F * dt)
+    E, closed = Phi[:n, :n], Phi[:n, :n] - Phi[:n, n:] @ K
+    Q_K = task.Q + K.T @ task.R @ K
+    P_d = scipy.linalg.solve_discrete_lyapunov(
+        math.sqrt(c) * closed.T, dt / 2 * (Q_K + c * (closed.T @ task.Q @ closed + K.T @ task.R @ K)))
+    M = np.linalg.solve(np.eye(n * n) - c * np.kron(closed.T, E.T), (task.Q * dt).reshape(-1, order="F"))
+    M = M.reshape(n, n, order="F")
+    Kt = torch.as_tensor(K)
+    model = TrueModel(task)
+    x = _lqr_states(task, 64, seed=5)[2]
+    dts = torch.full((64,), dt, dtype=F64)
+    g = vgi_target(ExactValue(P_d), model.next_state, model.reward, x, -x @ Kt.T, dts, task.rho,
+                   policy=lambda z, _dt: -z @ Kt.T, quadrature="trapezoid")
+    assert torch.allclose(g, -2 * x @ torch.as_tensor(P_d), rtol=1e-9, atol=1e-12)
+    # The held-action target with V = -x'Sx is -2 (Q dt + c E' S Phi_K) x: M is its fixed point.
+    S = (M + M.T) / 2
+    held = vgi_target(ExactValue(S), model.next_state, model.reward, x, -x @ Kt.T, dts, task.rho)
+    assert torch.allclose(held, -2 * x @ torch.as_tensor(task.Q * dt + c * E.T @ S @ closed).T,
+                          rtol=1e-9, atol=1e-12)
+    policy_gap = np.linalg.norm(P_d - P) / np.linalg.norm(P)
+    held_gap = np.linalg.norm(M - P) / np.linalg.norm(P)
+    assert policy_gap < 0.02 and policy_gap < held_gap / 3, (policy_gap, held_gap)
+    with pytest.raises(ValueError, match="quadrature"):
+        vgi_target(ExactValue(P), model.next_state, model.reward, x, x[:, :2], dts, task.rho,
+                   quadrature="midpoint")
+
+
+def test_critic_loss_with_policy_actions_uses_the_policy_in_residual_and_vgi(oscillator):
+    value, dyn, rew = _learned(oscillator)
+    target, _, _ = _learned(oscillator, seed=1)
+    b = _random_batch(oscillator, 20)
+    dyn.fit_normalisation(b["x"], b["u"], b["dt"], b["x_next"])
+    rew.fit_normalisation(b["x"], b["u"], b["r"])
+    actor, rho = _actor(oscillator), oscillator.rho
+    config = VIPConfig(residual_action="policy", vgi_action="policy", vgi_quadrature="trapezoid")
+    _, parts = critic_loss(value, target, dyn, rew, b, rho, config, policy=actor)
+    u = actor(b["x"], b["dt"]).detach()
+    with torch.no_grad():
+        r_pi = rew.reward(b["x"], u)
+    V, grad_V = value_and_grad(value, b["x"])
+    res = instantaneous_advantage(V, grad_V, dyn.rate(b["x"], u, torch.zeros(20, dtype=F64)), r_pi,
+                                  rho).abs().mean()
+    g = vgi_target(value, dyn.next_state, rew.reward, b["x"], b["u"], b["dt"], rho, policy=actor,
+                   quadrature="trapezoid")
+    assert parts["res"] == pytest.approx(res.item(), rel=1e-9)
+    assert parts["vgi"] == pytest.approx(((grad_V - g) ** 2).sum(1).mean().item(), rel=1e-9)
+    with pytest.raises(ValueError, match="policy"):
+        critic_loss(value, target, dyn, rew, b, rho, config)
