@@ -33,7 +33,10 @@ from hjbcheck.vip import VIP, VIPConfig, vgi_target
 SECTION = "VIP critic loss scaling"
 EPISODES = 400
 
-# label -> VIPConfig keyword arguments (all with oracle=True)
+# The critic evaluates the data's (LQR) policy: the paper's data-action residual and VGI target.
+DATA_ACTIONS = {"residual_action": "data", "vgi_action": "data", "vgi_quadrature": "left"}
+
+# label -> VIPConfig keyword arguments (all with oracle=True and DATA_ACTIONS)
 SETTINGS = {
     "relative (default): lambda_anchor 0.01, lambda_g 1": {},
     "relative, vip-novgi": {"variant": "vip-novgi"},
@@ -90,7 +93,7 @@ def _run(args):
     probe = data["x"][::10]
     P = torch.as_tensor(sol.P, dtype=torch.float32)
     v_true, g_true = -((probe @ P) * probe).sum(1), -2 * probe @ P
-    agent = VIP(task, VIPConfig(oracle=True, **kwargs), seed=seed)
+    agent = VIP(task, VIPConfig(oracle=True, **DATA_ACTIONS, **kwargs), seed=seed)
     gen = torch.Generator().manual_seed(seed)
     rows, c0 = {}, time.process_time()
     for it in range(1, updates + 1):

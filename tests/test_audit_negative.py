@@ -34,6 +34,8 @@ torch.set_num_threads(1)
 
 AUDIT = {"states": 128, "slice_resolution": 5, "dt_grid": (0.05,)}
 PAPER_VGI = {"loss_scale": "paper", "lambda_g": 300.0}
+# The critic evaluates the data's (LQR) policy: the paper's data-action residual and VGI target.
+DATA_ACTIONS = {"residual_action": "data", "vgi_action": "data", "vgi_quadrature": "left"}
 DEFECTS = {"rate": {"vgi_jacobian": "rate"}, "sign": {"vgi_reward_sign": -1.0}}
 
 
@@ -86,7 +88,7 @@ def _policy(sol):
 
 def _train_quadratic(task, sol, data, updates, **config):
     """The exact critic trained `updates` steps on VIP's critic loss (Adam, soft target)."""
-    config = VIPConfig(oracle=True, **config)
+    config = VIPConfig(oracle=True, **DATA_ACTIONS, **config)
     critic = QuadraticCritic(sol.P)
     target = copy.deepcopy(critic).requires_grad_(False)
     optim = torch.optim.Adam(critic.parameters(), lr=config.lr_critic)
@@ -142,7 +144,7 @@ def test_relative_scaling_moves_the_exact_critic(task, sol, transitions, cache_d
 
 
 def _train_vip_critic(task, data, updates, **config):
-    vip = VIP(task, VIPConfig(oracle=True, **config), seed=0)
+    vip = VIP(task, VIPConfig(oracle=True, **DATA_ACTIONS, **config), seed=0)
     data = {k: v.to(vip.dtype) for k, v in data.items()}
     gen = torch.Generator().manual_seed(0)
     count = data["x"].shape[0]
