@@ -49,8 +49,19 @@ pi_x terms, which vanish (envelope theorem) only for the continuous-time maximis
 fixed point is O(||K|| dt) off: 8.9% from -2Px at dt = 0.1 with the exact model and the LQR
 feedback. The trapezoid rule makes the step's reward second order too (the left-point r dt
 leaves the policy target's fixed point 25% off at dt = 0.1, the trapezoid 4.8%, the exact
-integral 4.6%). ``residual_action = vgi_action = "data"`` and ``vgi_quadrature = "left"`` is
-the paper's form (observed r in the residual, grad V at the observed x').
+integral 4.6%). Neither on-policy term needs an observed transition, so both are evaluated at
+the replay states jittered by config.state_jitter = 0.3 batch standard deviations: once
+exploration decays the replay covers a thin tube around the policy's trajectories, and off it
+grad V is free. ``residual_action = vgi_action = "data"``, ``vgi_quadrature = "left"`` and
+``state_jitter = 0`` is the paper's form (observed r in the residual, grad V at the observed
+x').
+
+End to end on the paper's oscillator (``hjbcheck train oscillator --algo vip --steps 5000``,
+learned models; mean of the last 5 log rows, grad V / V relative L2 errors against LQR on
+optimal-trajectory states, discounted return; LQR's return is -0.0707), seeds 111 / 0 / 1:
+the paper's form 31% / 36%, -0.0742; 18% / 23%, -0.0727; 286% / 755%, -0.107 (the actor
+saturated); the defaults 11% / 19%, -0.0730; 13% / 15%, -0.0724; 17% / 10%, -0.0742; the
+defaults without jitter 9% / 26%; 84% / 54% (a late jump); 12% / 46%.
 
 Loss scaling (config.loss_scale)
 --------------------------------
@@ -79,7 +90,8 @@ batch and without gradient.
 
 benchmarks/bench_vip_loss_scale.py measures the choice (benchmarks/RESULTS.md, section "VIP
 critic loss scaling"): the critic alone with the exact model, evaluating the LQR policy on the
-paper's oscillator data, after 8000 updates (mean of 2 seeds, errors of grad V / V): relative
+paper's oscillator data (with the data's actions, residual_action = vgi_action = "data" and the
+left-point reward), after 8000 updates (mean of 2 seeds, errors of grad V / V): relative
 defaults 11.6% / 6.7%; paper form with lambda_g = 1 20.9% / 11.3%, with the tuned
 lambda_g = 300 13.1% / 26.1%; relative with lambda_anchor = 1 12.2% / 54%; without VGI ~30% /
 3.5% (one direction of grad V is left free). VGI's own fixed point is 9.6% from the exact
@@ -245,6 +257,15 @@ class VIPConfig:
     "data", the replay action with the observed reward rate (paper eq. res as applied to a
     replay buffer: it evaluates a mixture of older, exploring policies)."""
 
+    state_jitter: float = 0.3
+    """The residual and the VGI target are evaluated at the replay states plus Gaussian noise
+    of this many batch standard deviations per coordinate (0: at the replay states, the
+    paper's form). The on-policy terms need no observed transition, and as exploration decays
+    the replay covers only a thin tube around the current policy's trajectories, off which
+    grad V is free: without jitter the grad V error on the oscillator jumped from ~15% to
+    100-170% late in runs (seeds 0 and 111) with the training losses still small. Needs
+    residual_action = vgi_action = "policy"; the anchor stays at the replay states."""
+
     observation: Literal["full", "local"] = "full"
     """What each actor sees besides dt: "full", the whole state (the oscillator's optimum
     couples the agents); "local", the task's `local_observations` (oscillator chain: agents
@@ -280,6 +301,12 @@ class VIPConfig:
             raise UserError(f"algo.exploration_steps must be >= 0, got {self.exploration_steps}")
         if self.vgi_reward_sign not in (1.0, -1.0):
             raise UserError(f"algo.vgi_reward_sign must be 1 or -1, got {self.vgi_reward_sign}")
+        if not self.state_jitter >= 0:
+            raise UserError(f"algo.state_jitter must be >= 0, got {self.state_jitter}")
+        if self.state_jitter > 0 and "data" in (self.residual_action, self.vgi_action):
+            raise UserError("algo.state_jitter > 0 needs residual_action = vgi_action = policy "
+                            "(a data action belongs to its replay state only); set "
+                            "algo.state_jitter = 0 for the data actions")
         if self.variant == "vip" and self.lambda_g == 0:
             raise UserError("algo.lambda_g = 0 turns VGI off: use the variant vip-novgi instead")
         for name in ("critic_hidden", "model_hidden", "actor_hidden"):
@@ -493,7 +520,7 @@ def vgi_target(value_net, one_step, reward_fn, x, u, dt, rho: float, x_next=None
 
 
 def critic_loss(value_net, target_value_net, dynamics, reward_model, batch: dict, rho: float,
-                config: VIPConfig, policy=None):
+                config: VIPConfig, policy=None, generator=None):
     """L = L_res + lambda_anchor L_anchor + lambda_g L_vgi, scaled as config.loss_scale says.
 
     Parameters
@@ -507,6 +534,8 @@ def critic_loss(value_net, target_value_net, dynamics, reward_model, batch: dict
     policy : callable (x, dt) -> u, optional
         The current deterministic policy; needed where config.residual_action or
         config.vgi_action is "policy".
+    generator : torch.Generator, optional
+        Draws the state jitter (config.state_jitter).
 
     Returns
     -------
@@ -517,17 +546,23 @@ def critic_loss(value_net, target_value_net, dynamics, reward_model, batch: dict
     x, u, r, R, x_next, dt = (batch[k] for k in ("x", "u", "r", "R", "x_next", "dt"))
     if policy is None and "policy" in (config.residual_action, config.vgi_action):
         raise ValueError("critic_loss needs the policy for residual_action or vgi_action 'policy'")
-    V, grad_V = value_and_grad(value_net, x, create_graph=True)
+    # The states of the residual and VGI: the replay states, jittered (config.state_jitter).
+    xs = x
+    if config.state_jitter > 0:
+        noise = torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
+        xs = x + config.state_jitter * x.std(dim=0) * noise
+    V, grad_V = value_and_grad(value_net, xs, create_graph=True)
     with torch.no_grad():
         if config.residual_action == "policy":
-            u_res = policy(x, dt)
-            r = reward_model.reward(x, u_res)
+            u_res = policy(xs, dt)
+            r = reward_model.reward(xs, u_res)
         else:
             u_res = u
-        f = dynamics.rate(x, u_res, torch.zeros_like(dt))
+        f = dynamics.rate(xs, u_res, torch.zeros_like(dt))
     l_res = instantaneous_advantage(V, grad_V, f, r, rho).abs().mean()             # eq. res
     R_t = anchor_target(target_value_net, x_next, R, dt, rho)
-    l_anchor = ((V - R_t) ** 2).mean()                                              # eq. anchor_loss
+    V_x = V if xs is x else value_net(x)
+    l_anchor = ((V_x - R_t) ** 2).mean()                                            # eq. anchor_loss
     parts = {"res": l_res.item(), "anchor": l_anchor.item()}
     tiny = torch.finfo(V.dtype).tiny
     if config.loss_scale == "relative":
@@ -538,7 +573,7 @@ def critic_loss(value_net, target_value_net, dynamics, reward_model, batch: dict
     else:
         loss = l_res + config.lambda_anchor * l_anchor
     if config.use_vgi:
-        g = vgi_target(value_net, dynamics.next_state, reward_model.reward, x, u, dt, rho,
+        g = vgi_target(value_net, dynamics.next_state, reward_model.reward, xs, u, dt, rho,
                        x_next=x_next, jacobian=config.vgi_jacobian,
                        reward_sign=config.vgi_reward_sign,
                        policy=policy if config.vgi_action == "policy" else None,
@@ -786,7 +821,7 @@ class VIP:
         """One critic step on eq. critic_loss, then the soft target update (rate tau)."""
         loss, parts = critic_loss(self.critic, self.critic_target, self.dynamics,
                                   self.reward_model, batch, self.rho, self.config,
-                                  policy=self._mean_action)
+                                  policy=self._mean_action, generator=self.generator)
         self.critic_optim.zero_grad(set_to_none=True)
         loss.backward()
         self.critic_optim.step()

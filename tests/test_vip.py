@@ -30,7 +30,8 @@ from hjbcheck.vip import (
 torch.set_num_threads(1)
 F64 = torch.float64
 # The paper's form of the residual and the VGI target: the replay data's actions, left-point reward.
-PAPER_ACTIONS = {"residual_action": "data", "vgi_action": "data", "vgi_quadrature": "left"}
+PAPER_ACTIONS = {"residual_action": "data", "vgi_action": "data", "vgi_quadrature": "left",
+                 "state_jitter": 0.0}
 
 
 def _generator(seed=0):
@@ -268,6 +269,7 @@ def test_config_defaults_follow_the_paper_and_bad_values_are_user_errors():
     assert c.critic_hidden == (128, 128) and c.actor_hidden == (128, 128, 64)
     assert c.activation == "tanh" and c.use_vgi and not VIPConfig(variant="vip-novgi").use_vgi
     assert (c.residual_action, c.vgi_action, c.vgi_quadrature) == ("policy", "policy", "trapezoid")
+    assert c.state_jitter == 0.3
     for bad in ({"variant": "vipp"}, {"tau": 0.0}, {"lr_critic": -1.0}, {"lambda_g": 0.0},
                 {"vgi_reward_sign": 0.5}, {"observation": "partial"}, {"batch_size": 0},
                 {"critic_hidden": ()}, {"loss_scale": "auto"}, {"exploration_steps": -1},
@@ -570,7 +572,8 @@ def test_critic_loss_with_policy_actions_uses_the_policy_in_residual_and_vgi(osc
     dyn.fit_normalisation(b["x"], b["u"], b["dt"], b["x_next"])
     rew.fit_normalisation(b["x"], b["u"], b["r"])
     actor, rho = _actor(oscillator), oscillator.rho
-    config = VIPConfig(residual_action="policy", vgi_action="policy", vgi_quadrature="trapezoid")
+    config = VIPConfig(residual_action="policy", vgi_action="policy", vgi_quadrature="trapezoid",
+                       state_jitter=0.0)
     _, parts = critic_loss(value, target, dyn, rew, b, rho, config, policy=actor)
     u = actor(b["x"], b["dt"]).detach()
     with torch.no_grad():
@@ -584,3 +587,29 @@ def test_critic_loss_with_policy_actions_uses_the_policy_in_residual_and_vgi(osc
     assert parts["vgi"] == pytest.approx(((grad_V - g) ** 2).sum(1).mean().item(), rel=1e-9)
     with pytest.raises(ValueError, match="policy"):
         critic_loss(value, target, dyn, rew, b, rho, config)
+
+
+def test_state_jitter_moves_the_residual_and_vgi_states_but_not_the_anchor(oscillator):
+    value, dyn, rew = _learned(oscillator)
+    target, _, _ = _learned(oscillator, seed=1)
+    b = _random_batch(oscillator, 20)
+    dyn.fit_normalisation(b["x"], b["u"], b["dt"], b["x_next"])
+    rew.fit_normalisation(b["x"], b["u"], b["r"])
+    actor, rho = _actor(oscillator), oscillator.rho
+    config = VIPConfig(state_jitter=0.5)
+    _, parts = critic_loss(value, target, dyn, rew, b, rho, config, policy=actor,
+                           generator=_generator(7))
+    xs = b["x"] + 0.5 * b["x"].std(dim=0) * torch.randn(b["x"].shape, generator=_generator(7),
+                                                        dtype=F64)
+    jittered = dict(b, x=xs)
+    plain = VIPConfig(state_jitter=0.0)
+    _, at_xs = critic_loss(value, target, dyn, rew, jittered, rho, plain, policy=actor)
+    _, at_x = critic_loss(value, target, dyn, rew, b, rho, plain, policy=actor)
+    assert parts["res"] == pytest.approx(at_xs["res"], rel=1e-9)
+    assert parts["vgi"] == pytest.approx(at_xs["vgi"], rel=1e-9)
+    assert parts["anchor"] == pytest.approx(at_x["anchor"], rel=1e-9)
+    assert parts["res"] != pytest.approx(at_x["res"], rel=1e-3)
+    for bad in ({"state_jitter": -0.1}, {"state_jitter": 0.1, "vgi_action": "data"},
+                {"state_jitter": 0.1, "residual_action": "data"}):
+        with pytest.raises(UserError):
+            VIPConfig(**bad)
