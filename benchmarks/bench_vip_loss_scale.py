@@ -34,7 +34,8 @@ SECTION = "VIP critic loss scaling"
 EPISODES = 400
 
 # The critic evaluates the data's (LQR) policy: the paper's data-action residual and VGI target.
-DATA_ACTIONS = {"residual_action": "data", "vgi_action": "data", "vgi_quadrature": "left"}
+DATA_ACTIONS = {"residual_action": "data", "vgi_action": "data", "vgi_quadrature": "left",
+                "state_jitter": 0.0}
 
 # label -> VIPConfig keyword arguments (all with oracle=True and DATA_ACTIONS)
 SETTINGS = {

@@ -35,7 +35,8 @@ torch.set_num_threads(1)
 AUDIT = {"states": 128, "slice_resolution": 5, "dt_grid": (0.05,)}
 PAPER_VGI = {"loss_scale": "paper", "lambda_g": 300.0}
 # The critic evaluates the data's (LQR) policy: the paper's data-action residual and VGI target.
-DATA_ACTIONS = {"residual_action": "data", "vgi_action": "data", "vgi_quadrature": "left"}
+DATA_ACTIONS = {"residual_action": "data", "vgi_action": "data", "vgi_quadrature": "left",
+                "state_jitter": 0.0}
 DEFECTS = {"rate": {"vgi_jacobian": "rate"}, "sign": {"vgi_reward_sign": -1.0}}
 
 
