@@ -253,6 +253,7 @@ def main(argv=None) -> int:
 
     torch.set_num_threads(args.threads)
     load = os.getloadavg()
+    args.code = code_version()  # at the start: the sources this process imported
     wall0 = time.perf_counter()
     task = tasks.make("oscillator")
     solution = lqr.solve_problem(task)
@@ -320,7 +321,7 @@ def _section(command, args, load, probe, scales, fits, box_eval, vips, wall) -> 
         f"average {load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f} (1 / 5 / 15 min) at the start; "
         f"whole benchmark {wall:.0f} s. Budget per method {args.budget_s:g} s of training "
         f"time, VIP at most {args.steps_max} environment steps, seed {args.seed}."), "",
-        f"Code: {code_version()}.", "",
+        f"Code: {args.code}.", "",
         ("Supervised fit: VIP's value network (128-128 tanh, same init code), Adam "
         f"{VIPConfig().lr_critic:g}, batch {FIT_BATCH}, loss mean (V - V*)^2 / mean V*^2 + "
         "mean |grad V - grad V*|^2 / mean |grad V*|^2 on the exact LQR labels (on the box the "

@@ -197,6 +197,7 @@ def main(argv=None) -> int:
     torch.set_num_threads(args.threads)
     out_dir = Path(args.out_dir)
     load = os.getloadavg()
+    args.code = code_version()  # at the start: the sources this process imported
     wall0 = time.perf_counter()
     jobs = [(a, s, args.steps, str(run_path(out_dir, a, s)), args.threads)
             for a in algos for s in seeds]
@@ -262,7 +263,7 @@ def _section(command, args, algos, seeds, rows, trained, load, train_wall, wall)
          "time column is the trainer's time_s. Shared 2-core machine, load average "
          f"{load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f} at the start; whole benchmark "
          f"{wall:.0f} s."), "",
-        f"Code: {code_version()}.", "",
+        f"Code: {args.code}.", "",
         "Mean ± std (sample std over seeds) [min, max]:", "",
         "| algo | " + " | ".join(h for _, h in METRICS) + " | runs meeting all targets |",
         "|---|" + "---|" * len(METRICS) + "---|",
