@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
-from analytic.problem import LinearQuadraticProblem, ProblemError
+from analytic.problem import LinearQuadraticProblem, ProblemError, lq_matrices
 
 __all__ = ["BoundValidity", "LQRSolution", "bound_validity", "solve", "solve_problem"]
 
@@ -122,18 +122,7 @@ class LQRSolution:
 
 
 def _check_inputs(A, B, Q, R, rho):
-    A, B, Q, R = (np.atleast_2d(np.asarray(M, dtype=float)) for M in (A, B, Q, R))
-    if B.ndim != 2:
-        raise ProblemError(f"B must be a matrix (n, m), got shape {B.shape}")
-    n, m = B.shape
-    if A.shape != (n, n) or Q.shape != (n, n) or R.shape != (m, m):
-        raise ProblemError(
-            f"shapes do not fit: A {A.shape}, B {B.shape}, Q {Q.shape}, R {R.shape}; "
-            "need A (n,n), B (n,m), Q (n,n), R (m,m)"
-        )
-    for label, M in (("A", A), ("B", B), ("Q", Q), ("R", R)):
-        if not np.all(np.isfinite(M)):
-            raise ProblemError(f"{label} has non-finite entries")
+    A, B, Q, R = lq_matrices(A, B, Q, R)
     rho = float(rho)
     if not np.isfinite(rho) or rho < 0:
         raise ProblemError(f"discount rate rho must be finite and >= 0, got {rho}")

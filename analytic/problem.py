@@ -27,6 +27,7 @@ __all__ = [
     "Ops",
     "Problem",
     "ProblemError",
+    "lq_matrices",
     "ops_for",
 ]
 
@@ -321,6 +322,23 @@ class Problem:
         return out
 
 
+def lq_matrices(A, B, Q, R):
+    """A, B, Q, R as float matrices of fitting shapes with finite entries, else ProblemError."""
+    A, B, Q, R = (np.atleast_2d(np.asarray(M, dtype=float)) for M in (A, B, Q, R))
+    if B.ndim != 2:
+        raise ProblemError(f"B must be a matrix (n, m), got shape {B.shape}")
+    n, m = B.shape
+    if A.shape != (n, n) or Q.shape != (n, n) or R.shape != (m, m):
+        raise ProblemError(
+            f"shapes do not fit: A {A.shape}, B {B.shape}, Q {Q.shape}, R {R.shape}; "
+            "need A (n,n), B (n,m), Q (n,n), R (m,m)"
+        )
+    for label, M in (("A", A), ("B", B), ("Q", Q), ("R", R)):
+        if not np.all(np.isfinite(M)):
+            raise ProblemError(f"{label} has non-finite entries")
+    return A, B, Q, R
+
+
 class LinearQuadraticProblem(Problem):
     """x' = A x + B u with reward r = -(x'Qx + u'Ru), discount rho.
 
@@ -328,16 +346,8 @@ class LinearQuadraticProblem(Problem):
     """
 
     def __init__(self, A, B, Q, R, rho: float = 0.0, u_max=None, name="lq", **settings):
-        A, B, Q, R = (np.atleast_2d(np.asarray(M, dtype=float)) for M in (A, B, Q, R))
+        A, B, Q, R = lq_matrices(A, B, Q, R)
         n, m = B.shape
-        if A.shape != (n, n) or Q.shape != (n, n) or R.shape != (m, m):
-            raise ProblemError(
-                f"shapes do not fit: A {A.shape}, B {B.shape}, Q {Q.shape}, R {R.shape}; "
-                "need A (n,n), B (n,m), Q (n,n), R (m,m)"
-            )
-        for label, M in (("A", A), ("B", B), ("Q", Q), ("R", R)):
-            if not np.all(np.isfinite(M)):
-                raise ProblemError(f"{label} has non-finite entries")
         super().__init__(n, m, rho, u_max=u_max, name=name, **settings)
         self.A, self.B, self.Q, self.R = A, B, Q, R
 
