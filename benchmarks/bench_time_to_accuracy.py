@@ -202,7 +202,8 @@ def vip_run(task, overrides: dict, seed: int, budget_s: float, steps_max: int, e
         if progress.count == 0:  # the untrained critic, step 0
             progress.record(curves["grad_rel_l2_lqr"][0], 0.0, 0)
         progress.record(curves["grad_rel_l2_lqr"][-1], curves["time_s"][-1], steps)
-        last = {"value_rel_l2": curves["value_rel_l2_lqr"][-1], "updates": curves["updates"][-1],
+        last = {"grad_rel_l2": curves["grad_rel_l2_lqr"][-1],
+                "value_rel_l2": curves["value_rel_l2_lqr"][-1], "updates": curves["updates"][-1],
                 "wall_s": time.perf_counter() - wall0}
     return progress, last
 
@@ -362,8 +363,9 @@ def _section(command, args, load, probe, scales, fits, box_eval, vips, wall) -> 
         else:
             outcome = (f"{TARGET:.0%} {_not_reached(p, args.budget_s, 'step')}: target "
                        f"(within {TARGET_RATIO:g}x) not met")
-        lines.append(f"- VIP {label}: {outcome}. At the end: value rel L2 "
-                     f"{last['value_rel_l2']:.3g}, {int(last['updates'])} updates, "
+        lines.append(f"- VIP {label}: {outcome}. At the end (step {p.count}): grad V rel L2 "
+                     f"{last['grad_rel_l2']:.3g}, value rel L2 {last['value_rel_l2']:.3g}, "
+                     f"{int(last['updates'])} updates, "
                      f"{last['wall_s']:.0f} s wall with evaluations and reloads.")
     return "\n".join(lines) + "\n"
 
