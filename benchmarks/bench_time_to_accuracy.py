@@ -34,7 +34,6 @@ from __future__ import annotations
 import argparse
 import math
 import os
-import re
 import shlex
 import subprocess
 import sys
@@ -44,17 +43,16 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from results import write_section
 
 from analytic import lqr
 from hjbcheck import tasks
 from hjbcheck.config import RunConfig, TrainConfig
-from hjbcheck.io import write_text
 from hjbcheck.models import ValueNetwork
 from hjbcheck.run import get_algorithm
 from hjbcheck.train import LQRProbe, train
 from hjbcheck.vip import VIPConfig, value_and_grad
 
-RESULTS = Path(__file__).with_name("RESULTS.md")
 SECTION = "VIP time to accuracy"
 THRESHOLDS = (0.20, 0.10, 0.05, 0.02)
 TARGET = 0.05  # the issue's accuracy target; VIP should get there within 10x the fit's time
@@ -81,16 +79,6 @@ def code_version() -> str:
     return f"commit {head}" + (f", with uncommitted changes to {', '.join(changed)}"
                                if changed else ", package sources as committed")
 
-
-def write_section(text: str) -> None:
-    """Replace (or append) this benchmark's section of RESULTS.md, leaving the others alone."""
-    old = RESULTS.read_text() if RESULTS.exists() else "# Benchmark results\n"
-    pattern = re.compile(rf"^## {re.escape(SECTION)}\n.*?(?=^## |\Z)", re.MULTILINE | re.DOTALL)
-    if pattern.search(old):
-        new = pattern.sub(lambda _: text.rstrip("\n") + "\n\n", old, count=1)
-    else:
-        new = old.rstrip("\n") + "\n\n" + text
-    write_text(RESULTS, new)
 
 
 class Progress:
@@ -299,7 +287,7 @@ def main(argv=None) -> int:
                     time.perf_counter() - wall0)
     print(text)
     if not args.no_write:
-        write_section(text)
+        write_section(SECTION, text)
     return 0
 
 

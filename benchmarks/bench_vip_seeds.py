@@ -32,7 +32,6 @@ import argparse
 import json
 import math
 import os
-import re
 import shlex
 import subprocess
 import sys
@@ -42,6 +41,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from results import write_section
 
 from analytic import lqr
 from hjbcheck import audit_critic, tasks
@@ -50,7 +50,6 @@ from hjbcheck.io import write_text
 from hjbcheck.run import get_algorithm, load_run
 from hjbcheck.train import DEFAULT_STEPS, train
 
-RESULTS = Path(__file__).with_name("RESULTS.md")
 SECTION = "VIP and VIP w/o VGI over seeds"
 ALGOS = ("vip", "vip-novgi")
 DEFAULT_SEEDS = (111, 112, 113, 114, 115)
@@ -79,16 +78,6 @@ def code_version() -> str:
     return f"commit {head}" + (f", with uncommitted changes to {', '.join(changed)}"
                                if changed else ", package sources as committed")
 
-
-def write_section(text: str) -> None:
-    """Replace (or append) this benchmark's section of RESULTS.md, leaving the others alone."""
-    old = RESULTS.read_text() if RESULTS.exists() else "# Benchmark results\n"
-    pattern = re.compile(rf"^## {re.escape(SECTION)}\n.*?(?=^## |\Z)", re.MULTILINE | re.DOTALL)
-    if pattern.search(old):
-        new = pattern.sub(lambda _: text.rstrip("\n") + "\n\n", old, count=1)
-    else:
-        new = old.rstrip("\n") + "\n\n" + text
-    write_text(RESULTS, new)
 
 
 def run_path(out_dir: Path, algo: str, seed: int) -> Path:
@@ -227,7 +216,7 @@ def main(argv=None) -> int:
                     time.perf_counter() - wall0)
     print(text)
     if not args.no_write:
-        write_section(text)
+        write_section(SECTION, text)
     return 0
 
 
