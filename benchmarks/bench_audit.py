@@ -18,7 +18,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from results import RESULTS, write_section
+from results import write_section
 
 SECTION = "Audit"
 
@@ -102,7 +102,6 @@ def main(argv=None) -> int:
     text = "\n".join(lines)
     print(text)
     write_section(SECTION, text)
-    print(f"wrote section {SECTION!r} of {RESULTS}")
     return 0
 
 

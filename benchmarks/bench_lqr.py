@@ -20,7 +20,7 @@ import time
 
 import numpy as np
 import scipy.linalg
-from results import RESULTS, write_section
+from results import write_section
 from threadpoolctl import threadpool_limits
 
 from analytic import lqr
@@ -135,7 +135,6 @@ def main(argv=None) -> int:
     print()
     print(text)
     write_section(SECTION, text)
-    print(f"wrote section {SECTION!r} of {RESULTS}")
     return 0
 
 

@@ -28,7 +28,7 @@ import time
 
 import numpy as np
 import scipy.linalg
-from results import RESULTS, write_section
+from results import write_section
 
 from analytic import trajopt
 from hjbcheck.tasks import make
@@ -210,7 +210,6 @@ def main(argv=None) -> int:
         print("\n".join(lines[start:]), flush=True)
     text = "\n".join(lines).rstrip("\n") + "\n\n"
     write_section(SECTION, text)
-    print(f"wrote section {SECTION!r} of {RESULTS}")
     return 0
 
 

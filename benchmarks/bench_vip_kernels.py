@@ -23,7 +23,7 @@ import time
 
 import numpy as np
 import torch
-from results import RESULTS, write_section
+from results import write_section
 from torch.func import jacrev, vmap
 
 from hjbcheck import tasks
@@ -197,7 +197,6 @@ def main(argv=None) -> int:
     text = report(result, command)
     print(text)
     write_section(SECTION, text)
-    print(f"wrote section {SECTION!r} of {RESULTS}")
     return 0
 
 

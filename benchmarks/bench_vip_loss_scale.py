@@ -23,7 +23,7 @@ from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 import torch
-from results import RESULTS, write_section
+from results import write_section
 
 from analytic import lqr
 from hjbcheck import tasks
@@ -174,7 +174,6 @@ def main(argv=None) -> int:
     text = report(out, command)
     print(text)
     write_section(SECTION, text)
-    print(f"wrote section {SECTION!r} of {RESULTS}")
     return 0
 
 

@@ -33,7 +33,6 @@ import json
 import math
 import os
 import shlex
-import subprocess
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -41,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from results import write_section
+from results import code_version, write_section
 
 from analytic import lqr
 from hjbcheck import audit_critic, tasks
@@ -63,20 +62,6 @@ METRICS = (  # key, column heading
     ("train_s", "training time (s)"),
 )
 
-
-def code_version() -> str:
-    """The commit the benchmark ran on, and whether the package sources differed from it."""
-    root = Path(__file__).resolve().parent.parent
-
-    def git(*args):
-        return subprocess.run(["git", *args], cwd=root, capture_output=True, text=True,
-                              check=False).stdout
-
-    head = git("rev-parse", "--short", "HEAD").strip() or "unknown"
-    dirty = git("status", "--porcelain", "--", "hjbcheck", "analytic")
-    changed = sorted({line[3:] for line in dirty.splitlines() if line.strip()})
-    return f"commit {head}" + (f", with uncommitted changes to {', '.join(changed)}"
-                               if changed else ", package sources as committed")
 
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+import subprocess
 from pathlib import Path
 
 from hjbcheck.io import write_text
@@ -19,3 +20,19 @@ def write_section(section: str, text: str) -> None:
     else:
         new = old.rstrip("\n") + "\n\n" + text
     write_text(RESULTS, new)
+    print(f"wrote section {section!r} of {RESULTS}")
+
+
+def code_version() -> str:
+    """The commit the benchmark ran on, and whether the package sources differed from it."""
+    root = Path(__file__).resolve().parent.parent
+
+    def git(*args):
+        return subprocess.run(["git", *args], cwd=root, capture_output=True, text=True,
+                              check=False).stdout
+
+    head = git("rev-parse", "--short", "HEAD").strip() or "unknown"
+    dirty = git("status", "--porcelain", "--", "hjbcheck", "analytic")
+    changed = sorted({line[3:] for line in dirty.splitlines() if line.strip()})
+    return f"commit {head}" + (f", with uncommitted changes to {', '.join(changed)}"
+                               if changed else ", package sources as committed")
