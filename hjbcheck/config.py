@@ -302,3 +302,16 @@ def to_toml(sections: dict) -> str:
         d = to_dict(section) if dataclasses.is_dataclass(section) else to_dict(dict(section))
         plain[name] = drop_none(d)
     return tomli_w.dumps(plain)
+
+
+def parse_device(name: str):
+    """The torch device of a `--device` option, or a UserError saying what to use instead."""
+    import torch  # only commands that run networks need it
+
+    try:
+        device = torch.device(name)
+    except (RuntimeError, TypeError, ValueError):
+        raise UserError(f"unknown device {name!r}; use cpu, cuda or cuda:N") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise UserError(f"device {name!r} requested but CUDA is not available; use --device cpu")
+    return device

@@ -41,7 +41,15 @@ from analytic import lqr
 from analytic.problem import LinearQuadraticProblem, Problem
 from hjbcheck import io as hio
 from hjbcheck import tasks
-from hjbcheck.config import RunConfig, TrainConfig, apply_overrides, from_dict, read_toml, to_dict
+from hjbcheck.config import (
+    RunConfig,
+    TrainConfig,
+    apply_overrides,
+    from_dict,
+    parse_device,
+    read_toml,
+    to_dict,
+)
 from hjbcheck.errors import UserError
 from hjbcheck.run import ALGORITHMS, Run, get_algorithm, load_run, save_run, versions
 
@@ -519,20 +527,11 @@ def build_config(algo: str, config_file=None, sets=(), task_sets=()) -> tuple[Ru
     return config, sections["task"]
 
 
-def _device(name: str) -> torch.device:
-    try:
-        device = torch.device(name)
-    except (RuntimeError, ValueError):
-        raise UserError(f"unknown device {name!r}; use cpu, cuda or cuda:N") from None
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise UserError(f"device {name!r} requested but CUDA is not available; use --device cpu")
-    return device
-
 
 def run(args) -> int:
     config, task_params = build_config(args.algo, args.config, args.sets, args.task_sets)
     task = tasks.make(args.task, **task_params)
-    device = _device(args.device)
+    device = parse_device(args.device)
     result = train(task, args.algo, config, seed=args.seed, steps=args.steps, out=args.out,
                    resume=args.resume, device=device, progress=not args.quiet, force=args.force)
     last = {k: v[-1] for k, v in result.curves.items()}

@@ -13,6 +13,7 @@ from pathlib import Path
 
 from hjbcheck.audit.core import DEFAULT_DT_GRID, audit_critic
 from hjbcheck.audit.verdict import DEFAULT_THRESHOLDS, parse_thresholds
+from hjbcheck.config import parse_device
 from hjbcheck.errors import UserError
 
 __all__ = ["add_arguments", "default_out_dir", "run"]
@@ -75,17 +76,6 @@ def _slice(text):
     return dims
 
 
-def _device(name: str):
-    import torch
-
-    try:
-        device = torch.device(name)
-    except (RuntimeError, TypeError):
-        raise UserError(f"--device {name!r} is not a torch device (e.g. cpu, cuda:0)") from None
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise UserError(f"--device {name}: CUDA is not available on this machine")
-    return device
-
 
 def _policy_and_models(run):
     algo = run.algo
@@ -101,7 +91,7 @@ def run(args) -> int:
     dt_grid = _floats(args.dt_grid, "--dt-grid")
     slice_dims = _slice(args.slice)
     thresholds = parse_thresholds(args.threshold)
-    device = _device(args.device)
+    device = parse_device(args.device)
     main = load_run(args.run, device=device)
     others = {}
     for path in args.compare:
