@@ -32,7 +32,7 @@ __all__ = [
     "mlp",
 ]
 
-ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh}
+ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh, "silu": nn.SiLU}
 
 
 def mlp(in_dim: int, hidden: Sequence[int], out_dim: int, activation: str = "relu",

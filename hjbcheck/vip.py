@@ -63,6 +63,31 @@ the paper's form 31% / 36%, -0.0742; 18% / 23%, -0.0727; 286% / 755%, -0.107 (th
 saturated); the defaults 11% / 19%, -0.0730; 13% / 15%, -0.0724; 17% / 10%, -0.0742; the
 defaults without jitter 9% / 26%; 84% / 54% (a late jump); 12% / 46%.
 
+Learned models and learning rates (config.model_activation, config.lr_final_fraction)
+------------------------------------------------------------------------------------
+Two defaults depart from the paper's tables. Measured end to end on the oscillator (``hjbcheck
+train oscillator --algo vip --steps 5000``, seeds 111-115, mean +- std of the grad V / V
+relative L2 errors against LQR at the trainer's probe states):
+
+- ReLU models (the paper's), learning rates decayed: 8.1% +- 2.1 / 7.9% +- 3.9. The rates fit
+  to 0.8%, but the one-step Jacobian's non-identity part is 20% off and grad_x r 19% off
+  (``hjbcheck audit``, model section, seed 111): a ReLU network's derivatives are piecewise
+  constant. The VGI target is built from those derivatives: the learned model's VGI fixed point
+  is 15.6% from grad V* at dt = 0.01, the true model's 1.4%.
+- SiLU models, constant learning rates (the paper's): 18% +- 16 / 25% +- 11, with log rows that
+  swing between 5% and 49% to the end. The residual and the VGI term are of degree one (see
+  "Loss scaling"), so at a constant rate Adam's steps do not shrink near the optimum.
+- SiLU models, the critic's and actors' rates decayed, the models' constant: 4.9% +- 1.5 /
+  3.1% +- 2.0; Jacobian 3.3% and grad_x r 2.6% off (seed 111). Resumed to 10000 steps: 3.8%
+  +- 1.8 / 2.4% +- 1.3, but single log rows jump to 12-23% where the models' losses jump
+  (their Adam steps do not shrink either).
+- SiLU models and every learning rate decayed (the defaults: lr_final_fraction = 0.1,
+  time constant lr_decay_steps = 1000 after exploration_steps): 3.6% +- 0.9 / 4.6% +- 0.9,
+  the last ten log rows of every seed within 2-8%.
+- tanh models diverged (grad V error above 800% by step 1800, seeds 111 and 112).
+
+``model_activation = "relu"`` and ``lr_final_fraction = 1`` are the paper's settings.
+
 Loss scaling (config.loss_scale)
 --------------------------------
 The three terms differ in units and in degree: L_res is an L1 norm of a rate, L_anchor and
@@ -151,6 +176,7 @@ __all__ = [
     "exploration_std",
     "hjb_residual",
     "instantaneous_advantage",
+    "learning_rate_factor",
     "value_and_grad",
     "vgi_target",
 ]
@@ -190,6 +216,13 @@ class VIPConfig:
     model_hidden: tuple[int, ...] = (128, 128)
     """Hidden widths of the dynamics and reward networks (paper: FC 128 - FC 128, ReLU)."""
 
+    model_activation: Literal["relu", "tanh", "silu"] = "silu"
+    """Activation of the dynamics and reward networks: "silu" (default) or the paper's
+    "relu" ("tanh" for comparisons). The VGI target differentiates both models
+    (dx'/dx and grad_x r), and a ReLU network's derivatives are piecewise constant: its
+    values can fit well while its Jacobian does not. See the module docstring, "Learned
+    models and learning rates"."""
+
     actor_hidden: tuple[int, ...] = (128, 128, 64)
     """Hidden widths of each agent's policy network (paper: FC 128 - FC 128 - FC 64, ReLU)."""
 
@@ -198,6 +231,15 @@ class VIPConfig:
 
     lr_actor: float = 1e-4
     """Adam learning rate of the policy networks (paper: 0.0001)."""
+
+    lr_final_fraction: float = 0.1
+    """All learning rates (critic, actors, dynamics and reward models) decay towards this
+    fraction of their lr_* after exploration_steps, exponentially with time constant
+    lr_decay_steps (environment steps); 1 keeps them constant (the paper). See the module
+    docstring, "Learned models and learning rates"."""
+
+    lr_decay_steps: float = 1000.0
+    """Time constant (environment steps) of the learning-rate decay (see lr_final_fraction)."""
 
     lr_dynamics: float = 1e-3
     """Adam learning rate of the dynamics model (paper: 0.001)."""
@@ -277,7 +319,8 @@ class VIPConfig:
         self.actor_hidden = tuple(int(h) for h in self.actor_hidden)
         choices = {
             "variant": ("vip", "vip-novgi"), "loss_scale": ("relative", "paper"),
-            "activation": ("tanh", "relu"), "vgi_jacobian": ("one_step", "rate"),
+            "activation": ("tanh", "relu"), "model_activation": ("relu", "tanh", "silu"),
+            "vgi_jacobian": ("one_step", "rate"),
             "observation": ("full", "local"), "vgi_action": ("data", "policy"),
             "residual_action": ("data", "policy"), "vgi_quadrature": ("left", "trapezoid"),
         }
@@ -286,12 +329,14 @@ class VIPConfig:
                 raise UserError(f"algo.{name} must be one of {', '.join(allowed)}, "
                                 f"got {getattr(self, name)!r}")
         for name in ("lr_critic", "lr_actor", "lr_dynamics", "lr_reward", "exploration_std",
-                     "exploration_decay_steps"):
+                     "exploration_decay_steps", "lr_decay_steps"):
             if not getattr(self, name) > 0:
                 raise UserError(f"algo.{name} must be > 0, got {getattr(self, name)}")
         for name in ("lambda_anchor", "lambda_g", "exploration_std_final"):
             if not getattr(self, name) >= 0:
                 raise UserError(f"algo.{name} must be >= 0, got {getattr(self, name)}")
+        if not 0 < self.lr_final_fraction <= 1:
+            raise UserError(f"algo.lr_final_fraction must be in (0, 1], got {self.lr_final_fraction}")
         if not 0 < self.tau <= 1:
             raise UserError(f"algo.tau must be in (0, 1], got {self.tau}")
         for name in ("batch_size", "replay_size"):
@@ -594,6 +639,16 @@ def critic_loss(value_net, target_value_net, dynamics, reward_model, batch: dict
 # --------------------------------------------------------------------------------------------
 
 
+def learning_rate_factor(config: VIPConfig, step: int) -> float:
+    """The factor on every learning rate at environment step `step`: 1 for the first
+    config.exploration_steps steps, then an exponential decay with time constant
+    config.lr_decay_steps towards config.lr_final_fraction."""
+    if step < config.exploration_steps:
+        return 1.0
+    decay = math.exp(-(step - config.exploration_steps) / config.lr_decay_steps)
+    return config.lr_final_fraction + (1.0 - config.lr_final_fraction) * decay
+
+
 def exploration_std(config: VIPConfig, step: int) -> float:
     """The policies' standard deviation at environment step `step` (fraction of u_max).
 
@@ -715,8 +770,9 @@ class VIP:
             self.dynamics, self.reward_model = true, true
             self._model_optim = {}
         else:
-            self.dynamics = DynamicsModel(n, m, config.model_hidden, "relu", g, dev)
-            self.reward_model = RewardModel(n, m, config.model_hidden, "relu", g, dev)
+            self.dynamics = DynamicsModel(n, m, config.model_hidden, config.model_activation, g, dev)
+            self.reward_model = RewardModel(n, m, config.model_hidden, config.model_activation, g,
+                                            dev)
             self._model_optim = {
                 "dynamics": torch.optim.Adam(self.dynamics.parameters(), lr=config.lr_dynamics),
                 "reward": torch.optim.Adam(self.reward_model.parameters(), lr=config.lr_reward),
@@ -792,11 +848,24 @@ class VIP:
         Returns the losses and diagnostics as floats.
         """
         batch = {k: self._tensor(batch[k]) for k in ("x", "u", "r", "R", "x_next", "dt")}
+        factor = learning_rate_factor(self.config, self.env_step)
+        for optim, lr in self._base_learning_rates():
+            for group in optim.param_groups:
+                group["lr"] = lr * factor
         out = self.update_models(batch)
         out.update(self.update_critic(batch))
         out.update(self.update_actor(batch))
         self.updates += 1
         return out
+
+    def _base_learning_rates(self):
+        """(optimiser, learning rate before the decay) of every network that is trained."""
+        c = self.config
+        pairs = [(self.critic_optim, c.lr_critic), (self.actor_optim, c.lr_actor)]
+        if not c.oracle:
+            pairs += [(self._model_optim["dynamics"], c.lr_dynamics),
+                      (self._model_optim["reward"], c.lr_reward)]
+        return pairs
 
     def update_models(self, batch: dict) -> dict:
         """Fit the dynamics (paper eq. dyna) and reward (eq. reward) models: one step each.

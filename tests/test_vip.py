@@ -23,6 +23,7 @@ from hjbcheck.vip import (
     exploration_std,
     hjb_residual,
     instantaneous_advantage,
+    learning_rate_factor,
     value_and_grad,
     vgi_target,
 )
@@ -270,10 +271,13 @@ def test_config_defaults_follow_the_paper_and_bad_values_are_user_errors():
     assert c.activation == "tanh" and c.use_vgi and not VIPConfig(variant="vip-novgi").use_vgi
     assert (c.residual_action, c.vgi_action, c.vgi_quadrature) == ("policy", "policy", "trapezoid")
     assert c.state_jitter == 0.3
+    # departures measured in hjbcheck/vip.py: smooth models, decaying critic and actor rates
+    assert (c.model_activation, c.lr_final_fraction, c.lr_decay_steps) == ("silu", 0.1, 1000.0)
     for bad in ({"variant": "vipp"}, {"tau": 0.0}, {"lr_critic": -1.0}, {"lambda_g": 0.0},
                 {"vgi_reward_sign": 0.5}, {"observation": "partial"}, {"batch_size": 0},
                 {"critic_hidden": ()}, {"loss_scale": "auto"}, {"exploration_steps": -1},
-                {"vgi_action": "mean"}, {"residual_action": "greedy"}, {"vgi_quadrature": "mid"}):
+                {"vgi_action": "mean"}, {"residual_action": "greedy"}, {"vgi_quadrature": "mid"},
+                {"model_activation": "gelu"}, {"lr_decay_steps": 0.0}):
         with pytest.raises(UserError):
             VIPConfig(**bad)
 
@@ -297,6 +301,27 @@ def test_exploration_schedule_is_fixed_then_decays():
     assert all(a > b for a, b in itertools.pairwise(values))
     assert exploration_std(c, 150) == pytest.approx(0.1 + 0.3 * math.exp(-1))
     assert exploration_std(c, 10**6) == pytest.approx(0.1)
+
+
+def test_learning_rate_schedule_is_fixed_then_decays_and_update_applies_it(oscillator):
+    c = VIPConfig(exploration_steps=100, lr_final_fraction=0.1, lr_decay_steps=50.0)
+    assert learning_rate_factor(c, 0) == learning_rate_factor(c, 99) == 1.0
+    assert learning_rate_factor(c, 150) == pytest.approx(0.1 + 0.9 * math.exp(-1))
+    assert learning_rate_factor(c, 10**6) == pytest.approx(0.1)
+    assert learning_rate_factor(VIPConfig(lr_final_fraction=1.0), 10**6) == 1.0
+    for bad in (0.0, 1.5):
+        with pytest.raises(UserError):
+            VIPConfig(lr_final_fraction=bad)
+    agent = VIP(oscillator, VIPConfig(**{**SMALL, "exploration_steps": 100,
+                                         "lr_final_fraction": 0.1, "lr_decay_steps": 50.0}))
+    agent.update(_rollout_batch(oscillator, agent, seed=0, step=150))
+    factor = 0.1 + 0.9 * math.exp(-1)
+    assert agent.critic_optim.param_groups[0]["lr"] == pytest.approx(agent.config.lr_critic * factor)
+    assert agent.actor_optim.param_groups[0]["lr"] == pytest.approx(agent.config.lr_actor * factor)
+    assert agent._model_optim["dynamics"].param_groups[0]["lr"] == \
+        pytest.approx(agent.config.lr_dynamics * factor)
+    assert agent._model_optim["reward"].param_groups[0]["lr"] == \
+        pytest.approx(agent.config.lr_reward * factor)
 
 
 def test_gaussian_actor_log_prob_and_squashing():

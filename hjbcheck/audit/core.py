@@ -516,7 +516,9 @@ def _model_section(task, ref, pol, mod, true_next, seed) -> dict:
         xn_l, Jl = mod.next_state.value_and_jacobian(X, U, dt)
         eye = np.eye(task.state_dim)[None]
         r = np.asarray(task.reward(X, U), dtype=float)
-        r_l = mod.reward(X, U).reshape(-1)
+        r_l, r_x_l = mod.reward.value_and_jacobian(X, U)
+        r_l, r_x_l = r_l.reshape(-1), r_x_l.reshape(X.shape)
+        r_x = np.asarray(task.jacobians(X, U)["r_x"], dtype=float).reshape(X.shape)
         f = np.asarray(task.dynamics(X, U), dtype=float)
         f_l = mod.rate(X, U, np.zeros(X.shape[0])).reshape(X.shape)
         out["by_distribution"][name] = {
@@ -526,6 +528,7 @@ def _model_section(task, ref, pol, mod, true_next, seed) -> dict:
             "rate_rel_l2": metrics.finite_or_none(metrics.rel_l2(f_l, f)),
             "jacobian_rel_l2": metrics.finite_or_none(metrics.rel_l2(Jl - eye, Jt - eye)),
             "reward_rel_l2": metrics.finite_or_none(metrics.rel_l2(r_l, r)),
+            "reward_grad_rel_l2": metrics.finite_or_none(metrics.rel_l2(r_x_l, r_x)),
             **_how(name, X.shape[0], seed,
                    "policy actions (u* without a policy), dt ~ U(task.dt_range)"),
         }
@@ -534,6 +537,8 @@ def _model_section(task, ref, pol, mod, true_next, seed) -> dict:
         "dynamics_rel_l2": "||x'_model - x'|| / ||x' - x|| (relative to the true displacement)",
         "jacobian_rel_l2": "||J_model - J|| / ||J - I|| (relative to the non-identity part)",
         "rate_rel_l2": "rate(x, u, dt=0) against f(x, u)",
+        "reward_grad_rel_l2": "grad_x r_model(x, u) against grad_x r(x, u) (the VGI target's "
+                              "reward term)",
     }
     return out
 

@@ -185,9 +185,11 @@ def report_markdown(d: dict) -> str:
         out.append(f"Skipped ({d['model']['skipped']}).")
     else:
         rows = [[k, *(s[c] for c in ("dynamics_rel_l2", "next_state_rel_l2", "rate_rel_l2",
-                                     "jacobian_rel_l2", "reward_rel_l2"))]
+                                     "jacobian_rel_l2", "reward_rel_l2",
+                                     "reward_grad_rel_l2"))]
                 for k, s in m["by_distribution"].items()]
-        out += _table(["states", "dynamics", "next state", "rate", "jacobian", "reward"], rows)
+        out += _table(["states", "dynamics", "next state", "rate", "jacobian", "reward",
+                       "reward gradient"], rows)
         out += ["", "; ".join(f"{k}: {t}" for k, t in m["normalisation"].items()) + "."]
 
     c = d["vgi_contraction"]
