@@ -82,6 +82,7 @@ def test_exact_lqr_critic_passes(exact):
     assert d["hjb_residual"]["rel_mean_abs"] < 1e-10
     # the exact models are the true ones
     assert d["model"]["dynamics_rel_l2"] < 1e-10 and d["model"]["jacobian_rel_l2"] < 1e-8
+    assert d["model"]["reward_grad_rel_l2"] < 1e-8
     # every number carries its distribution, count and seed
     for section in ("value", "gradient", "policy"):
         assert d[section]["distribution"] == "trajectory"
@@ -148,6 +149,21 @@ def test_reward_scale_mismatch_is_flagged(task, sol, cache_dir):
     res = hjbcheck.audit_critic(QuadraticCritic(sol.P), task, ground_truth=other,
                                 cache_dir=cache_dir, **SMALL)
     assert "ground_truth.hjb_residual_rel" in res.failed_checks
+
+
+class RippledReward(TrueModel):
+    """The exact model with a small ripple on the reward: close in value, far in gradient."""
+
+    def reward(self, x, u):
+        return super().reward(x, u) + 1e-4 * torch.sin(200.0 * x).sum(dim=1)
+
+
+def test_reward_gradient_error_is_reported_apart_from_the_reward_error(task, sol, cache_dir):
+    d = hjbcheck.audit_critic(QuadraticCritic(sol.P), task, lqr_policy(sol), RippledReward(task),
+                              cache_dir=cache_dir, **SMALL).to_dict()["model"]
+    assert d["reward_rel_l2"] < 0.01
+    assert d["reward_grad_rel_l2"] > 0.2
+    assert d["jacobian_rel_l2"] < 1e-8
 
 
 def test_numpy_critic_gets_central_differences(task, sol, cache_dir):
