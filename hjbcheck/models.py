@@ -106,7 +106,7 @@ class DynamicsModel(nn.Module):
     state_dim, action_dim : int
     hidden : sequence of int
         Hidden layer widths (paper: 128, 128).
-    activation : "relu" or "tanh"
+    activation : "relu", "tanh" or "silu"
         (paper: ReLU).
     generator : torch.Generator, optional
         Source of the initial weights.

@@ -365,7 +365,8 @@ class _Trainer:
         self.episode_step = 0
         self.episode_return, self.episode_time = np.zeros(n), np.zeros(n)
         # Accumulators of the current log row.
-        self.loss_sums, self.loss_counts, self.returns = {}, 0, []
+        # Per key: an algorithm may report a loss only on some updates (VIP's delayed actor).
+        self.loss_sums, self.loss_counts, self.returns = {}, {}, []
         self.last_losses: dict = {}
         self.curves: dict = {}
         if previous is not None:
@@ -384,7 +385,7 @@ class _Trainer:
         self.episode_step = int(r["episode_step"])
         self.episode_return = r["episode_return"].cpu().numpy()
         self.episode_time = r["episode_time"].cpu().numpy()
-        self.loss_sums, self.loss_counts = dict(r["loss_sums"]), int(r["loss_counts"])
+        self.loss_sums, self.loss_counts = dict(r["loss_sums"]), dict(r["loss_counts"])
         self.returns, self.last_losses = list(r["returns"]), dict(r["last_losses"])
         self.curves = {k: list(v) for k, v in previous.curves.items()}
 
@@ -415,11 +416,11 @@ class _Trainer:
                "time_s": self.time_s,
                "return_discounted": float(np.mean(self.returns)) if self.returns else math.nan}
         for k, total in self.loss_sums.items():
-            row[f"loss/{k}"] = total / self.loss_counts
+            row[f"loss/{k}"] = total / self.loss_counts[k]
         if self.probe is not None:
             row.update(self.probe.errors(self.agent))
         _append_row(self.curves, row)
-        self.loss_sums, self.loss_counts, self.returns = {}, 0, []
+        self.loss_sums, self.loss_counts, self.returns = {}, {}, []
         _write_csv(curves_path(self.out), self.curves)
         return row
 
@@ -455,7 +456,7 @@ class _Trainer:
                 self.last_losses = {k: float(v) for k, v in losses.items()}
                 for k, v in self.last_losses.items():
                     self.loss_sums[k] = self.loss_sums.get(k, 0.0) + v
-                self.loss_counts += 1
+                    self.loss_counts[k] = self.loss_counts.get(k, 0) + 1
         self.step += 1
 
     def run(self, steps: int, progress: bool) -> None:

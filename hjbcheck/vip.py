@@ -57,15 +57,18 @@ grad V is free. ``residual_action = vgi_action = "data"``, ``vgi_quadrature = "l
 x').
 
 End to end on the paper's oscillator (``hjbcheck train oscillator --algo vip --steps 5000``,
-learned models; mean of the last 5 log rows, grad V / V relative L2 errors against LQR on
-optimal-trajectory states, discounted return; LQR's return is -0.0707), seeds 111 / 0 / 1:
-the paper's form 31% / 36%, -0.0742; 18% / 23%, -0.0727; 286% / 755%, -0.107 (the actor
-saturated); the defaults 11% / 19%, -0.0730; 13% / 15%, -0.0724; 17% / 10%, -0.0742; the
-defaults without jitter 9% / 26%; 84% / 54% (a late jump); 12% / 46%.
+learned ReLU models and constant learning rates, as in the paper; mean of the last 5 log rows,
+grad V / V relative L2 errors against LQR on optimal-trajectory states, discounted return;
+LQR's return is -0.0707), seeds 111 / 0 / 1: the paper's form 31% / 36%, -0.0742; 18% / 23%,
+-0.0727; 286% / 755%, -0.107 (the actor saturated); the on-policy terms with jitter 11% / 19%,
+-0.0730; 13% / 15%, -0.0724; 17% / 10%, -0.0742; without jitter 9% / 26%; 84% / 54% (a late
+jump); 12% / 46%. The smooth models and decaying rates of the next section take the on-policy
+form to 2-5%.
 
-Learned models and learning rates (config.model_activation, config.lr_final_fraction)
-------------------------------------------------------------------------------------
-Two defaults depart from the paper's tables. Measured end to end on the oscillator (``hjbcheck
+Learned models, learning rates, the actor's start
+-------------------------------------------------
+Three defaults depart from the paper (config.model_activation, config.lr_final_fraction,
+config.actor_delay_steps). Measured end to end on the oscillator (``hjbcheck
 train oscillator --algo vip --steps 5000``, seeds 111-115, mean +- std of the grad V / V
 relative L2 errors against LQR at the trainer's probe states):
 
@@ -85,8 +88,17 @@ relative L2 errors against LQR at the trainer's probe states):
   time constant lr_decay_steps = 1000 after exploration_steps): 3.6% +- 0.9 / 4.6% +- 0.9,
   the last ten log rows of every seed within 2-8%.
 - tanh models diverged (grad V error above 800% by step 1800, seeds 111 and 112).
+- The actor's start. With actor updates from the first update, as in Algorithm 1, 2 of 10
+  seeds (111-120; 119 and 120) collapsed within ~120 updates: the advantage is normalised to
+  unit RMS, so the actors take full steps while the critic is still 400-700% off; they
+  saturated, the returns fell to -9 and the reward model's loss rose to 1e3 on states far
+  outside its standardisation, and neither run recovered by step 5000 (grad V error 2200% and
+  1960%). With actor_delay_steps = 500 (the actors keep their near-zero initial mean while
+  exploration noise collects data for the models and the critic) all ten converge: 4.1% +- 1.4
+  / 2.6% +- 1.8 at 5000 steps, the worst seed 6.3% / 6.6%.
 
-``model_activation = "relu"`` and ``lr_final_fraction = 1`` are the paper's settings.
+``model_activation = "relu"``, ``lr_final_fraction = 1`` and ``actor_delay_steps = 0`` are the
+paper's settings.
 
 Loss scaling (config.loss_scale)
 --------------------------------
@@ -214,14 +226,14 @@ class VIPConfig:
     """Hidden widths of the value network (paper: FC 128 - FC 128 - FC 1)."""
 
     model_hidden: tuple[int, ...] = (128, 128)
-    """Hidden widths of the dynamics and reward networks (paper: FC 128 - FC 128, ReLU)."""
+    """Hidden widths of the dynamics and reward networks (paper: FC 128 - FC 128)."""
 
     model_activation: Literal["relu", "tanh", "silu"] = "silu"
     """Activation of the dynamics and reward networks: "silu" (default) or the paper's
     "relu" ("tanh" for comparisons). The VGI target differentiates both models
     (dx'/dx and grad_x r), and a ReLU network's derivatives are piecewise constant: its
     values can fit well while its Jacobian does not. See the module docstring, "Learned
-    models and learning rates"."""
+    models, learning rates, the actor's start"."""
 
     actor_hidden: tuple[int, ...] = (128, 128, 64)
     """Hidden widths of each agent's policy network (paper: FC 128 - FC 128 - FC 64, ReLU)."""
@@ -232,11 +244,18 @@ class VIPConfig:
     lr_actor: float = 1e-4
     """Adam learning rate of the policy networks (paper: 0.0001)."""
 
+    actor_delay_steps: int = 500
+    """Environment steps before the first actor update (0: from the first update, as in the
+    paper's Algorithm 1). Until then the actors keep their near-zero initial mean and the
+    exploration noise collects the data. The actor's advantage is normalised by its batch RMS,
+    so its steps have full size even while the critic and reward model are still garbage: see
+    the module docstring, "Learned models, learning rates, the actor's start"."""
+
     lr_final_fraction: float = 0.1
     """All learning rates (critic, actors, dynamics and reward models) decay towards this
     fraction of their lr_* after exploration_steps, exponentially with time constant
     lr_decay_steps (environment steps); 1 keeps them constant (the paper). See the module
-    docstring, "Learned models and learning rates"."""
+    docstring, "Learned models, learning rates, the actor's start"."""
 
     lr_decay_steps: float = 1000.0
     """Time constant (environment steps) of the learning-rate decay (see lr_final_fraction)."""
@@ -342,6 +361,8 @@ class VIPConfig:
         for name in ("batch_size", "replay_size"):
             if getattr(self, name) < 1:
                 raise UserError(f"algo.{name} must be >= 1, got {getattr(self, name)}")
+        if self.actor_delay_steps < 0:
+            raise UserError(f"algo.actor_delay_steps must be >= 0, got {self.actor_delay_steps}")
         if self.exploration_steps < 0:
             raise UserError(f"algo.exploration_steps must be >= 0, got {self.exploration_steps}")
         if self.vgi_reward_sign not in (1.0, -1.0):
@@ -843,7 +864,9 @@ class VIP:
 
     def update(self, batch: dict) -> dict:
         """One update of the models, the critic (and its target) and the actors, in
-        Algorithm 1's order, on a batch with keys x, u, r, R, x_next, dt.
+        Algorithm 1's order, on a batch with keys x, u, r, R, x_next, dt; the actors only
+        from environment step config.actor_delay_steps on. Every learning rate is set from
+        the schedule (`learning_rate_factor`) first.
 
         Returns the losses and diagnostics as floats.
         """
@@ -854,7 +877,8 @@ class VIP:
                 group["lr"] = lr * factor
         out = self.update_models(batch)
         out.update(self.update_critic(batch))
-        out.update(self.update_actor(batch))
+        if self.env_step >= self.config.actor_delay_steps:
+            out.update(self.update_actor(batch))
         self.updates += 1
         return out
 

@@ -61,6 +61,7 @@ class StandIn:
         self.L = torch.nn.Parameter(0.1 * torch.randn(n, n, generator=g))
         self.K = torch.nn.Parameter(torch.zeros(m, n))
         self.opt = torch.optim.Adam([self.L, self.K], lr=config.lr)
+        self.reported: list[dict] = []  # what update returned, for the curve tests
 
     def policy(self, x, dt=None):
         return -x @ self.K.T
@@ -84,7 +85,11 @@ class StandIn:
         self.opt.zero_grad()
         (critic - adv.mean()).backward()
         self.opt.step()
-        return {"critic": critic.item(), "actor": -adv.mean().item()}
+        out = {"critic": critic.item(), "actor": -adv.mean().item()}
+        if self.config.mode == "late_actor" and len(self.reported) % 2 == 0:
+            del out["actor"]  # a loss reported on some updates only (like VIP's delayed actor)
+        self.reported.append(out)
+        return out
 
     def state_dict(self):
         return {"L": self.L.detach().clone(), "K": self.K.detach().clone(),
@@ -348,6 +353,19 @@ def test_curves_and_csv(standin, tmp_path):
     loaded = load_run(out).curves
     assert loaded.keys() == run.curves.keys()
     assert all(np.array_equal(loaded[k], run.curves[k], equal_nan=True) for k in loaded)
+
+
+def test_a_loss_reported_on_some_updates_is_averaged_over_those(standin, tmp_path):
+    config = _config()
+    config.algo.mode = "late_actor"
+    run = train(_osc(), standin, config, seed=0, steps=40, out=tmp_path / "run.pt",
+                progress=False)
+    reported = run.algo.reported
+    first = reported[: int(run.curves["updates"][1])]
+    actor = [r["actor"] for r in first if "actor" in r]
+    assert 0 < len(actor) < len(first)
+    assert run.curves["loss/actor"][1] == pytest.approx(np.mean(actor))
+    assert run.curves["loss/critic"][1] == pytest.approx(np.mean([r["critic"] for r in first]))
 
 
 def test_nonlinear_task_trains_without_lqr_columns(standin, tmp_path):

@@ -273,6 +273,7 @@ def test_config_defaults_follow_the_paper_and_bad_values_are_user_errors():
     assert c.state_jitter == 0.3
     # departures measured in hjbcheck/vip.py: smooth models, decaying critic and actor rates
     assert (c.model_activation, c.lr_final_fraction, c.lr_decay_steps) == ("silu", 0.1, 1000.0)
+    assert c.actor_delay_steps == 500
     for bad in ({"variant": "vipp"}, {"tau": 0.0}, {"lr_critic": -1.0}, {"lambda_g": 0.0},
                 {"vgi_reward_sign": 0.5}, {"observation": "partial"}, {"batch_size": 0},
                 {"critic_hidden": ()}, {"loss_scale": "auto"}, {"exploration_steps": -1},
@@ -324,6 +325,19 @@ def test_learning_rate_schedule_is_fixed_then_decays_and_update_applies_it(oscil
         pytest.approx(agent.config.lr_reward * factor)
 
 
+def test_actors_are_not_updated_before_the_delay(oscillator):
+    agent = VIP(oscillator, VIPConfig(**{**SMALL, "actor_delay_steps": 10}))
+    x, dt = torch.randn(8, 4), torch.full((8,), 0.05)
+    before = agent.policy(x, dt)
+    out = agent.update(_rollout_batch(oscillator, agent, seed=0, step=9))
+    assert "actor" not in out and torch.equal(agent.policy(x, dt), before)
+    assert "critic" in out and "model_dynamics" in out
+    out = agent.update(_rollout_batch(oscillator, agent, seed=1, step=10))
+    assert "actor" in out and not torch.equal(agent.policy(x, dt), before)
+    with pytest.raises(UserError):
+        VIPConfig(actor_delay_steps=-1)
+
+
 def test_gaussian_actor_log_prob_and_squashing():
     actor = GaussianActor(4, 2, u_max=np.array([10.0, 2.0]), dt_scale=0.1, hidden=(16, 16, 8),
                           generator=_generator())
@@ -372,7 +386,7 @@ def test_vip_interface_shapes_and_clipping(oscillator, oracle):
     dyn, rew = agent.models
     assert dyn.next_state(x, u, dt).shape == (10, 4) and rew.reward(x, u).shape == (10,)
     assert isinstance(dyn, TrueModel) == oracle
-    out = agent.update(_rollout_batch(oscillator, agent))
+    out = agent.update(_rollout_batch(oscillator, agent, step=agent.config.actor_delay_steps))
     expected = {"critic", "critic_res", "critic_anchor", "critic_vgi", "actor"}
     expected |= set() if oracle else {"model_dynamics", "model_reward"}
     assert expected <= set(out) and all(math.isfinite(v) for v in out.values())
