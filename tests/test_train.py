@@ -436,7 +436,7 @@ def test_cli_help_says_what_steps_count(train_cli, capsys):
 
 
 def _vip_grad_errors(tmp_path, steps):
-    """grad V error against LQR along a VIP run with the paper's settings, from step 0."""
+    """grad V error against LQR along a default VIP run (seed 111), from step 0."""
     config = RunConfig(train=TrainConfig(n_envs=8, log_every=steps // 4, probe_states=128),
                        algo=ALGORITHMS["vip"].make_config())
     run = train(tasks.make("oscillator"), "vip", config, seed=111, steps=steps,
@@ -450,6 +450,8 @@ def test_short_vip_run_lowers_the_gradient_error_against_lqr(tmp_path):
 
 
 @pytest.mark.slow
-def test_vip_run_halves_the_gradient_error_against_lqr(tmp_path):
+def test_default_vip_run_gets_grad_v_within_10_percent_of_lqr(tmp_path):
+    # benchmarks/RESULTS.md: 4% on average over seeds 111-120 at 5000 steps; 10% leaves room
+    # for another machine's floating point without letting a regression pass.
     errors = _vip_grad_errors(tmp_path, 5000)
-    assert errors[-1] < min(0.5 * errors[0], 1.0), errors
+    assert errors[-1] < 0.10, errors
