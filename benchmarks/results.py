@@ -12,13 +12,19 @@ RESULTS = Path(__file__).with_name("RESULTS.md")
 
 
 def write_section(section: str, text: str) -> None:
-    """Replace (or append) the section headed `## {section}` of RESULTS.md with `text`."""
+    """Replace (or append) the section headed `## {section}` of RESULTS.md with `text`.
+
+    Sections are separated by one blank line whatever blank lines `text` ends with.
+    """
     old = RESULTS.read_text() if RESULTS.exists() else "# Benchmark results\n"
     pattern = re.compile(rf"^## {re.escape(section)}\n.*?(?=^## |\Z)", re.MULTILINE | re.DOTALL)
-    if pattern.search(old):
-        new = pattern.sub(lambda _: text, old, count=1)
+    body = text.rstrip("\n") + "\n"
+    match = pattern.search(old)
+    if match:
+        after = old[match.end():]
+        new = old[:match.start()] + body + ("\n" if after else "") + after
     else:
-        new = old.rstrip("\n") + "\n\n" + text
+        new = old.rstrip("\n") + "\n\n" + body
     write_text(RESULTS, new)
     print(f"wrote section {section!r} of {RESULTS}")
 
