@@ -291,9 +291,11 @@ def load_run(path, device="cpu") -> Run:
         raise UserError(f"{path}: unknown algorithm {data['algo']!r}; known: {', '.join(ALGORITHMS)}")
     spec = ALGORITHMS[data["algo"]]
     cfg = data["config"]
+    # Keys the file predates keep the behaviour it was trained with (RUN_FILE_FALLBACKS).
+    fallbacks = getattr(spec.config_class(), "RUN_FILE_FALLBACKS", {})
     try:
         config = RunConfig(train=from_dict(TrainConfig, cfg.get("train", {}), "train"),
-                           algo=spec.make_config(cfg.get("algo", {})))
+                           algo=spec.make_config({**fallbacks, **cfg.get("algo", {})}))
     except UserError as exc:
         raise UserError(f"{path}: config does not fit this hjbcheck: {exc}") from None
     algo = spec.build(task, config.algo, seed=data["seed"], device=device)

@@ -168,7 +168,7 @@ import copy
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Literal
+from typing import ClassVar, Literal
 
 import numpy as np
 import torch
@@ -331,6 +331,12 @@ class VIPConfig:
     """What each actor sees besides dt: "full", the whole state (the oscillator's optimum
     couples the agents); "local", the task's `local_observations` (oscillator chain: agents
     i-1, i, i+1)."""
+
+    # A run file stores its whole config; one written before a key existed lacks it, and was
+    # trained with the behaviour before the key, not with today's default (hjbcheck.run).
+    RUN_FILE_FALLBACKS: ClassVar[dict] = {
+        "model_activation": "relu", "lr_final_fraction": 1.0, "actor_delay_steps": 0,
+    }
 
     def __post_init__(self):
         self.critic_hidden = tuple(int(h) for h in self.critic_hidden)

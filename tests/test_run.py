@@ -63,6 +63,21 @@ def test_round_trip_gives_identical_outputs(tmp_path, algo_name):
         assert run.algo.name == algo_name
 
 
+def test_a_run_file_that_predates_a_config_key_keeps_the_behaviour_it_was_trained_with(tmp_path):
+    path = tmp_path / "old.pt"
+    _save(path)
+    data = torch.load(path, weights_only=True)
+    for key in VIPConfig.RUN_FILE_FALLBACKS:
+        del data["config"]["algo"][key]
+    torch.save(data, path)
+    config = load_run(path).config.algo
+    assert (config.model_activation, config.lr_final_fraction, config.actor_delay_steps) == \
+        ("relu", 1.0, 0)
+    # a file that has the keys keeps its own values
+    _save(path := tmp_path / "new.pt")
+    assert load_run(path).config.algo.model_activation == SMALL_VIP.model_activation == "silu"
+
+
 def test_run_file_holds_only_plain_data(tmp_path):
     path = tmp_path / "run.pt"
     _save(path)
