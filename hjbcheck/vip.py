@@ -5,7 +5,9 @@ Interface notes for the trainer (hjbcheck.train) and the audit
 - `VIP(task, config, seed, device)` has the shared algorithm interface: `name`, `device`,
   `act`, `update`, `value`, `value_grad`, `policy`, `models`, `state_dict`, `load_state_dict`
   (see the class). `update` is also available in its three parts, `update_models`,
-  `update_critic` (with the soft target update) and `update_actor`, in Algorithm 1's order.
+  `update_critic` (with the soft target update) and `update_actor`, in Algorithm 1's order;
+  the learning-rate schedule and the actors' delay are `update`'s, the parts alone keep the
+  current rates (critic-only studies call `update_critic` directly).
 - The number of updates per environment step is the trainer's `TrainConfig.updates_per_step`;
   VIPConfig holds `batch_size` and `replay_size`, which the trainer reads.
 - `hjb_residual(value_net, x, f, r, rho)` takes the rate f(x, u) (M, n) and reward r (M,) as
