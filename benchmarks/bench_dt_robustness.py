@@ -3,7 +3,8 @@
 The paper's DT-MARL comparison: a discrete-time method trained at one dt (MADDPG at
 MADDPGConfig.train_dt = 0.05) against VIP trained with dt ~ U(task.dt_range), both evaluated at
 every dt of the audit's grid (0.01 ... 0.3). For each seed, default vip and maddpg runs (default
-configs, 5000 environment steps) are trained into OUT_DIR/ALGO/seedSEED/run.pt, and the VIP run
+configs, 5000 environment steps unless --maddpg-steps gives the baseline more) are trained into
+OUT_DIR/ALGO/seedSEED/run.pt (a complete run there is kept), and the VIP run
 is audited by hjbcheck.audit_critic with compare = {maddpg policy, LQR law clip(-Kx)}: the
 audit's dt sweep rolls every policy out from the same 64 initial states with the same dt
 (zero-order hold, fixed dt per rollout) and gives the return gap (mean V*(x0) - J) / |mean
@@ -14,7 +15,7 @@ Prints the table and writes the section "VIP and fixed-dt MADDPG across dt" of
 benchmarks/RESULTS.md.
 
     .venv/bin/python benchmarks/bench_dt_robustness.py [--seeds 111,112,113] [--steps 5000] \
-        [--jobs 2] [--out-dir runs/bench_dt_robustness]
+        [--maddpg-steps 20000] [--jobs 2] [--out-dir runs/bench_dt_robustness]
 """
 
 from __future__ import annotations
@@ -74,7 +75,10 @@ def main(argv=None) -> int:
     parser.add_argument("--seeds", default="111,112,113", help="comma-separated seeds")
     parser.add_argument("--steps", type=int, default=DEFAULT_STEPS,
                         help=f"environment steps per run (default {DEFAULT_STEPS})")
-    parser.add_argument("--out-dir", default="runs/bench_dt_robustness")
+    parser.add_argument("--maddpg-steps", type=int, default=None,
+                        help="environment steps of the maddpg runs (default: --steps)")
+    parser.add_argument("--out-dir", default="runs/bench_dt_robustness",
+                        help="where the runs go; a complete run there is not trained again")
     parser.add_argument("--jobs", type=int, default=1, help="runs trained in parallel (default 1)")
     parser.add_argument("--no-write", action="store_true", help="print only, leave RESULTS.md")
     args = parser.parse_args(argv)
@@ -82,15 +86,17 @@ def main(argv=None) -> int:
         seeds = [int(s) for s in args.seeds.split(",")]
     except ValueError:
         parser.error(f"--seeds {args.seeds!r}: expected comma-separated integers")
-    if args.steps < 1 or args.jobs < 1:
-        parser.error("--steps and --jobs must be >= 1")
+    args.maddpg_steps = args.maddpg_steps or args.steps
+    if min(args.steps, args.maddpg_steps, args.jobs) < 1:
+        parser.error("--steps, --maddpg-steps and --jobs must be >= 1")
+    steps = {"vip": args.steps, "maddpg": args.maddpg_steps}
 
     out_dir = Path(args.out_dir)
     load = os.getloadavg()
     code = code_version()
     wall0 = time.perf_counter()
     path = lambda algo, seed: out_dir / algo / f"seed{seed}" / "run.pt"  # noqa: E731
-    jobs = [(a, s, args.steps, str(path(a, s))) for s in seeds for a in ALGOS]
+    jobs = [(a, s, steps[a], str(path(a, s))) for s in seeds for a in ALGOS]
     if args.jobs == 1:
         times = [train_one(*job) for job in jobs]
     else:
@@ -108,7 +114,8 @@ def main(argv=None) -> int:
     lines = [
         f"## {SECTION}", "",
         f"Command: `{command.strip()}`", "",
-        (f"Oscillator, default configs, {args.steps} environment steps per run, seeds "
+        (f"Oscillator, default configs, {args.steps} environment steps per vip run and "
+         f"{args.maddpg_steps} per maddpg run, seeds "
          f"{', '.join(map(str, seeds))} (mean training time vip {train_s['vip']:.0f} s, maddpg "
          f"{train_s['maddpg']:.0f} s). Return gap (mean V*(x0) - J) / |mean V*(x0)| of each "
          f"policy from the audit's {sweeps[0]['count']} initial states, held over each fixed dt; "
@@ -125,6 +132,20 @@ def main(argv=None) -> int:
         cells = [f"{m:.4f} ± {v:.4f}" for m, v in zip(by_dt.mean(0), by_dt.std(0))]
         lines.append(f"| {label} | " + " | ".join(cells)
                      + f" | {rand.mean():.4f} ± {rand.std():.4f} |")
+    mean = {k: np.mean([s[k]["by_dt"] for s in sweeps], axis=0) for k in labels}
+    train_dt = MADDPGConfig().train_dt
+    if train_dt in grid:
+        i, last = grid.index(train_dt), len(grid) - 1
+        lines += ["", (
+            f"At maddpg's own training dt {train_dt:g} its gap is {mean['maddpg'][i]:.3f}, "
+            f"vip's {mean['audited'][i]:.4f} and the LQR law's {mean['lqr'][i]:.4f}: "
+            + ("at this step count the fixed-dt baseline is not converged at its own dt, so the "
+               "table measures its training efficiency as much as its dt sensitivity. "
+               if mean["maddpg"][i] > 2 * mean["audited"][i] + 0.01 else "")
+            + f"From dt {train_dt:g} to dt {grid[last]:g} maddpg's gap grows by "
+            f"{mean['maddpg'][last] - mean['maddpg'][i]:+.3f}, vip's by "
+            f"{mean['audited'][last] - mean['audited'][i]:+.3f}, the LQR law's by "
+            f"{mean['lqr'][last] - mean['lqr'][i]:+.3f}.")]
     text = "\n".join(lines) + "\n"
     print(text)
     if not args.no_write:
