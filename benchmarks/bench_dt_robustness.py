@@ -25,12 +25,11 @@ import os
 import shlex
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
 import torch
-from results import code_version, write_section
+from results import code_version, map_jobs, write_section
 
 from analytic import lqr
 from hjbcheck import audit_critic, tasks
@@ -95,13 +94,12 @@ def main(argv=None) -> int:
     load = os.getloadavg()
     code = code_version()
     wall0 = time.perf_counter()
-    path = lambda algo, seed: out_dir / algo / f"seed{seed}" / "run.pt"  # noqa: E731
+
+    def path(algo, seed):
+        return out_dir / algo / f"seed{seed}" / "run.pt"
+
     jobs = [(a, s, steps[a], str(path(a, s))) for s in seeds for a in ALGOS]
-    if args.jobs == 1:
-        times = [train_one(*job) for job in jobs]
-    else:
-        with ProcessPoolExecutor(max_workers=args.jobs) as pool:
-            times = list(pool.map(train_one, *zip(*jobs)))
+    times = map_jobs(train_one, jobs, args.jobs)
     sweeps = [sweep(path("vip", s), path("maddpg", s), out_dir / "cache") for s in seeds]
     grid = sweeps[0]["dt_grid"]
     labels = {"audited": "vip (dt ~ U(0.01, 0.1))",
@@ -138,8 +136,8 @@ def main(argv=None) -> int:
         i, last = grid.index(train_dt), len(grid) - 1
         lines += ["", (
             f"At maddpg's own training dt {train_dt:g} its gap is {mean['maddpg'][i]:.3f}, "
-            f"vip's {mean['audited'][i]:.4f} and the LQR law's {mean['lqr'][i]:.4f}: "
-            + ("at this step count the fixed-dt baseline is not converged at its own dt, so the "
+            f"vip's {mean['audited'][i]:.4f} and the LQR law's {mean['lqr'][i]:.4f}. "
+            + ("At this step count the fixed-dt baseline is not converged at its own dt, so the "
                "table measures its training efficiency as much as its dt sensitivity. "
                if mean["maddpg"][i] > 2 * mean["audited"][i] + 0.01 else "")
             + f"From dt {train_dt:g} to dt {grid[last]:g} maddpg's gap grows by "

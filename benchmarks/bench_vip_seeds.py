@@ -35,12 +35,11 @@ import os
 import shlex
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
 import torch
-from results import code_version, write_section
+from results import code_version, map_jobs, write_section
 
 from analytic import lqr
 from hjbcheck import audit_critic, tasks
@@ -175,11 +174,7 @@ def main(argv=None) -> int:
     wall0 = time.perf_counter()
     jobs = [(a, s, args.steps, str(run_path(out_dir, a, s)), args.threads)
             for a in algos for s in seeds]
-    if args.jobs == 1:
-        trained = [train_one(*job) for job in jobs]
-    else:
-        with ProcessPoolExecutor(max_workers=args.jobs) as pool:
-            trained = list(pool.map(train_one, *zip(*jobs)))
+    trained = map_jobs(train_one, jobs, args.jobs)
     train_wall = time.perf_counter() - wall0
     for t in trained:
         print(f"{t['algo']} seed {t['seed']}: {t['trained']}"

@@ -27,11 +27,10 @@ import os
 import shlex
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import torch
-from results import code_version, write_section
+from results import code_version, map_jobs, write_section
 
 from hjbcheck import audit_critic, tasks
 from hjbcheck.run import load_run
@@ -97,11 +96,7 @@ def main(argv=None) -> int:
     wall0 = time.perf_counter()
     jobs = [(label, algo, args.seed, args.steps, str(out_dir / _slug(label) / algo / "run.pt"))
             for label in TASKS for algo in ALGOS]
-    if args.jobs == 1:
-        trained = [train_one(*job) for job in jobs]
-    else:
-        with ProcessPoolExecutor(max_workers=args.jobs) as pool:
-            trained = list(pool.map(train_one, *zip(*jobs)))
+    trained = map_jobs(train_one, jobs, args.jobs)
 
     rows = []
     for job, t in zip(jobs, trained):
@@ -124,8 +119,8 @@ def main(argv=None) -> int:
          f"machine, load average {load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f} at the start; "
          f"whole benchmark {time.perf_counter() - wall0:.0f} s."), "",
         f"Code: {code}.", "",
-        "| task | state dim | algo | value rel L2 | grad V rel L2 | policy rel L2 | "
-        "return gap | audit verdict | ground truth (states) | training time (s) |",
+        ("| task | state dim | algo | value rel L2 | grad V rel L2 | policy rel L2 | "
+         "return gap | audit verdict | ground truth (states) | training time (s) |"),
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for label, algo, r in rows:

@@ -1,9 +1,11 @@
-"""benchmarks/RESULTS.md: each benchmark owns one "## SECTION" and replaces only that one."""
+"""Shared by the benchmarks: the RESULTS.md section writer (each benchmark owns one "## SECTION"
+and replaces only that one), the code version a result was measured on, and the job runner."""
 
 from __future__ import annotations
 
 import re
 import subprocess
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 from hjbcheck.io import write_text
@@ -42,3 +44,11 @@ def code_version() -> str:
     changed = sorted({line[3:] for line in dirty.splitlines() if line.strip()})
     return f"commit {head}" + (f", with uncommitted changes to {', '.join(changed)}"
                                if changed else ", package sources as committed")
+
+
+def map_jobs(fn, jobs: list[tuple], workers: int) -> list:
+    """[fn(*job) for job in jobs], in order; with workers > 1 in that many processes."""
+    if workers == 1:
+        return [fn(*job) for job in jobs]
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        return list(pool.map(fn, *zip(*jobs)))
