@@ -144,3 +144,48 @@ def test_true_model_rk4_on_a_nonlinear_task_matches_the_simulator():
     np.testing.assert_allclose(got.numpy(), expected, rtol=1e-10, atol=1e-12)
     with pytest.raises(ValueError):
         TrueModel(task, substeps=0)
+
+
+def _fitted_model_derivative_errors(activation: str) -> tuple[float, float]:
+    """Errors of dx'/dx (non-identity part) and grad_x r of models fitted to exact oscillator
+    data, 600 Adam steps on box states, random actions and dt."""
+    task = tasks.make("oscillator")
+    true = TrueModel(task)
+    rng = np.random.default_rng(0)
+
+    def data(count=256):
+        f = lambda a: torch.as_tensor(a, dtype=torch.float32)
+        x, u = f(task.sample_box(rng, count)), f(rng.uniform(-5, 5, (count, 2)))
+        dt = f(rng.uniform(0.01, 0.1, count))
+        return x, u, dt, true.next_state(x, u, dt).float(), true.reward(x, u).float()
+
+    g = _generator(0)
+    dyn = DynamicsModel(4, 2, (64, 64), activation, g)
+    rew = RewardModel(4, 2, (64, 64), activation, g)
+    optim = torch.optim.Adam([*dyn.parameters(), *rew.parameters()], lr=1e-3)
+    x, u, dt, x_next, r = data()
+    dyn.fit_normalisation(x, u, dt, x_next)
+    rew.fit_normalisation(x, u, r)
+    for _ in range(600):
+        x, u, dt, x_next, r = data()
+        loss = dyn.loss(x, u, dt, x_next) + rew.loss(x, u, r)
+        optim.zero_grad()
+        loss.backward()
+        optim.step()
+    x, u, dt, _, _ = data()
+    jac = lambda step: torch.func.vmap(torch.func.jacrev(
+        lambda a, b, c: step(a[None], b[None], c[None])[0]))(x, u, dt).float()
+    grad = lambda reward: torch.func.vmap(torch.func.grad(
+        lambda a, b: reward(a[None], b[None])[0]))(x, u).float()
+    J, J_true = jac(dyn.next_state).detach(), jac(true.next_state)
+    r_x, r_x_true = grad(rew.reward).detach(), grad(true.reward)
+    return (float((J - J_true).norm() / (J_true - torch.eye(4)).norm()),
+            float((r_x - r_x_true).norm() / r_x_true.norm()))
+
+
+def test_smooth_models_have_far_more_accurate_derivatives_than_relu_ones():
+    # Why VIPConfig.model_activation defaults to silu: the VGI target is built from dx'/dx and
+    # grad_x r, and a ReLU network's derivatives are piecewise constant (hjbcheck/vip.py).
+    relu, silu = _fitted_model_derivative_errors("relu"), _fitted_model_derivative_errors("silu")
+    assert silu[0] < 0.5 * relu[0] and silu[1] < 0.5 * relu[1], (relu, silu)
+    assert silu[0] < 0.15 and silu[1] < 0.1, silu
