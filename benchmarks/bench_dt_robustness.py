@@ -130,6 +130,15 @@ def main(argv=None) -> int:
         cells = [f"{m:.4f} ± {v:.4f}" for m, v in zip(by_dt.mean(0), by_dt.std(0))]
         lines.append(f"| {label} | " + " | ".join(cells)
                      + f" | {rand.mean():.4f} ± {rand.std():.4f} |")
+    lines += ["", "Per seed:", "",
+              "| policy | seed | " + " | ".join(f"dt {dt:g}" for dt in grid)
+              + " | dt ~ U(0.01, 0.1) |",
+              "|---|---|" + "---|" * (len(grid) + 1)]
+    for key in ("audited", "maddpg"):
+        for seed, sw in zip(seeds, sweeps):
+            lines.append(f"| {labels[key]} | {seed} | "
+                         + " | ".join(f"{v:.4f}" for v in sw[key]["by_dt"])
+                         + f" | {sw[key]['random_dt']:.4f} |")
     mean = {k: np.mean([s[k]["by_dt"] for s in sweeps], axis=0) for k in labels}
     train_dt = MADDPGConfig().train_dt
     if train_dt in grid:
