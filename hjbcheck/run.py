@@ -10,7 +10,7 @@ A run file is a torch file of tensors and plain python only (format "hjbcheck.ru
     config       {"train": TrainConfig as a dict, "algo": the algorithm config as a dict}
     state_dict   algo.state_dict(): networks, target networks, optimisers, counters, RNG state
     curves       {column: [float, ...]}: the training curves, one entry per log row
-    versions     {"hjbcheck", "torch", "numpy", "python"}
+    versions     {"hjbcheck", "torch", "numpy", "python", "torch_threads"}
     created      ISO 8601 UTC time of the save
     resume       the trainer's state for --resume (replay buffer, simulator RNG, episodes in
                  flight, accumulators), or None
@@ -170,7 +170,7 @@ class Run:
     curves : dict of str -> list of float
         Training curves, one entry per log row (see hjbcheck.train).
     versions : dict of str -> str
-        Library versions at save time.
+        Library versions and torch's thread count at save time.
     created : str
         ISO 8601 UTC time of the save.
     resume : dict or None
@@ -197,13 +197,14 @@ class Run:
 
 
 def versions() -> dict:
-    """Versions of the libraries that produced a run."""
+    """Versions of the libraries that produced a run, and torch's thread count (the same seed
+    gives the same weights only at the same count: reductions are split by thread)."""
     try:
         own = importlib.metadata.version("hjbcheck")
     except importlib.metadata.PackageNotFoundError:
         own = "unknown"
     return {"hjbcheck": own, "torch": str(torch.__version__), "numpy": str(np.__version__),
-            "python": platform.python_version()}
+            "python": platform.python_version(), "torch_threads": str(torch.get_num_threads())}
 
 
 def save_run(path, *, task: Problem, algo_name: str, algo, config: RunConfig, seed: int,

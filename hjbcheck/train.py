@@ -512,6 +512,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--task-set", dest="task_sets", action="append", default=[],
                    metavar="KEY=VALUE", help="override a task parameter (repeatable)")
     p.add_argument("--device", default="cpu", help="torch device (cpu)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch CPU threads (default: torch's, one per core); the same seed "
+                        "gives the same weights at the same thread count")
     p.add_argument("--resume", action="store_true",
                    help="continue the run in --out from its last checkpoint")
     p.add_argument("--force", action="store_true", help="overwrite an existing --out")
@@ -533,6 +536,10 @@ def run(args) -> int:
     config, task_params = build_config(args.algo, args.config, args.sets, args.task_sets)
     task = tasks.make(args.task, **task_params)
     device = parse_device(args.device)
+    if args.threads is not None:
+        if args.threads < 1:
+            raise UserError(f"--threads must be >= 1, got {args.threads}")
+        torch.set_num_threads(args.threads)
     result = train(task, args.algo, config, seed=args.seed, steps=args.steps, out=args.out,
                    resume=args.resume, device=device, progress=not args.quiet, force=args.force)
     last = {k: v[-1] for k, v in result.curves.items()}

@@ -406,6 +406,14 @@ def test_cli_trains_then_refuses_to_overwrite(train_cli, tmp_path, capsys):
     assert load_run(out).steps == 5
 
 
+def test_cli_threads_are_applied_and_recorded_in_the_run(train_cli, tmp_path):
+    try:
+        assert _cli(tmp_path, "--task-set", "episode_steps=2", "--threads", "2") == 0
+        assert load_run(tmp_path / "run.pt").versions["torch_threads"] == "2"
+    finally:
+        torch.set_num_threads(1)  # the suite's setting (conftest)
+
+
 @pytest.mark.parametrize("extra, message", [
     (["--set", "algo.train_dt=fast"], "algo.train_dt must be float"),
     (["--set", "algo.nonsense=1"], "valid keys"),
@@ -415,6 +423,7 @@ def test_cli_trains_then_refuses_to_overwrite(train_cli, tmp_path, capsys):
     (["--steps", "0"], "steps"),
     (["--resume"], "does not exist"),
     (["--device", "tpu9"], "device"),
+    (["--threads", "0"], "--threads must be >= 1"),
 ])
 def test_cli_bad_input_exits_2_and_writes_nothing(train_cli, tmp_path, capsys, extra, message):
     assert _cli(tmp_path, *extra) == 2
