@@ -159,11 +159,15 @@ class RippledReward(TrueModel):
 
 
 def test_reward_gradient_error_is_reported_apart_from_the_reward_error(task, sol, cache_dir):
-    d = hjbcheck.audit_critic(QuadraticCritic(sol.P), task, lqr_policy(sol), RippledReward(task),
-                              cache_dir=cache_dir, **SMALL).to_dict()["model"]
+    res = hjbcheck.audit_critic(QuadraticCritic(sol.P), task, lqr_policy(sol), RippledReward(task),
+                                cache_dir=cache_dir, **SMALL,
+                                thresholds={"model.reward_rel_l2": 0.05,
+                                            "model.reward_grad_rel_l2": 0.05})
+    d = res.to_dict()["model"]
     assert d["reward_rel_l2"] < 0.01
     assert d["reward_grad_rel_l2"] > 0.2
     assert d["jacobian_rel_l2"] < 1e-8
+    assert res.failed_checks == ["model.reward_grad_rel_l2"]
 
 
 def test_numpy_critic_gets_central_differences(task, sol, cache_dir):

@@ -86,6 +86,8 @@ CHECKS = {c.key: c for c in [
           "one-step Jacobian error relative to its non-identity part"),
     Check("model.reward_rel_l2", ("model", "reward_rel_l2"), "<=", None,
           "relative L2 error of the learned reward"),
+    Check("model.reward_grad_rel_l2", ("model", "reward_grad_rel_l2"), "<=", None,
+          "relative L2 error of the learned reward's state gradient (VGI's reward term)"),
     Check("vgi_contraction.learned_max", ("vgi_contraction", "learned_max_in_dt_range"), "<=",
           None, "largest learned-model modulus at grid dt inside the task's dt range"),
     Check("vgi_contraction.fixed_point_learned_rel_l2",
