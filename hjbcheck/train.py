@@ -385,7 +385,10 @@ class _Trainer:
         self.episode_step = int(r["episode_step"])
         self.episode_return = r["episode_return"].cpu().numpy()
         self.episode_time = r["episode_time"].cpu().numpy()
-        self.loss_sums, self.loss_counts = dict(r["loss_sums"]), dict(r["loss_counts"])
+        self.loss_sums = dict(r["loss_sums"])
+        counts = r["loss_counts"]  # one count for every key in run files before per-key counts
+        self.loss_counts = dict(counts) if isinstance(counts, dict) else \
+            dict.fromkeys(self.loss_sums, int(counts))
         self.returns, self.last_losses = list(r["returns"]), dict(r["last_losses"])
         self.curves = {k: list(v) for k, v in previous.curves.items()}
 

@@ -310,6 +310,37 @@ def test_resume_after_a_crash_equals_uninterrupted(standin, tmp_path, monkeypatc
     _assert_same(full, resumed)
 
 
+def test_resume_reads_a_checkpoint_with_one_loss_count_for_all_keys(standin, tmp_path,
+                                                                   monkeypatch):
+    # Run files before per-key loss counts stored one int. log_every 30 and a crash after the
+    # step-40 checkpoint leave that checkpoint inside a log row, with losses accumulated.
+    config = _config(log_every=30)
+    full = train(_osc(), standin, config, seed=4, steps=60, out=tmp_path / "full.pt",
+                 progress=False)
+    update = StandIn.update
+    calls = {"n": 0}
+
+    def crashing(self, batch):
+        calls["n"] += 1
+        if calls["n"] == 40:
+            raise RuntimeError("power cut")
+        return update(self, batch)
+
+    monkeypatch.setattr(StandIn, "update", crashing)
+    with pytest.raises(RuntimeError, match="power cut"):
+        train(_osc(), standin, config, seed=4, steps=60, out=tmp_path / "old.pt", progress=False)
+    monkeypatch.setattr(StandIn, "update", update)
+    data = torch.load(tmp_path / "old.pt", weights_only=True)
+    counts = data["resume"]["loss_counts"]
+    assert data["steps"] == 40 and counts and len(set(counts.values())) == 1
+    data["resume"]["loss_counts"] = next(iter(counts.values()))  # the old format
+    torch.save(data, tmp_path / "old.pt")
+    resumed = train(_osc(), standin, config, seed=4, steps=60, out=tmp_path / "old.pt",
+                    resume=True, progress=False)
+    assert np.array_equal(resumed.curves["loss/critic"], full.curves["loss/critic"],
+                          equal_nan=True)
+
+
 def test_resume_refuses_other_settings(standin, tmp_path):
     out = tmp_path / "r.pt"
     train(_osc(), standin, _config(), seed=1, steps=40, out=out, progress=False)
