@@ -64,8 +64,9 @@ grad V / V relative L2 errors against LQR on optimal-trajectory states, discount
 LQR's return is -0.0707), seeds 111 / 0 / 1: the paper's form 31% / 36%, -0.0742; 18% / 23%,
 -0.0727; 286% / 755%, -0.107 (the actor saturated); the on-policy terms with jitter 11% / 19%,
 -0.0730; 13% / 15%, -0.0724; 17% / 10%, -0.0742; without jitter 9% / 26%; 84% / 54% (a late
-jump); 12% / 46%. The smooth models and decaying rates of the next section take the on-policy
-form to 2-5%.
+jump); 12% / 46%. With the smooth models, decaying rates and delayed actors of the next
+section (5000 steps, trainer probe): the paper's form 8.5% +- 0.9 / 12.1% +- 3.9 (seeds
+111-114), the on-policy defaults 4.1% +- 1.4 / 2.6% +- 1.8 (seeds 111-120).
 
 Learned models, learning rates, the actor's start
 -------------------------------------------------
