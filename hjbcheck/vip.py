@@ -100,8 +100,10 @@ relative L2 errors against LQR at the trainer's probe states):
   exploration noise collects data for the models and the critic) all ten converge: 4.1% +- 1.4
   / 2.6% +- 1.8 at 5000 steps, the worst seed 6.3% / 6.6%.
 
-``model_activation = "relu"``, ``lr_final_fraction = 1`` and ``actor_delay_steps = 0`` are the
-paper's settings.
+Audited with the defaults (benchmarks/bench_vip_seeds.py, seeds 111-120, 512 states on
+optimal trajectories): 2.9% +- 1.0 / 1.6% +- 1.1, all ten runs within 5%; vip-novgi 4.2% +- 1.0 /
+2.0% +- 0.7. ``model_activation = "relu"``, ``lr_final_fraction = 1`` and
+``actor_delay_steps = 0`` are the paper's settings.
 
 Loss scaling (config.loss_scale)
 --------------------------------
