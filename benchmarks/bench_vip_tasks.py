@@ -2,7 +2,8 @@
 
 Trains vip and vip-novgi with the default TrainConfig and VIPConfig (no per-task tuning) on
 
-- the paper's two-agent oscillator, and oscillator chains of 3 and 4 agents (ground truth:
+- the paper's two-agent oscillator, and oscillator chains of 3 and 4 agents, the latter also
+  with local observations (each actor sees agents i-1, i, i+1 only) (ground truth:
   discounted LQR where the bound is inactive along the optimal trajectory, trajectory
   optimisation elsewhere), and
 - coupled_duffing, a nonlinear two-agent chain whose value is known in closed form
@@ -33,23 +34,26 @@ import torch
 from results import code_version, map_jobs, write_section
 
 from hjbcheck import audit_critic, tasks
-from hjbcheck.run import load_run
+from hjbcheck.config import RunConfig, TrainConfig
+from hjbcheck.run import get_algorithm, load_run
 from hjbcheck.train import DEFAULT_STEPS, train
 
 SECTION = "VIP across tasks"
 ALGOS = ("vip", "vip-novgi")
-# label -> (task name, task parameters)
+# label -> (task name, task parameters, [algo] settings other than the defaults)
 TASKS = {
-    "oscillator (paper, 2 agents)": ("oscillator", {}),
-    "oscillator chain, 3 agents": ("oscillator", {"n_agents": 3}),
-    "oscillator chain, 4 agents": ("oscillator", {"n_agents": 4}),
-    "coupled_duffing (nonlinear, closed form)": ("coupled_duffing", {}),
+    "oscillator (paper, 2 agents)": ("oscillator", {}, {}),
+    "oscillator chain, 3 agents": ("oscillator", {"n_agents": 3}, {}),
+    "oscillator chain, 4 agents": ("oscillator", {"n_agents": 4}, {}),
+    "oscillator chain, 4 agents, local observations": (
+        "oscillator", {"n_agents": 4}, {"observation": "local"}),
+    "coupled_duffing (nonlinear, closed form)": ("coupled_duffing", {}, {}),
 }
 
 
 def _slug(label: str) -> str:
-    name, params = TASKS[label]
-    return name + "".join(f"-{k}{v}" for k, v in params.items())
+    name, params, algo = TASKS[label]
+    return name + "".join(f"-{k}{v}" for k, v in {**params, **algo}.items())
 
 
 def train_one(label: str, algo: str, seed: int, steps: int, path: str) -> dict:
@@ -59,8 +63,10 @@ def train_one(label: str, algo: str, seed: int, steps: int, path: str) -> dict:
     if path.exists() and load_run(path).steps == steps:
         return {"trained": "existing run", "time_s": load_run(path).curves["time_s"][-1]}
     path.parent.mkdir(parents=True, exist_ok=True)
-    name, params = TASKS[label]
-    run = train(tasks.make(name, **params), algo, seed=seed, steps=steps, out=path,
+    name, params, settings = TASKS[label]
+    spec = get_algorithm(algo)
+    config = RunConfig(train=TrainConfig(), algo=spec.make_config(settings))
+    run = train(tasks.make(name, **params), algo, config, seed=seed, steps=steps, out=path,
                 progress=False, force=True)
     return {"trained": "trained", "time_s": run.curves["time_s"][-1]}
 
@@ -110,7 +116,8 @@ def main(argv=None) -> int:
     lines = [
         f"## {SECTION}", "",
         f"Command: `{command.strip()}`", "",
-        (f"Default runs (default TrainConfig and VIPConfig, no per-task tuning), seed "
+        (f"Default runs (default TrainConfig and VIPConfig, no per-task tuning; the local "
+         "rows set algo.observation = local), seed "
          f"{args.seed}, {args.steps} environment steps each, audited by `hjbcheck.audit_critic` "
          "with its defaults (optimal-trajectory states from each task's initial distribution, "
          "audit seed 0). Errors are relative L2 against the task's ground truth; the return gap "
