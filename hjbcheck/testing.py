@@ -13,7 +13,8 @@ A critic is a torch module or callable on state batches (M, n) -> (M,) or (M, 1)
 by autograd, or a numpy callable, differentiated by central differences. Every assertion
 returns the number it measured and, on failure, raises AssertionError with that number, the
 threshold and the worst state. Ground truth (LQR, a closed form, or hjbcheck.groundtruth) is
-refused with a UserError where it does not hold, never used.
+refused with a UserError where it does not hold, never used. Learned models get
+`assert_model_derivatives_close` (dx'/dx and grad_x r, what the VGI target is built from).
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ __all__ = [
     "actions",
     "assert_gradient_close",
     "assert_hjb_residual_small",
+    "assert_model_derivatives_close",
     "assert_value_close",
     "assert_vgi_contraction",
     "assert_vgi_fixed_point",
@@ -609,6 +611,59 @@ def assert_vgi_contraction(task: Problem, dt, states, actions=None, model=None,
             f"({which}, rho = {task.rho:g}) over {len(x)} states; worst state x = {_fmt(x[worst])} "
             f"at dt = {dts[worst]:g}"
         )
+    return measured
+
+
+def assert_model_derivatives_close(task: Problem, states, dt, dynamics=None, reward=None,
+                                   actions=None, rtol: float = 0.1, device="cpu") -> dict:
+    """Assert a learned model's derivatives, the ones the VGI target is built from, are right.
+
+    ||J_model - J|| <= rtol ||J - I|| (J = dx'/dx of the one-step map under the held action,
+    against the true map's; the identity part is exact in any x' = x + dt h model) and
+    ||grad_x r_model - grad_x r|| <= rtol ||grad_x r||, relative L2 over the batch. A model's
+    values can fit while its derivatives do not: on the oscillator a ReLU model with a 0.8%
+    rate error had its Jacobian 20% and grad_x r 19% off (hjbcheck/vip.py).
+
+    Parameters
+    ----------
+    task : Problem
+    states : array (M, n)
+    dt : float or array (M,)
+    dynamics : object with next_state(x, u, dt), or a callable (x, u, dt) -> x', optional
+    reward : object with reward(x, u), or a callable (x, u) -> r, optional
+        At least one of the two. Torch models are differentiated by autograd, other callables
+        by central differences.
+    actions : array (M, m), optional
+        The held actions; default u = 0.
+    rtol : float
+    device : str
+
+    Returns
+    -------
+    dict
+        The relative errors measured: "jacobian" and/or "reward_grad".
+    """
+    if dynamics is None and reward is None:
+        raise UserError("give dynamics=, reward= or both")
+    x = _as_batch(states, task)
+    dt = _dt_batch(dt, len(x))
+    u = np.zeros((len(x), task.action_dim)) if actions is None else _action_batch(
+        actions, task, len(x))
+    measured = {}
+    if dynamics is not None:
+        J = _one_step_jacobian(task, x, u, dt, dynamics, device)
+        J_true = _one_step_jacobian(task, x, u, dt, None, device)
+        eye = np.eye(x.shape[1])[None]
+        measured["jacobian"] = _relative_error(J - eye, J_true - eye, rtol, 0.0, x,
+                                               "model Jacobian dx'/dx - I", "the true one-step map")
+    if reward is not None:
+        fn = BatchFunction(getattr(reward, "reward", reward), "reward model", (x[:1], u[:1]),
+                           device)
+        r_x = fn.value_and_jacobian(x, u)[1].reshape(x.shape)
+        r_x_true = np.asarray(task.jacobians(x, u)["r_x"], dtype=float).reshape(x.shape)
+        measured["reward_grad"] = _relative_error(r_x, r_x_true, rtol, 0.0, x,
+                                                  "model reward gradient grad_x r",
+                                                  "the task's reward")
     return measured
 
 

@@ -355,6 +355,36 @@ def test_learned_model_jacobian_by_autograd():
     np.testing.assert_allclose(oracle, contraction_modulus(task, 0.05, x), rtol=1e-12)
 
 
+class _RippledModel(TrueModel):
+    """The exact model plus small ripples: next states and rewards close, derivatives not."""
+
+    def next_state(self, x, u, dt):
+        return super().next_state(x, u, dt) + 1e-4 * torch.sin(300.0 * x)
+
+    def reward(self, x, u):
+        return super().reward(x, u) + 1e-3 * torch.sin(200.0 * x).sum(dim=1)
+
+
+def test_model_derivatives_pass_for_the_exact_model_and_fail_for_a_rippled_one():
+    task = make("oscillator")
+    x = task.sample_box(np.random.default_rng(0), 32)
+    u = np.random.default_rng(1).uniform(-5, 5, (32, 2))
+    exact = ht.assert_model_derivatives_close(task, x, 0.05, TrueModel(task), TrueModel(task),
+                                              actions=u, rtol=1e-6)
+    assert exact["jacobian"] < 1e-8 and exact["reward_grad"] < 1e-8
+    rippled = _RippledModel(task)
+    with pytest.raises(AssertionError, match="model Jacobian .* exceeds rtol 0.1"):
+        ht.assert_model_derivatives_close(task, x, 0.05, dynamics=rippled, actions=u)
+    with pytest.raises(AssertionError, match="model reward gradient .* exceeds rtol 0.1"):
+        ht.assert_model_derivatives_close(task, x, 0.05, reward=rippled, actions=u)
+    # a numpy reward is differentiated by central differences
+    numpy_reward = lambda x, u: task.reward(x, u)
+    assert ht.assert_model_derivatives_close(task, x, 0.05, reward=numpy_reward,
+                                             actions=u)["reward_grad"] < 1e-5
+    with pytest.raises(UserError, match="dynamics=, reward="):
+        ht.assert_model_derivatives_close(task, x, 0.05)
+
+
 # -- the README example ---------------------------------------------------------------------------
 
 
