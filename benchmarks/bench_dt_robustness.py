@@ -22,14 +22,13 @@ from __future__ import annotations
 
 import argparse
 import os
-import shlex
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
-from results import code_version, map_jobs, write_section
+from results import code_version, command_line, map_jobs, publish
 
 from analytic import lqr
 from hjbcheck import audit_critic, tasks
@@ -45,8 +44,9 @@ def train_one(algo: str, seed: int, steps: int, path: str) -> float:
     """Train one default oscillator run (or keep a complete one); its training time_s."""
     torch.set_num_threads(1)
     path = Path(path)
-    if path.exists() and load_run(path).steps == steps:
-        return load_run(path).curves["time_s"][-1]
+    previous = load_run(path) if path.exists() else None
+    if previous is not None and previous.steps == steps:
+        return previous.curves["time_s"][-1]
     path.parent.mkdir(parents=True, exist_ok=True)
     run = train(tasks.make("oscillator"), algo, seed=seed, steps=steps, out=path, progress=False,
                 force=True)
@@ -106,12 +106,11 @@ def main(argv=None) -> int:
               "maddpg": f"maddpg (trained at dt {MADDPGConfig().train_dt:g})",
               "lqr": "LQR law clip(-Kx)"}
 
-    command = ".venv/bin/python benchmarks/bench_dt_robustness.py " + \
-        shlex.join(argv if argv is not None else sys.argv[1:])
+    command = command_line(__file__, argv)
     train_s = {a: np.mean([t for (algo, *_), t in zip(jobs, times) if algo == a]) for a in ALGOS}
     lines = [
         f"## {SECTION}", "",
-        f"Command: `{command.strip()}`", "",
+        f"Command: `{command}`", "",
         (f"Oscillator, default configs, {args.steps} environment steps per vip run and "
          f"{args.maddpg_steps} per maddpg run, seeds "
          f"{', '.join(map(str, seeds))} (mean training time vip {train_s['vip']:.0f} s, maddpg "
@@ -154,9 +153,7 @@ def main(argv=None) -> int:
             f"{mean['audited'][last] - mean['audited'][i]:+.3f}, the LQR law's by "
             f"{mean['lqr'][last] - mean['lqr'][i]:+.3f}.")]
     text = "\n".join(lines) + "\n"
-    print(text)
-    if not args.no_write:
-        write_section(SECTION, text)
+    publish(SECTION, text, write=not args.no_write)
     return 0
 
 

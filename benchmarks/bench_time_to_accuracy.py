@@ -34,7 +34,6 @@ from __future__ import annotations
 import argparse
 import math
 import os
-import shlex
 import sys
 import tempfile
 import time
@@ -42,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from results import code_version, write_section
+from results import code_version, command_line, publish
 
 from analytic import lqr
 from hjbcheck import tasks
@@ -266,13 +265,10 @@ def main(argv=None) -> int:
                 f"{lv:.0%} {_time_cell(p, lv, 'steps')}" for lv in THRESHOLDS)
                 + f"; best {p.best[0]:.3g} at step {p.best[1]}", flush=True)
 
-    command = ".venv/bin/python benchmarks/bench_time_to_accuracy.py " + \
-        shlex.join(argv if argv is not None else sys.argv[1:])
-    text = _section(command.strip(), args, load, probe, scales, fits, box_eval, vips,
+    command = command_line(__file__, argv)
+    text = _section(command, args, load, probe, scales, fits, box_eval, vips,
                     time.perf_counter() - wall0)
-    print(text)
-    if not args.no_write:
-        write_section(SECTION, text)
+    publish(SECTION, text, write=not args.no_write)
     return 0
 
 

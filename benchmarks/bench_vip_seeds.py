@@ -32,14 +32,13 @@ import argparse
 import json
 import math
 import os
-import shlex
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
-from results import code_version, map_jobs, write_section
+from results import code_version, command_line, map_jobs, publish
 
 from analytic import lqr
 from hjbcheck import audit_critic, tasks
@@ -190,13 +189,10 @@ def main(argv=None) -> int:
     write_text(out_dir / "results.json", json.dumps(
         {f"{a}/{s}": r for (a, s), r in rows.items()}, indent=1))
 
-    command = ".venv/bin/python benchmarks/bench_vip_seeds.py " + \
-        shlex.join(argv if argv is not None else sys.argv[1:])
-    text = _section(command.strip(), args, algos, seeds, rows, trained, load, train_wall,
+    command = command_line(__file__, argv)
+    text = _section(command, args, algos, seeds, rows, trained, load, train_wall,
                     time.perf_counter() - wall0)
-    print(text)
-    if not args.no_write:
-        write_section(SECTION, text)
+    publish(SECTION, text, write=not args.no_write)
     return 0
 
 

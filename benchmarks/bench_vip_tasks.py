@@ -25,13 +25,12 @@ from __future__ import annotations
 
 import argparse
 import os
-import shlex
 import sys
 import time
 from pathlib import Path
 
 import torch
-from results import code_version, map_jobs, write_section
+from results import code_version, command_line, map_jobs, publish
 
 from hjbcheck import audit_critic, tasks
 from hjbcheck.config import RunConfig, TrainConfig
@@ -60,8 +59,9 @@ def train_one(label: str, algo: str, seed: int, steps: int, path: str) -> dict:
     """Train one default run (or keep a complete one); in a worker process with --jobs > 1."""
     torch.set_num_threads(1)
     path = Path(path)
-    if path.exists() and load_run(path).steps == steps:
-        return {"trained": "existing run", "time_s": load_run(path).curves["time_s"][-1]}
+    previous = load_run(path) if path.exists() else None
+    if previous is not None and previous.steps == steps:
+        return {"trained": "existing run", "time_s": previous.curves["time_s"][-1]}
     path.parent.mkdir(parents=True, exist_ok=True)
     name, params, settings = TASKS[label]
     spec = get_algorithm(algo)
@@ -111,11 +111,10 @@ def main(argv=None) -> int:
         print(f"{job[0]} {job[1]}: gradient {r['gradient']:.4f}, value {r['value']:.4f}, "
               f"policy {r['policy']:.4f}, return gap {r['return_gap']:.4f}", flush=True)
 
-    command = ".venv/bin/python benchmarks/bench_vip_tasks.py " + \
-        shlex.join(argv if argv is not None else sys.argv[1:])
+    command = command_line(__file__, argv)
     lines = [
         f"## {SECTION}", "",
-        f"Command: `{command.strip()}`", "",
+        f"Command: `{command}`", "",
         (f"Default runs (default TrainConfig and VIPConfig, no per-task tuning; the local "
          "rows set algo.observation = local), seed "
          f"{args.seed}, {args.steps} environment steps each, audited by `hjbcheck.audit_critic` "
@@ -136,9 +135,7 @@ def main(argv=None) -> int:
                      f"{r['gradient']:.4f} | {r['policy']:.4f} | {r['return_gap']:.4f} | "
                      f"{'PASS' if r['verdict'] else 'FAIL'} | {methods} | {r['time_s']:.0f} |")
     text = "\n".join(lines) + "\n"
-    print(text)
-    if not args.no_write:
-        write_section(SECTION, text)
+    publish(SECTION, text, write=not args.no_write)
     return 0
 
 

@@ -4,7 +4,9 @@ and replaces only that one), the code version a result was measured on, and the 
 from __future__ import annotations
 
 import re
+import shlex
 import subprocess
+import sys
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
@@ -29,6 +31,21 @@ def write_section(section: str, text: str) -> None:
         new = old.rstrip("\n") + "\n\n" + body
     write_text(RESULTS, new)
     print(f"wrote section {section!r} of {RESULTS}")
+
+
+def command_line(script: str, argv=None) -> str:
+    """How to rerun a benchmark: `.venv/bin/python benchmarks/SCRIPT ARGS` (argv as given,
+    sys.argv[1:] by default), for the section's "Command:" line."""
+    args = shlex.join(argv if argv is not None else sys.argv[1:])
+    return f".venv/bin/python benchmarks/{Path(script).name} {args}".strip()
+
+
+def publish(section: str, text: str, write: bool = True) -> None:
+    """Print a benchmark's section and, unless write is False (--no-write), put it into
+    RESULTS.md."""
+    print(text)
+    if write:
+        write_section(section, text)
 
 
 def code_version() -> str:
