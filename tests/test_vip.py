@@ -79,6 +79,15 @@ def _learned(task, seed=0, dtype=F64):
     return value, dyn, rew
 
 
+def _fitted(task, count):
+    """`_learned` networks and a random batch that has set the models' standardisation."""
+    value, dyn, rew = _learned(task)
+    b = _random_batch(task, count)
+    dyn.fit_normalisation(b["x"], b["u"], b["dt"], b["x_next"])
+    rew.fit_normalisation(b["x"], b["u"], b["r"])
+    return value, dyn, rew, b
+
+
 def _grad(fn, x):
     """Per-sample gradient of a scalar function of one state (the slow reference)."""
     x = x.detach().clone().requires_grad_(True)
@@ -130,10 +139,7 @@ def test_anchor_target_matches_its_formula(oscillator):
 @pytest.mark.parametrize("sign", [1.0, -1.0])
 @pytest.mark.parametrize("observed_next", [True, False])
 def test_vgi_target_matches_a_per_sample_jacobian_loop(oscillator, jacobian, sign, observed_next):
-    value, dyn, rew = _learned(oscillator)
-    b = _random_batch(oscillator, 24)
-    dyn.fit_normalisation(b["x"], b["u"], b["dt"], b["x_next"])
-    rew.fit_normalisation(b["x"], b["u"], b["r"])
+    value, dyn, rew, b = _fitted(oscillator, 24)
     g = vgi_target(value, dyn.next_state, rew.reward, b["x"], b["u"], b["dt"], oscillator.rho,
                    x_next=b["x_next"] if observed_next else None, jacobian=jacobian,
                    reward_sign=sign)
@@ -155,11 +161,8 @@ def test_vgi_target_matches_a_per_sample_jacobian_loop(oscillator, jacobian, sig
 
 
 def test_critic_loss_matches_its_terms(oscillator):
-    value, dyn, rew = _learned(oscillator)
+    value, dyn, rew, b = _fitted(oscillator, 20)
     target, _, _ = _learned(oscillator, seed=1)
-    b = _random_batch(oscillator, 20)
-    dyn.fit_normalisation(b["x"], b["u"], b["dt"], b["x_next"])
-    rew.fit_normalisation(b["x"], b["u"], b["r"])
     rho = oscillator.rho
     for scale in ("relative", "paper"):
         config = VIPConfig(loss_scale=scale, lambda_anchor=0.7, lambda_g=3.0, **PAPER_ACTIONS)
@@ -529,10 +532,7 @@ def _actor(task, seed=3):
 
 
 def test_policy_vgi_target_matches_a_per_sample_backup_gradient(oscillator):
-    value, dyn, rew = _learned(oscillator)
-    b = _random_batch(oscillator, 16)
-    dyn.fit_normalisation(b["x"], b["u"], b["dt"], b["x_next"])
-    rew.fit_normalisation(b["x"], b["u"], b["r"])
+    value, dyn, rew, b = _fitted(oscillator, 16)
     actor = _actor(oscillator)
     rho = oscillator.rho
     g = vgi_target(value, dyn.next_state, rew.reward, b["x"], b["u"], b["dt"], rho,
@@ -605,11 +605,8 @@ def test_policy_vgi_fixed_point_is_near_the_lqr_gradient_and_the_held_action_one
 
 
 def test_critic_loss_with_policy_actions_uses_the_policy_in_residual_and_vgi(oscillator):
-    value, dyn, rew = _learned(oscillator)
+    value, dyn, rew, b = _fitted(oscillator, 20)
     target, _, _ = _learned(oscillator, seed=1)
-    b = _random_batch(oscillator, 20)
-    dyn.fit_normalisation(b["x"], b["u"], b["dt"], b["x_next"])
-    rew.fit_normalisation(b["x"], b["u"], b["r"])
     actor, rho = _actor(oscillator), oscillator.rho
     config = VIPConfig(residual_action="policy", vgi_action="policy", vgi_quadrature="trapezoid",
                        state_jitter=0.0)
@@ -629,11 +626,8 @@ def test_critic_loss_with_policy_actions_uses_the_policy_in_residual_and_vgi(osc
 
 
 def test_state_jitter_moves_the_residual_and_vgi_states_but_not_the_anchor(oscillator):
-    value, dyn, rew = _learned(oscillator)
+    value, dyn, rew, b = _fitted(oscillator, 20)
     target, _, _ = _learned(oscillator, seed=1)
-    b = _random_batch(oscillator, 20)
-    dyn.fit_normalisation(b["x"], b["u"], b["dt"], b["x_next"])
-    rew.fit_normalisation(b["x"], b["u"], b["r"])
     actor, rho = _actor(oscillator), oscillator.rho
     config = VIPConfig(state_jitter=0.5)
     _, parts = critic_loss(value, target, dyn, rew, b, rho, config, policy=actor,
