@@ -243,15 +243,20 @@ class Problem:
         """States uniform in the state box: (count, n)."""
         return rng.uniform(self.box_low, self.box_high, size=(count, self.state_dim))
 
-    # -- the definition ------------------------------------------------------------------
+    # -- the definition (every subclass provides these three) -----------------------------
     def _dynamics(self, x, u, ops: Ops):
-        raise NotImplementedError
+        """The rate f(x, u): (M, n), written with `ops` only so that numpy, torch and CasADi
+        all evaluate the same definition."""
+        raise NotImplementedError(f"{type(self).__name__} must define _dynamics(x, u, ops)")
 
     def _reward(self, x, u, ops: Ops):
-        raise NotImplementedError
+        """The reward rate r(x, u): (M,), with `ops` only (see `_dynamics`)."""
+        raise NotImplementedError(f"{type(self).__name__} must define _reward(x, u, ops)")
 
     def params(self) -> dict:
-        raise NotImplementedError
+        """A JSON-able dict that rebuilds the instance (run files, caches). A user's problem
+        may leave it out: hjbcheck.groundtruth then skips what needs it."""
+        raise NotImplementedError(f"{type(self).__name__} defines no params()")
 
     # -- batched evaluation on any namespace -----------------------------------------------
     @property
