@@ -255,7 +255,7 @@ class Problem:
 
     def params(self) -> dict:
         """A JSON-able dict that rebuilds the instance (run files, caches). A user's problem
-        may leave it out: hjbcheck.groundtruth then skips what needs it."""
+        may leave it out: hjbcheck.groundtruth then records no task parameters."""
         raise NotImplementedError(f"{type(self).__name__} defines no params()")
 
     # -- batched evaluation on any namespace -----------------------------------------------
