@@ -20,9 +20,10 @@ $(VENV)/.installed: pyproject.toml constraints.txt
 	$(BIN)/pip install -q -c constraints.txt -e '.[dev]'
 	touch $@
 
-# The tests also exercise the MARL mode (mpe2, MuJoCo) and the Dask executor.
+# The tests also exercise the MARL mode (mpe2, MuJoCo), the Dask executor and the torchrl
+# baselines (MAPPO, MATD3, a library MADDPG).
 $(VENV)/.installed-test: $(VENV)/.installed
-	$(BIN)/pip install -q -c constraints.txt -e '.[dev,marl,dist]'
+	$(BIN)/pip install -q -c constraints.txt -e '.[dev,marl,dist,baselines]'
 	touch $@
 
 # A second `make demo` (or one after an interruption) resumes the run from its checkpoint.

@@ -4,7 +4,7 @@ A run file is a torch file of tensors and plain python only (format "hjbcheck.ru
 
     format       "hjbcheck.run/1"
     algo         registry name: "vip", "vip-novgi", "maddpg", "dpi", "ipi",
-                 "hjbppo", "ctmbrl"
+                 "hjbppo", "ctmbrl", "mappo", "matd3", "maddpg-torchrl"
     seed         int
     steps        environment steps done (see hjbcheck.train: one step advances every episode)
     task         task.params(); hjbcheck.tasks.from_params rebuilds the task
@@ -48,6 +48,8 @@ from hjbcheck.baselines.dpi import DPI, DPIConfig
 from hjbcheck.baselines.hjbppo import HJBPPO, HJBPPOConfig
 from hjbcheck.baselines.ipi import IPI, IPIConfig
 from hjbcheck.baselines.maddpg import MADDPG, MADDPGConfig
+from hjbcheck.baselines.torchrl_ddpg import MATD3, MATD3Config, TorchRLMADDPG, TorchRLMADDPGConfig
+from hjbcheck.baselines.torchrl_mappo import MAPPO, MAPPOConfig
 from hjbcheck.config import RunConfig, TrainConfig, from_dict, to_dict
 from hjbcheck.errors import UserError
 from hjbcheck.tasks import Task
@@ -132,6 +134,10 @@ ALGORITHMS = {
     "ipi": AlgoSpec("ipi", IPI, IPIConfig),
     "hjbppo": AlgoSpec("hjbppo", HJBPPO, HJBPPOConfig),
     "ctmbrl": AlgoSpec("ctmbrl", CTMBRL, CTMBRLConfig),
+    # torchrl is imported when one of these is built (the baselines extra; UserError without).
+    "mappo": AlgoSpec("mappo", MAPPO, MAPPOConfig),
+    "matd3": AlgoSpec("matd3", MATD3, MATD3Config),
+    "maddpg-torchrl": AlgoSpec("maddpg-torchrl", TorchRLMADDPG, TorchRLMADDPGConfig),
 }
 
 

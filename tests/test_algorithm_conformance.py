@@ -6,6 +6,7 @@ new registry entry is tested as soon as it is registered.
 """
 
 import dataclasses
+import importlib.util
 import io
 import math
 
@@ -43,6 +44,8 @@ def task():
 def trained(request, task, tmp_path_factory):
     """(name, config, run) after STEPS environment steps of 4 episodes each."""
     name = request.param
+    if name in ("mappo", "matd3", "maddpg-torchrl") and importlib.util.find_spec("torchrl") is None:
+        pytest.skip("needs the baselines extra (torchrl): pip install 'hjbcheck[baselines]'")
     config = RunConfig(train=TrainConfig(n_envs=4, log_every=6, checkpoint_every=6,
                                          probe_states=16),
                        algo=_tiny_config(name))

@@ -121,7 +121,9 @@ def _policy_and_models(run):
 
 
 def _source(path, run) -> str:
-    return f"{path} ({run.algo_name}, seed {run.seed}, {run.steps} steps)"
+    critic = getattr(run.algo, "critic_description", None)  # which critic a baseline offers
+    return f"{path} ({run.algo_name}, seed {run.seed}, {run.steps} steps)" + \
+        (f"; critic {critic}" if critic else "")
 
 
 def _plain(x):
