@@ -110,8 +110,8 @@ def _throughput_section(command, rows, steps, repeats, load, threads) -> str:
               f"2-core machine, load average {load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f} at "
               f"the start."), "",
              f"Code: {code_version()}.", "",
-             "| algo | env steps/s | updates/s | gradient steps/s | gradient steps/s vs "
-             f"{REFERENCE} | update (ms) | update vs {REFERENCE} |",
+             ("| algo | env steps/s | updates/s | gradient steps/s | gradient steps/s vs "
+              f"{REFERENCE} | update (ms) | update vs {REFERENCE} |"),
              "|---|---|---|---|---|---|---|"]
     for name, r in rows.items():
         cost = "-" if r["update_ms"] is None else f"{r['update_ms']:.2f}"

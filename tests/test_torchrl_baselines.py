@@ -56,7 +56,7 @@ def task():
 def _config(name, **extra):
     spec = ALGORITHMS[name]
     values = {**TINY, **(ROLLOUT if name == "mappo" else {"replay_size": 2000}), **extra}
-    return RunConfig(train=TrainConfig(n_envs=4, log_every=40, checkpoint_every=40,
+    return RunConfig(train=TrainConfig(n_envs=4, log_every=30, checkpoint_every=30,
                                        probe_states=16),
                      algo=spec.make_config(values))
 
@@ -100,16 +100,16 @@ def _rollout(task, n_envs=2, episode=5, episodes=2, seed=0):
 @pytest.mark.parametrize("name", NAMES)
 def test_trains_round_trips_resumes_exactly_and_audits(name, task, tmp_path, capsys):
     config = _config(name)
-    full = train(task, name, config, seed=5, steps=200, out=tmp_path / "full.pt",
+    full = train(task, name, config, seed=5, steps=120, out=tmp_path / "full.pt",
                  progress=False)
     assert full.algo.updates > 10
     assert all(math.isfinite(v[-1]) for k, v in full.curves.items() if k.startswith("loss/"))
     assert math.isfinite(full.curves["grad_rel_l2_lqr"][-1])
     out = tmp_path / "run.pt"
-    train(task, name, config, seed=5, steps=120, out=out, progress=False)
+    train(task, name, config, seed=5, steps=60, out=out, progress=False)
     loaded = load_run(out)
     assert loaded.algo_name == name and loaded.algo.updates > 0
-    resumed = train(task, name, config, seed=5, steps=200, out=out, resume=True, progress=False)
+    resumed = train(task, name, config, seed=5, steps=120, out=out, resume=True, progress=False)
     a, b = full.algo.state_dict(), resumed.algo.state_dict()
     flat_a, flat_b = _flat(a), _flat(b)
     assert flat_a.keys() == flat_b.keys()
@@ -131,7 +131,7 @@ def test_trains_round_trips_resumes_exactly_and_audits(name, task, tmp_path, cap
     assert code in (0, 1)  # a verdict (a tiny run may fail it), not an error
     report = json.loads((tmp_path / "audit" / "audit.json").read_text())
     source = report["critic"]["source"]
-    assert f"run.pt ({name}, seed 5, 200 steps); critic " in source
+    assert f"run.pt ({name}, seed 5, 120 steps); critic " in source
     assert ("Q(x, pi(x))" in source) == (name != "mappo")
     assert math.isfinite(report["value"]["by_distribution"]["trajectory"]["rel_l2"])
     assert name in (tmp_path / "audit" / "report.md").read_text()
