@@ -70,6 +70,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mc-dt", type=float, default=0.01, metavar="DT",
                    help="environment tasks: decision interval of the Monte-Carlo rollouts, "
                         "checked at 2 DT (default 0.01)")
+    p.add_argument("--model-dts", default=None, metavar="DT,...",
+                   help="environment tasks: comma-separated dt of the learned-model accuracy "
+                        "and VGI contraction sections (default: dt_min/2, dt_min, middle, "
+                        "dt_max, 1.5 and 2 dt_max of the task's range)")
+    p.add_argument("--sweep-dt", default=None, metavar="DT,...",
+                   help="environment tasks: comma-separated fixed dt of the return sweep "
+                        "(default as --model-dts)")
     p.add_argument("--gt-set", action="append", default=[], metavar="KEY=VALUE", dest="gt_set",
                    help="a trajectory-optimisation ground-truth option (repeatable), e.g. "
                         "--gt-set horizon=20 --gt-set intervals=80; keys: "
@@ -145,16 +152,23 @@ def _num(x) -> str:
     return "-" if x is None else f"{x:.4g}"
 
 
-def _monte_carlo(args, run, out_dir: Path) -> int:
+def _monte_carlo(args, run, out_dir: Path, model_dts, sweep_dts) -> int:
     """An environment task: the Monte-Carlo audit of the run's own deterministic policy
     (hjbcheck.audit.monte_carlo: value by rollouts with its uncertainty, gradient by checked
-    central differences), written as audit.json (schema MONTE_CARLO_SCHEMA) and report.md."""
-    from hjbcheck.audit import monte_carlo
+    central differences) and the model-based sections (hjbcheck.audit.environment_audit:
+    HJB residual, learned-model accuracy, VGI contraction, dt sweep), written as audit.json
+    (schema MONTE_CARLO_SCHEMA), report.md and the contraction and dt-sweep figures."""
+    from hjbcheck.audit import environment_audit, environment_report
+    from hjbcheck.figures import save_png
 
-    report = monte_carlo.audit_run(run, count=args.mc_states, dt=args.mc_dt, seed=args.seed)
+    report = environment_audit.audit_environment(run, count=args.mc_states, dt=args.mc_dt,
+                                                 seed=args.seed, model_dts=model_dts,
+                                                 sweep_dts=sweep_dts)
     doc = _plain({
         "schema": MONTE_CARLO_SCHEMA, "task": run.task.params(), "source": _source(args.run, run),
-        "settings": {"states": args.mc_states, "dt": args.mc_dt, "seed": args.seed},
+        "settings": {"states": args.mc_states, "dt": args.mc_dt, "seed": args.seed,
+                     "model_dts": report["vgi_contraction"]["dt_grid"],
+                     "sweep_dts": report["dt_sweep"]["dt_grid"]},
         **report,
     })
     value, grad = doc["value"], doc.get("gradient", {}).get("all", {})
@@ -166,11 +180,16 @@ def _monte_carlo(args, run, out_dir: Path) -> int:
              "| quantity | relative L2 error | uncertainty |", "|---|---|---|",
              f"| V | {_num(value.get('rel_l2'))} | {_num(value.get('uncertainty'))} |",
              f"| grad V | {_num(grad.get('rel_l2'))} | {_num(grad.get('uncertainty'))} |", ""]
+    lines += environment_report.report_lines(doc)
+    shown = environment_report.figures(doc, run.algo_name, f"{doc['source']} · task "
+                                       f"{run.task.name}")
     out_dir.mkdir(parents=True, exist_ok=True)
     write_json(out_dir / "audit.json", doc)
+    for name, fig in shown.items():
+        save_png(fig, out_dir / f"{name}.png")
     write_text(out_dir / "report.md", "\n".join(lines))
-    print("\n".join(lines[4:]))
-    print(f"wrote {out_dir / 'audit.json'} and {out_dir / 'report.md'}")
+    print("\n".join(lines[4:8]))
+    print(f"wrote {out_dir / 'audit.json'}, {out_dir / 'report.md'} and {len(shown)} figures")
     return 0
 
 
@@ -190,12 +209,17 @@ def run(args) -> int:
     if args.mc_states < 1 or not (math.isfinite(args.mc_dt) and args.mc_dt > 0):
         raise UserError(f"--mc-states must be >= 1 and --mc-dt positive, got {args.mc_states} "
                         f"and {args.mc_dt}")
+    model_dts = None if args.model_dts is None else _floats(args.model_dts, "--model-dts")
+    sweep_dts = None if args.sweep_dt is None else _floats(args.sweep_dt, "--sweep-dt")
     main = load_run(args.run, device=device)
     if not main.task.capabilities.analytic_dynamics:
         if args.compare or args.strict or args.threshold:
             raise UserError(f"{args.run}: task {main.task.name!r} has no analytic ground truth; "
                             "its Monte-Carlo audit takes no --compare, --strict or --threshold")
-        return _monte_carlo(args, main, out_dir)
+        return _monte_carlo(args, main, out_dir, model_dts, sweep_dts)
+    if args.model_dts is not None or args.sweep_dt is not None:
+        raise UserError(f"--model-dts and --sweep-dt apply to environment tasks; "
+                        f"{main.task.name!r} has analytic ground truth (use --dt-grid)")
     others = {}
     for path in args.compare:
         other = load_run(path, device=device)

@@ -52,6 +52,8 @@ __all__ = [
     "audit_run",
     "compare_gradient",
     "compare_value",
+    "coordinate_groups",
+    "critic_of",
     "finite_difference_gradient",
     "monte_carlo_value",
     "policy_of",
@@ -76,6 +78,32 @@ def policy_of(algo) -> Policy:
             return algo.policy(xt, dtt).detach().cpu().double().numpy()
 
     return policy
+
+
+def critic_of(algo) -> Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]:
+    """The critic of a trained algorithm as a numpy function x (M, n) -> (V (M,), grad V
+    (M, n))."""
+    import torch
+
+    dtype = torch.get_default_dtype()
+
+    def critic(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        xt = torch.as_tensor(x, dtype=dtype, device=algo.device)
+        with torch.no_grad():
+            v = algo.value(xt).detach().cpu().double().numpy().reshape(-1)
+        return v, algo.value_grad(xt).detach().cpu().double().numpy()
+
+    return critic
+
+
+def coordinate_groups(task) -> dict[str, list[int]] | None:
+    """{"positions": the task's position_dims, "velocities": the other coordinates}, or None
+    where the task names no positions."""
+    positions = task.position_dims
+    if positions is None:
+        return None
+    return {"positions": list(positions),
+            "velocities": [i for i in range(task.state_dim) if i not in positions]}
 
 
 def _rollout(env: EnvironmentTask, policy: Policy, states: np.ndarray, dt: float,
@@ -344,7 +372,8 @@ def sample_states(env: EnvironmentTask, policy: Policy, count: int, seed: int = 
 
 
 def audit_run(run, count: int = 32, dt: float = 0.01, seed: int = 0, repeats: int = 1,
-              gradient: bool = True, step: float = 1e-3) -> dict:
+              gradient: bool = True, step: float = 1e-3, states: np.ndarray | None = None
+              ) -> dict:
     """The Monte-Carlo value and finite-difference gradient audit of a trained run
     (hjbcheck.run.Run, any task: an analytic task is stepped through its adapter).
 
@@ -362,6 +391,8 @@ def audit_run(run, count: int = 32, dt: float = 0.01, seed: int = 0, repeats: in
         Also the finite-difference gradient (6 n rollouts per state; deterministic tasks only).
     step : float
         The finite-difference step h (checked at h / 2).
+    states : ndarray (M, n), optional
+        The states to audit at instead of `count` sampled ones.
 
     Returns
     -------
@@ -369,25 +400,16 @@ def audit_run(run, count: int = 32, dt: float = 0.01, seed: int = 0, repeats: in
         {"value": compare_value(...), "gradient": compare_gradient(...) (when asked)}, with the
         gradient grouped into positions and the other coordinates where the task names them.
     """
-    import torch
-
     from hjbcheck import tasks
 
     env = tasks.environment(run.task, seed)
     policy = policy_of(run.algo)
-    states = sample_states(env, policy, count, seed)
-    dtype = torch.get_default_dtype()
-    x = torch.as_tensor(states, dtype=dtype, device=run.algo.device)
-    with torch.no_grad():
-        v = run.algo.value(x).detach().cpu().double().numpy()
+    if states is None:
+        states = sample_states(env, policy, count, seed)
+    v, g = critic_of(run.algo)(states)
     out = {"value": compare_value(monte_carlo_value(env, policy, states, dt=dt, repeats=repeats,
                                                     seed=seed), v)}
     if gradient:
-        g = run.algo.value_grad(x).detach().cpu().double().numpy()
         fd = finite_difference_gradient(env, policy, states, step=step, dt=dt, seed=seed)
-        positions = run.task.position_dims
-        groups = None if positions is None else {
-            "positions": list(positions),
-            "velocities": [i for i in range(run.task.state_dim) if i not in positions]}
-        out["gradient"] = compare_gradient(fd, g, groups)
+        out["gradient"] = compare_gradient(fd, g, coordinate_groups(run.task))
     return out

@@ -1,0 +1,409 @@
+"""The environment audit's model-based sections: HJB residual, model accuracy, VGI contraction, dt.
+
+Beside the Monte-Carlo value and gradient (hjbcheck.audit.monte_carlo), a run of a task without
+analytic truth is audited at the same states, those along its own deterministic policy's
+trajectories (monte_carlo.sample_states), with the actions u = clip(pi(x, dt_mid)) at the
+middle of the task's dt range. The reference is the simulator itself, differenced
+(hjbcheck.audit.environment_fd), and every number comes with the error of that estimate.
+
+- `residual_section`: the HJB residual R = r(x, u) + grad V(x) . f(x, u) - rho V(x), once with
+  the simulator's drift (finite differences, step checked by halving) and its reward rate, and
+  once with the run's learned models (f_hat = rate(x, u, dt=0), as VIP takes it, and r_hat;
+  absent with the reason for a model-free algorithm): mean, RMS, quantiles, normalised by
+  rho mean |V| over the states (a per-state ratio is unbounded where V crosses 0). The
+  simulator residual's uncertainty per state is sum_i |dV/dx_i| err(f_i).
+- `model_section`: the learned one-step map against the simulator's, over a grid of dt that
+  covers the task's range and beyond: the increment x' - x (relative L2 error, per coordinate
+  group), the Jacobian dx'/dx - I (against central differences of the simulator, with their
+  error), and at dt = 0 the learned rate against the simulator's drift; the reward model's
+  rate against the simulator's.
+- `contraction_section`: the VGI map's modulus ||A||_2 = e^{-rho dt} ||dx'/dx||_2 per dt
+  (hjbcheck.audit.contraction, the analytic audit's math) with the learned Jacobian and with
+  the simulator's (whose error bounds the modulus's: | ||J||_2 - ||J_est||_2 | <= ||J -
+  J_est||_F), and the fraction of states where it is < 1.
+- `dt_sweep_section`: the deterministic policy's discounted return from initial states at each
+  fixed dt of a grid (monte_carlo.rollout_returns) and under the task's own random dt, with
+  the standard error of the mean over the states and the truncation bound.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping, Sequence
+
+import numpy as np
+
+from hjbcheck.audit import contraction as vgi
+from hjbcheck.audit.callables import BatchFunction, require_finite
+from hjbcheck.audit.environment_fd import (
+    Drift,
+    StepJacobian,
+    check_dts,
+    simulator_drift,
+    simulator_jacobian,
+    time_grid,
+)
+from hjbcheck.audit.metrics import finite_or_none, rel_l2
+from hjbcheck.audit.monte_carlo import (
+    Policy,
+    audit_run,
+    coordinate_groups,
+    critic_of,
+    policy_of,
+    rollout_returns,
+    sample_states,
+)
+from hjbcheck.errors import UserError
+from hjbcheck.tasks.protocol import EnvironmentTask
+
+__all__ = [
+    "LearnedModels",
+    "audit_environment",
+    "contraction_section",
+    "default_dts",
+    "dt_sweep_section",
+    "model_based_sections",
+    "model_section",
+    "residual_section",
+    "residual_statistics",
+]
+
+Groups = Mapping[str, Sequence[int]]
+QUANTILES = (5, 25, 50, 75, 95)
+
+
+def default_dts(env: EnvironmentTask) -> list[float]:
+    """dt_min / 2, dt_min, the middle, dt_max, 1.5 dt_max and 2 dt_max of the task's range,
+    on its time grid (whole frames, at least one)."""
+    lo, hi = env.dt_range
+    dts = [lo / 2, lo, (lo + hi) / 2, hi, 1.5 * hi, 2 * hi]
+    grid = time_grid(env)
+    if grid is not None:
+        dts = [max(1, round(dt / grid)) * grid for dt in dts]
+    # 12 digits: 1.5 x 0.15 is 0.225 in the report, not 0.22499999999999998
+    return check_dts(env, [float(f"{dt:.12g}") for dt in dts], "the default dt grid")
+
+
+class LearnedModels:
+    """A run's learned (dynamics, reward) models as numpy functions (BatchFunction), probed.
+
+    Parameters
+    ----------
+    models : (dynamics, reward)
+        Objects with next_state(x, u, dt), rate(x, u, dt) and reward(x, u).
+    probe_x, probe_u : ndarray
+        A small batch to find the input kind on.
+    probe_dt : float
+    device : str
+    """
+
+    def __init__(self, models, probe_x: np.ndarray, probe_u: np.ndarray, probe_dt: float,
+                 device="cpu"):
+        dynamics, reward = models
+        n = probe_x.shape[1]
+        dt = np.full(len(probe_x), float(probe_dt))
+        self.next_state = BatchFunction(dynamics.next_state, "dynamics model",
+                                        (probe_x, probe_u, dt), device, outputs=n)
+        self.rate = BatchFunction(dynamics.rate, "dynamics model rate", (probe_x, probe_u, dt),
+                                  device, outputs=n)
+        self.reward = BatchFunction(reward.reward, "reward model", (probe_x, probe_u), device,
+                                    outputs=1)
+
+
+def residual_statistics(residual: np.ndarray, scale: float) -> dict:
+    """mean, RMS, mean |R|, max |R| and the quantiles of R, each also divided by `scale`
+    (the rel_ keys)."""
+    r = np.asarray(residual, dtype=float)
+    stats = {"mean": float(np.mean(r)), "rms": float(np.sqrt(np.mean(r ** 2))),
+             "mean_abs": float(np.mean(np.abs(r))), "max_abs": float(np.max(np.abs(r))),
+             **{f"p{q:02d}": float(np.percentile(r, q)) for q in QUANTILES}}
+    rel = {f"rel_{k}": finite_or_none(v / scale) if scale > 0 else None
+           for k, v in stats.items()}
+    return {k: finite_or_none(v) for k, v in stats.items()} | rel
+
+
+def _hjb(rho, value, grad, rate, reward) -> np.ndarray:
+    return reward + np.einsum("mi,mi->m", grad, rate) - rho * value
+
+
+def residual_section(rho: float, value: np.ndarray, grad: np.ndarray, states: np.ndarray,
+                     actions: np.ndarray, drift: Drift, learned: LearnedModels | None,
+                     no_models: str, action: str) -> dict:
+    """The HJB residual of the critic (value (M,), grad (M, n)) at states (M, n) and actions
+    (M, m), with the simulator's drift and with the learned models (see the module docstring).
+
+    no_models : str
+        Why there are no learned models, when `learned` is None.
+    action : str
+        How the actions were chosen (for the report).
+    """
+    scale = rho * float(np.mean(np.abs(value)))
+    res_sim = _hjb(rho, value, grad, drift.value, drift.reward_rate)
+    bound = np.sum(np.abs(grad) * drift.error, axis=1)  # per state, from the drift's error
+    simulator = {**residual_statistics(res_sim, scale),
+                 "uncertainty_rms": finite_or_none(np.sqrt(np.mean(bound ** 2))),
+                 "uncertainty_max": finite_or_none(np.max(bound)),
+                 "rel_uncertainty_rms": (finite_or_none(np.sqrt(np.mean(bound ** 2)) / scale)
+                                         if scale > 0 else None),
+                 "drift": (f"forward differences of the simulator at h = {drift.steps[0]:g} s "
+                           f"and h / 2, Richardson-extrapolated; error |D(h) - D(h/2)|"),
+                 "reward": "the simulator's reward rate at the step's start"}
+    out: dict = {"method": "finite_difference", "states": len(value), "action": action,
+                 "normalisation": "rho mean |V| over the states", "scale": finite_or_none(scale),
+                 "uncertainty": ("simulator: per state sum_i |dV/dx_i| err(f_i) from the drift's "
+                                 "halving; learned: none (the models are evaluated exactly)"),
+                 "simulator": simulator}
+    if learned is None:
+        out["learned_model"] = {"skipped": no_models}
+    else:
+        zero = np.zeros(len(value))
+        rate = learned.rate(states, actions, zero).reshape(states.shape)
+        reward = learned.reward(states, actions).reshape(-1)
+        require_finite(rate, "dynamics model rate", "audit states", states)
+        require_finite(reward, "reward model", "audit states", states)
+        out["learned_model"] = {
+            **residual_statistics(_hjb(rho, value, grad, rate, reward), scale),
+            "uncertainty_rms": 0.0,
+            "model": "learned rate f_hat(x, u, dt=0) and reward r_hat(x, u)"}
+    return out
+
+
+def _group_rows(groups: Groups, n: int) -> dict[str, list[int]]:
+    return {"all": list(range(n)), **{k: list(v) for k, v in groups.items()}}
+
+
+def _ratio(num: float, den: float) -> float | None:
+    return finite_or_none(num / den) if den > 0 else None
+
+
+def model_section(states: np.ndarray, actions: np.ndarray, drift: Drift,
+                  jacobians: Sequence[StepJacobian], learned: LearnedModels | None,
+                  groups: Groups, no_models: str) -> dict:
+    """The learned model against the simulator at each dt of `jacobians` (the simulator's
+    steps and Jacobians at those dt) and at dt = 0 (the rate against the drift)."""
+    if learned is None:
+        return {"skipped": no_models}
+    M, n = states.shape
+    rows = _group_rows(groups, n)
+    eye = np.eye(n)[None]
+    rate = learned.rate(states, actions, np.zeros(M)).reshape(M, n)
+    at_zero = {}
+    for name, idx in rows.items():
+        ref = drift.value[:, idx]
+        norm = float(np.linalg.norm(ref))
+        at_zero[name] = {"rate_rel_l2": finite_or_none(rel_l2(rate[:, idx], ref)),
+                         "uncertainty": _ratio(float(np.linalg.norm(drift.error[:, idx])), norm)}
+    by_dt = []
+    for jac in jacobians:
+        dts = np.full(M, jac.dt)
+        xn, J = learned.next_state.value_and_jacobian(states, actions, dts)
+        require_finite(xn, "dynamics model", f"audit states at dt {jac.dt:g}", states)
+        row: dict = {"dt": jac.dt}
+        for name, idx in rows.items():
+            inc_ref = (jac.next_state - states)[:, idx]
+            j_ref = (jac.value - eye)[:, idx, :]
+            j_norm = float(np.linalg.norm(j_ref))
+            row[name] = {
+                "increment_rel_l2": finite_or_none(rel_l2((xn - states)[:, idx], inc_ref)),
+                "jacobian_rel_l2": finite_or_none(rel_l2((J - eye)[:, idx, :], j_ref)),
+                "jacobian_uncertainty": _ratio(float(np.linalg.norm(jac.error[:, idx, :])),
+                                               j_norm)}
+        by_dt.append(row)
+    reward = learned.reward(states, actions).reshape(-1)
+    return {
+        "method": "finite_difference", "states": M,
+        "reference": ("the simulator: its step x'(x, u, dt) (set_state, step), its Jacobian by "
+                      "central differences (steps checked by halving) and its drift"),
+        "uncertainty": ("Jacobian: ||err|| / ||J_sim - I|| from the halving; increment: none "
+                        "(the simulator's own step is the reference)"),
+        "errors": ("increment: ||dx_hat - dx|| / ||dx||, dx = x' - x; Jacobian: ||J_hat - J|| "
+                   "/ ||J - I||; rows of a coordinate group"),
+        "jacobian_step": jacobians[0].step if jacobians else None,
+        "dt_zero": at_zero, "by_dt": by_dt,
+        "reward_rel_l2": finite_or_none(rel_l2(reward, drift.reward_rate)),
+    }
+
+
+def contraction_section(rho: float, jacobians: Sequence[StepJacobian],
+                        learned: LearnedModels | None, states: np.ndarray, actions: np.ndarray,
+                        dt_range, no_models: str) -> dict:
+    """||A||_2 = e^{-rho dt} ||dx'/dx||_2 per dt with the simulator's and the learned Jacobian
+    (hjbcheck.audit.contraction), at the states and held actions."""
+    grid = [j.dt for j in jacobians]
+    sim = [vgi.contraction_modulus(j.value, rho, j.dt) for j in jacobians]
+    sim_err = [math.exp(-rho * j.dt) * np.linalg.norm(j.error, axis=(1, 2)) for j in jacobians]
+
+    def curve(moduli: list, label: str) -> dict:
+        return {**vgi.modulus_summary(grid, moduli), "map": label,
+                "fraction_below_1": [finite_or_none(np.mean(m < 1.0)) for m in moduli]}
+
+    simulator = curve(sim, "simulator step (central differences)")
+    simulator["uncertainty_max"] = [finite_or_none(np.max(e)) for e in sim_err]
+    out: dict = {"method": "finite_difference", "states": len(states), "dt_grid": grid,
+                 "dt_range": list(dt_range),
+                 "modulus": "e^{-rho dt} ||dx'/dx||_2, spectral norm, actions held",
+                 "uncertainty": ("simulator: per state e^{-rho dt} ||err(J)||_F from the "
+                                 "Jacobian's halving (bounds the modulus's error); learned: none"),
+                 "simulator": simulator}
+    if learned is None:
+        out["learned"] = {"skipped": no_models}
+    else:
+        moduli = []
+        for j in jacobians:
+            J = learned.next_state.value_and_jacobian(states, actions,
+                                                      np.full(len(states), j.dt))[1]
+            moduli.append(vgi.contraction_modulus(J, rho, j.dt))
+        out["learned"] = curve(moduli, "learned next_state (autograd)")
+        lo, hi = dt_range
+        inside = [m for dt, m in zip(grid, out["learned"]["max"]) if lo <= dt <= hi]
+        out["learned_max_in_dt_range"] = (None if not inside or None in inside
+                                          else max(inside))
+    return out
+
+
+def _random_dt_returns(env: EnvironmentTask, policy: Policy, states: np.ndarray,
+                       horizon: float, seed: int) -> np.ndarray:
+    """Discounted returns (M,) with dt drawn per step by the task's law, up to `horizon`."""
+    env.seed(int(seed))
+    env.set_state(states)
+    count = len(states)
+    t, total = np.zeros(count), np.zeros(count)
+    while np.any(t < horizon):
+        x = env.get_state()
+        dt = env.draw_dt(count)
+        s = env.step(env.clip_action(np.asarray(policy(x, dt), dtype=float)), dt)
+        total += np.where(t < horizon, np.exp(-env.rho * t) * s.discounted_reward, 0.0)
+        t = t + dt
+    return total
+
+
+def dt_sweep_section(env: EnvironmentTask, policy: Policy, initial: np.ndarray,
+                     dts: Sequence[float], horizon: float, seed: int) -> dict:
+    """The policy's discounted return from `initial` states at each fixed dt and under the
+    task's random dt: the mean, its standard error over the states and the truncation bound
+    e^{-rho T} max |r| / rho."""
+    if not (math.isfinite(horizon) and horizon > 0):
+        raise UserError(f"the dt sweep's horizon must be positive, got {horizon}")
+    count = len(initial)
+    tail = math.exp(-env.rho * horizon) / env.rho
+
+    def stats(returns: np.ndarray) -> tuple[float | None, float | None]:
+        se = returns.std(ddof=1) / math.sqrt(count) if count > 1 else float("nan")
+        return finite_or_none(np.mean(returns)), finite_or_none(se)
+
+    means, errors, truncation = [], [], []
+    for dt in dts:
+        returns, reward_max = rollout_returns(env, policy, initial, dt, horizon, seed)
+        mean, se = stats(returns)
+        means.append(mean)
+        errors.append(se)
+        truncation.append(finite_or_none(tail * np.max(reward_max)))
+    random_mean, random_se = stats(_random_dt_returns(env, policy, initial, horizon, seed))
+    return {"method": "monte_carlo", "states": count, "horizon": horizon, "dt_grid": list(dts),
+            "initial_states": "the task's initial distribution (reset), one rollout per state",
+            "uncertainty": ("standard error of the mean over the states (2 of them and the "
+                            "truncation bound make the stated interval); the same states and "
+                            "seed at every dt, so differences between dt are sharper"),
+            "mean_return": means, "standard_error": errors, "truncation_bound": truncation,
+            "random_dt": {"mean_return": random_mean, "standard_error": random_se,
+                          "dt_range": list(env.dt_range)}}
+
+
+def model_based_sections(env: EnvironmentTask, policy: Policy, critic: Callable,
+                         states: np.ndarray, models, *, model_dts: Sequence[float],
+                         sweep_dts: Sequence[float], sweep_states: int, horizon: float,
+                         groups: Groups, seed: int = 0, no_models: str = "no learned models",
+                         device="cpu") -> dict:
+    """All four sections at `states` (M, n) of the environment `env`.
+
+    Parameters
+    ----------
+    env : EnvironmentTask
+        Stepped in place; its state and seed are overwritten.
+    policy : callable (x, dt) -> u
+    critic : callable x (M, n) -> (V (M,), grad V (M, n)), numpy
+    states : ndarray (M, n)
+    models : (dynamics, reward) or None
+    model_dts, sweep_dts : sequence of float
+        The dt grids of the model and contraction sections and of the dt sweep.
+    sweep_states : int
+        Initial states of the dt sweep.
+    horizon : float
+        The dt sweep's rollout length.
+    groups : mapping
+        Coordinate groups of the model section ({"positions": [...], "velocities": [...]}).
+    seed : int
+    no_models : str
+        What the sections say where models is None.
+    device : str
+        Where the models' inputs go.
+    """
+    model_dts = check_dts(env, model_dts, "--model-dts")
+    sweep_dts = check_dts(env, sweep_dts, "--sweep-dt")
+    dt_mid = float(np.mean(env.dt_range))
+    actions = env.clip_action(np.asarray(policy(states, np.full(len(states), dt_mid)),
+                                         dtype=float))
+    value, grad = critic(states)
+    learned = None if models is None else LearnedModels(models, states[:2], actions[:2],
+                                                          dt_mid, device)
+    drift = simulator_drift(env, states, actions, seed=seed)
+    jacobians = [simulator_jacobian(env, states, actions, dt, seed=seed) for dt in model_dts]
+    action = f"clip(pi(x, dt={dt_mid:g}))"
+    env.seed(int(seed))
+    initial = env.reset(int(sweep_states))
+    return {
+        "hjb_residual": residual_section(env.rho, value, grad, states, actions, drift, learned,
+                                         no_models, action),
+        "model": model_section(states, actions, drift, jacobians, learned, groups, no_models),
+        "vgi_contraction": contraction_section(env.rho, jacobians, learned, states, actions,
+                                               env.dt_range, no_models),
+        "dt_sweep": dt_sweep_section(env, policy, initial, sweep_dts, horizon, seed),
+    }
+
+
+def audit_environment(run, *, count: int = 32, dt: float = 0.01, seed: int = 0,
+                      gradient: bool = True, model_dts: Sequence[float] | None = None,
+                      sweep_dts: Sequence[float] | None = None, sweep_states: int | None = None,
+                      tail_tolerance: float = 1e-3) -> dict:
+    """The whole audit of a run without analytic truth: the Monte-Carlo value and gradient
+    (monte_carlo.audit_run) and the four model-based sections, at the same `count` states
+    along the run's deterministic policy.
+
+    Parameters
+    ----------
+    run : Run
+        hjbcheck.run.Run (an analytic task is stepped through its adapter).
+    count, dt, seed, gradient
+        As monte_carlo.audit_run.
+    model_dts, sweep_dts : sequence of float, optional
+        The dt grids of the model/contraction sections and of the dt sweep; default
+        `default_dts` of the task.
+    sweep_states : int, optional
+        Initial states of the dt sweep (default `count`).
+    tail_tolerance : float
+        The dt sweep's horizon is ln(1 / tail_tolerance) / rho.
+    """
+    from hjbcheck import tasks
+
+    env = tasks.environment(run.task, seed)
+    if not 0 < tail_tolerance < 1:
+        raise UserError(f"tail_tolerance must be in (0, 1), got {tail_tolerance}")
+    sweep_count = count if sweep_states is None else int(sweep_states)
+    if sweep_count < 2:
+        raise UserError(f"the dt sweep needs at least 2 initial states, got {sweep_count}")
+    model_dts = default_dts(env) if model_dts is None else check_dts(env, model_dts,
+                                                                     "--model-dts")
+    sweep_dts = default_dts(env) if sweep_dts is None else check_dts(env, sweep_dts,
+                                                                     "--sweep-dt")
+    policy = policy_of(run.algo)
+    states = sample_states(env, policy, count, seed)
+    out = audit_run(run, dt=dt, seed=seed, gradient=gradient, states=states)
+    models = run.algo.models
+    out |= model_based_sections(
+        env, policy, critic_of(run.algo), states, models, model_dts=model_dts,
+        sweep_dts=sweep_dts, sweep_states=sweep_count,
+        horizon=math.log(1.0 / tail_tolerance) / env.rho,
+        groups=coordinate_groups(run.task) or {}, seed=seed,
+        no_models=f"{run.algo_name} learns no models (model-free); the simulator's parts stand",
+        device=str(run.algo.device))
+    return out
