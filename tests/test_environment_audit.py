@@ -212,8 +212,10 @@ def test_audit_environment_of_a_stand_in_run(oscillator):
     assert out["hjb_residual"]["simulator"]["rel_max_abs"] < 1e-5
     with pytest.raises(UserError, match="--model-dts"):
         audit_environment(run, count=4, model_dts=[0.1, -1.0])
-    with pytest.raises(UserError, match="at least 2 initial states"):
-        audit_environment(run, count=1)
+    with pytest.raises(UserError, match="--sweep-dt 1e-06 takes 7.27e"):
+        audit_environment(run, count=4, sweep_dts=[1e-6, 0.1])
+    with pytest.raises(UserError, match="at least one dt"):
+        audit_environment(run, count=4, model_dts=[])
 
 
 def test_default_dts_cover_the_range_and_beyond():

@@ -70,6 +70,8 @@ __all__ = [
 
 Groups = Mapping[str, Sequence[int]]
 QUANTILES = (5, 25, 50, 75, 95)
+# Steps per rollout of the dt sweep: beyond this a dt is a typo (1e-6 for 1e-2), not a study.
+MAX_SWEEP_STEPS = 100_000
 
 
 def default_dts(env: EnvironmentTask) -> list[float]:
@@ -277,15 +279,23 @@ def _random_dt_returns(env: EnvironmentTask, policy: Policy, states: np.ndarray,
     return total
 
 
+def _check_sweep(dts: Sequence[float], horizon: float) -> None:
+    if horizon / min(dts) > MAX_SWEEP_STEPS:
+        raise UserError(f"--sweep-dt {min(dts):g} takes {horizon / min(dts):.3g} steps per "
+                        f"rollout over the {horizon:.3g} s horizon; the sweep allows "
+                        f"{MAX_SWEEP_STEPS:g} (dt >= {horizon / MAX_SWEEP_STEPS:.2g})")
+
+
 def dt_sweep_section(env: EnvironmentTask, policy: Policy, initial: np.ndarray,
                      dts: Sequence[float], horizon: float, seed: int) -> dict:
     """The policy's discounted return from `initial` states at each fixed dt and under the
-    task's random dt: the mean, its standard error over the states and the truncation bound
-    e^{-rho T} max |r| / rho."""
+    task's random dt: the mean, its standard error over the states (None for one state) and
+    the truncation bound e^{-rho T} max |r| / rho."""
     if not (math.isfinite(horizon) and horizon > 0):
         raise UserError(f"the dt sweep's horizon must be positive, got {horizon}")
     count = len(initial)
     tail = math.exp(-env.rho * horizon) / env.rho
+    _check_sweep(dts, horizon)
 
     def stats(returns: np.ndarray) -> tuple[float | None, float | None]:
         se = returns.std(ddof=1) / math.sqrt(count) if count > 1 else float("nan")
@@ -389,12 +399,12 @@ def audit_environment(run, *, count: int = 32, dt: float = 0.01, seed: int = 0,
     if not 0 < tail_tolerance < 1:
         raise UserError(f"tail_tolerance must be in (0, 1), got {tail_tolerance}")
     sweep_count = count if sweep_states is None else int(sweep_states)
-    if sweep_count < 2:
-        raise UserError(f"the dt sweep needs at least 2 initial states, got {sweep_count}")
     model_dts = default_dts(env) if model_dts is None else check_dts(env, model_dts,
                                                                      "--model-dts")
     sweep_dts = default_dts(env) if sweep_dts is None else check_dts(env, sweep_dts,
                                                                      "--sweep-dt")
+    horizon = math.log(1.0 / tail_tolerance) / env.rho
+    _check_sweep(sweep_dts, horizon)
     policy = policy_of(run.algo)
     states = sample_states(env, policy, count, seed)
     out = audit_run(run, dt=dt, seed=seed, gradient=gradient, states=states)
@@ -402,8 +412,7 @@ def audit_environment(run, *, count: int = 32, dt: float = 0.01, seed: int = 0,
     out |= model_based_sections(
         env, policy, critic_of(run.algo), states, models, model_dts=model_dts,
         sweep_dts=sweep_dts, sweep_states=sweep_count,
-        horizon=math.log(1.0 / tail_tolerance) / env.rho,
-        groups=coordinate_groups(run.task) or {}, seed=seed,
+        horizon=horizon, groups=coordinate_groups(run.task) or {}, seed=seed,
         no_models=f"{run.algo_name} learns no models (model-free); the simulator's parts stand",
         device=str(run.algo.device))
     return out

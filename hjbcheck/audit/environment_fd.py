@@ -71,6 +71,8 @@ def check_dts(env: EnvironmentTask, dts: Sequence[float], option: str) -> list[f
     """dts as sorted distinct floats, each positive, finite and on the task's time grid;
     UserError naming `option` otherwise."""
     grid = time_grid(env)
+    if not len(dts):
+        raise UserError(f"{option}: expected at least one dt")
     out = []
     for dt in dts:
         dt = float(dt)
