@@ -322,3 +322,29 @@ def test_the_environment_knobs_are_refused_for_an_analytic_run(tmp_path, capsys)
     assert cli.main(["audit", str(run), "--out", str(tmp_path / "a"), "--model-dts", "0.1"]) == 2
     err = capsys.readouterr().err
     assert "apply to environment tasks" in err and err.count("\n") == 1
+
+
+@pytest.mark.marl
+def test_audit_environment_of_a_trained_mpe_run(tmp_path):
+    pytest.importorskip("mpe2")
+    from hjbcheck import tasks
+    from hjbcheck.config import RunConfig, TrainConfig
+    from hjbcheck.train import train
+    from hjbcheck.vip import VIPConfig
+
+    config = RunConfig(train=TrainConfig(n_envs=2, log_every=5, checkpoint_every=10),
+                       algo=VIPConfig(critic_hidden=(8,), model_hidden=(8,), actor_hidden=(8,),
+                                      batch_size=8, observation="local"))
+    run = train(tasks.make("mpe-spread", episode_steps=4), "vip", config, steps=6,
+                out=tmp_path / "run.pt", progress=False)
+    out = audit_environment(run, count=3, gradient=False, model_dts=[0.05, 0.3],
+                            sweep_dts=[0.1])
+    model = out["model"]
+    assert set(model["dt_zero"]) == {"all", "positions", "velocities"}
+    assert [row["dt"] for row in model["by_dt"]] == [0.05, 0.3]
+    # The simulator's references are resolved: their halving errors are small.
+    assert model["dt_zero"]["all"]["uncertainty"] < 0.01
+    assert all(row["all"]["jacobian_uncertainty"] < 1e-3 for row in model["by_dt"])
+    assert out["hjb_residual"]["simulator"]["rel_uncertainty_rms"] < 0.01
+    assert len(out["vgi_contraction"]["learned"]["fraction_below_1"]) == 2
+    assert np.isfinite(out["dt_sweep"]["mean_return"][0])
