@@ -70,6 +70,11 @@ __all__ = ["DEFAULT_DT_GRID", "audit_critic"]
 
 DEFAULT_DT_GRID = (0.01, 0.02, 0.05, 0.1, 0.15, 0.2, 0.3)
 _MIN_STATES = 16
+# States per call of a critic, policy, model or the true model. Autograd keeps a call's graph
+# (every layer's activations, every RK substep of the true model) for all of its rows until the
+# backward pass, so one call on all states made an audit's memory grow with --states; rows are
+# independent (hjbcheck.audit.callables), so calls on chunks give the same numbers.
+CHUNK_STATES = 4096
 
 
 class _Timer:
@@ -85,6 +90,42 @@ class _Timer:
             yield
         finally:
             self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - t0
+
+
+def _in_chunks(fn, args):
+    """fn(*args) evaluated CHUNK_STATES rows at a time, the outputs (arrays, or tuples of
+    arrays) concatenated along the rows."""
+    count = np.shape(args[0])[0]
+    if count <= CHUNK_STATES:
+        return fn(*args)
+    parts = [fn(*(np.asarray(a)[lo:lo + CHUNK_STATES] for a in args))
+             for lo in range(0, count, CHUNK_STATES)]
+    if isinstance(parts[0], tuple):
+        return tuple(np.concatenate(p) for p in zip(*parts))
+    if isinstance(parts[0], dict):
+        return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    return np.concatenate(parts)
+
+
+def _jacobians(task, X, U) -> dict:
+    """task.jacobians in chunks (CasADi's outputs pass through a Python list of floats)."""
+    return _in_chunks(task.jacobians, (X, U))
+
+
+class _Chunked:
+    """A BatchFunction (`__call__`, `value_and_jacobian`) called on chunks of CHUNK_STATES rows:
+    memory bounded by the chunk, not the batch."""
+
+    def __init__(self, fn: BatchFunction):
+        self.fn = fn
+        self.kind = fn.kind
+        self.differentiation = fn.differentiation
+
+    def __call__(self, *args) -> np.ndarray:
+        return _in_chunks(self.fn, args)
+
+    def value_and_jacobian(self, *args) -> tuple[np.ndarray, np.ndarray]:
+        return _in_chunks(self.fn.value_and_jacobian, args)
 
 
 class _Models:
@@ -103,12 +144,12 @@ class _Models:
                 )
         dt = np.full(probe_x.shape[0], probe_dt)
         n = probe_x.shape[1]
-        self.next_state = BatchFunction(dynamics.next_state, "dynamics model",
-                                        (probe_x, probe_u, dt), device, outputs=n)
-        self.rate = BatchFunction(dynamics.rate, "dynamics model rate", (probe_x, probe_u, dt),
-                                  device, outputs=n)
-        self.reward = BatchFunction(reward.reward, "reward model", (probe_x, probe_u), device,
-                                    outputs=1)
+        self.next_state = _Chunked(BatchFunction(dynamics.next_state, "dynamics model",
+                                                 (probe_x, probe_u, dt), device, outputs=n))
+        self.rate = _Chunked(BatchFunction(dynamics.rate, "dynamics model rate",
+                                           (probe_x, probe_u, dt), device, outputs=n))
+        self.reward = _Chunked(BatchFunction(reward.reward, "reward model", (probe_x, probe_u),
+                                             device, outputs=1))
 
     @property
     def differentiation(self) -> str:
@@ -122,7 +163,8 @@ class _Policy:
         self.takes_dt = accepts_dt(policy)
         dt = np.full(probe_x.shape[0], float(np.mean(task.dt_range)))
         probe = (probe_x, dt) if self.takes_dt else (probe_x,)
-        self.fn = BatchFunction(policy, "policy", probe, device, outputs=task.action_dim)
+        self.fn = _Chunked(BatchFunction(policy, "policy", probe, device,
+                                         outputs=task.action_dim))
         self.task = task
 
     def __call__(self, x, dt):
@@ -184,6 +226,20 @@ def _how(distribution, count, seed, method) -> dict:
             "method": method}
 
 
+def _valid_methods(truth: GroundTruth) -> dict:
+    """{ground-truth method: valid states}: the states a metric over `truth` is measured on."""
+    names, counts = np.unique(np.asarray(truth.method[truth.valid], dtype=str),
+                              return_counts=True)
+    return {str(k): int(c) for k, c in zip(names, counts)}
+
+
+def _valid_how(name, truth: GroundTruth, seed) -> dict:
+    """The Sampled fields of a metric over the valid states of a distribution: their count and
+    methods, and how many states were excluded."""
+    valid = int(truth.valid.sum())
+    return {**_how(name, valid, seed, _valid_methods(truth)), "excluded": len(truth) - valid}
+
+
 def _true_jacobians(true_next, X, U, dt):
     """dx'/dx of the exact one-step map at (X, U, dt): (M, n, n)."""
     dts = np.broadcast_to(np.asarray(dt, float), (X.shape[0],))
@@ -234,7 +290,8 @@ def _ground_truth_section(task, ref, self_check) -> GroundTruthSection:
     for name, truth in {**ref.distributions, "slice": ref.slice_truth}.items():
         dists[name] = TruthCoverage(n_states=len(truth),
                                     valid_fraction=metrics.finite_or_none(truth.valid.mean()),
-                                    method=truth.method_counts())
+                                    method=truth.method_counts(),
+                                    valid_by_method=_valid_methods(truth))
     settings = ref.settings
     return GroundTruthSection(
         method=("override:" + ref.override) if ref.override else "auto",
@@ -270,7 +327,7 @@ def _value_gradient(critic, ref, seed) -> tuple[ValueSection, GradientSection]:
     for name, truth in ref.distributions.items():
         v = truth.valid
         V, G = _critic_on(critic, truth.states[v], f"{name} states")
-        how = _how(name, v.sum(), seed, truth.method_counts())
+        how = _valid_how(name, truth, seed)
         values[name] = ValueMetrics(**metrics.value_errors(V, truth.value[v]), **how)
         gradients[name] = GradientMetrics(**metrics.gradient_errors(G, truth.grad[v]), **how,
                                           differentiation=critic.differentiation)
@@ -368,9 +425,9 @@ def _audit(critic, task, policy, models, *, states, seed, thresholds, dt_grid, s
     probe_x = task.sample_initial(np.random.default_rng(seed), 2)
     probe_u = np.zeros((2, task.action_dim))
     dt_policy = float(np.mean(task.dt_range))
-    true_next = BatchFunction(_true_model(task).next_state, "true model",
-                              (probe_x, probe_u, np.full(2, dt_policy)), "cpu")
-    critic_fn = BatchFunction(critic, "critic", (probe_x,), device, outputs=1)
+    true_next = _Chunked(BatchFunction(_true_model(task).next_state, "true model",
+                                       (probe_x, probe_u, np.full(2, dt_policy)), "cpu"))
+    critic_fn = _Chunked(BatchFunction(critic, "critic", (probe_x,), device, outputs=1))
     pol = None if policy is None else _Policy(policy, task, probe_x, device)
     mod = None if models is None else _Models(models, probe_x, probe_u, dt_policy, device)
     compare_fns = {label: _Policy(p, task, probe_x, device)
@@ -470,7 +527,7 @@ def _policy_section(task, ref, pol, cfg: AuditSettings) -> PolicySection | Skipp
         U = pol(truth.states[v], cfg.policy_dt)
         require_finite(U, "policy", f"{name} states", truth.states[v])
         by_dist[name] = PolicyMetrics(**metrics.policy_errors(U, truth.control[v]),
-                                      **_how(name, v.sum(), cfg.seed, truth.method_counts()))
+                                      **_valid_how(name, truth, cfg.seed))
     rows = _initial_rows(ref)
     x0 = ref.distributions[PRIMARY].states[rows]
     opt = ref.distributions[PRIMARY].value[rows]
@@ -583,7 +640,7 @@ def _model_section(task, ref, pol, mod, true_next, seed) -> ModelSection | Skipp
         r = np.asarray(task.reward(X, U), dtype=float)
         r_l, r_x_l = mod.reward.value_and_jacobian(X, U)
         r_l, r_x_l = r_l.reshape(-1), r_x_l.reshape(X.shape)
-        r_x = np.asarray(task.jacobians(X, U)["r_x"], dtype=float).reshape(X.shape)
+        r_x = np.asarray(_jacobians(task, X, U)["r_x"], dtype=float).reshape(X.shape)
         f = np.asarray(task.dynamics(X, U), dtype=float)
         f_l = mod.rate(X, U, np.zeros(X.shape[0])).reshape(X.shape)
         for label, values in (("dynamics model", xn_l), ("dynamics model's Jacobian", Jl),
@@ -600,6 +657,7 @@ def _model_section(task, ref, pol, mod, true_next, seed) -> ModelSection | Skipp
             reward_grad_rel_l2=fin(metrics.rel_l2(r_x_l, r_x)),
             **_how(name, X.shape[0], seed,
                    "policy actions (u* without a policy), dt ~ U(task.dt_range)"),
+            excluded=len(truth) - X.shape[0],
         )
     return ModelSection(by_distribution=by_dist, primary=PRIMARY,
                         differentiation=mod.differentiation)
@@ -622,7 +680,7 @@ def _contraction_section(task, ref, pol, mod, true_next, cfg: AuditSettings
                          ) -> ContractionSection:
     grid = cfg.dt_grid
     X, U = _contraction_states(ref, pol, cfg.policy_dt)
-    jac = task.jacobians(X, U)
+    jac = _jacobians(task, X, U)
     f_x = jac["f_x"]
     L_f = float(np.max(np.linalg.norm(f_x, ord=2, axis=(1, 2))))
     mu = vgi.log_norm(f_x)
@@ -673,7 +731,7 @@ def _fixed_point(task, ref, mod, true_next, seed) -> FixedPointSection:
         decay = np.exp(-task.rho * path.dt)
         valid = path.truth.valid.reshape(J, -1)
         g_true = path.truth.grad.reshape(J, -1, n)
-        models = [("true", true_next, lambda X, U: task.jacobians(X, U)["r_x"])]
+        models = [("true", true_next, lambda X, U: _jacobians(task, X, U)["r_x"])]
         if mod is not None:
             models.append(("learned", mod.next_state,
                            lambda X, U: mod.reward.value_and_jacobian(X, U)[1].reshape(X.shape)))

@@ -12,6 +12,7 @@ from hjbcheck.audit.sections import (
     ModulusCurve,
     Skipped,
     SweepCurve,
+    TruthCoverage,
 )
 from hjbcheck.audit.verdict import CHECKS
 
@@ -99,11 +100,24 @@ def _cache(a: Audit) -> dict:
     return a.ground_truth.cache or {}
 
 
+def _methods(coverage: TruthCoverage) -> str:
+    """"lqr 12, trajopt 4 (valid: lqr 12, trajopt 1; 3 excluded)": states per method, and
+    where some are invalid, the valid ones (every metric's states) and how many are left out."""
+    text = ", ".join(f"{k} {v}" for k, v in coverage.method.items())
+    valid = coverage.valid_by_method
+    if isinstance(valid, Skipped):  # an audit.json written before the valid counts
+        return text
+    excluded = coverage.n_states - sum(valid.values())
+    if excluded:
+        text += (" (valid: " + ", ".join(f"{k} {v}" for k, v in valid.items())
+                 + f"; {excluded} excluded from every metric)")
+    return text
+
+
 def _gt_line(a: Audit) -> str:
     g = a.ground_truth
-    methods = ", ".join(f"{k} {v}" for k, v in g.primary_metrics.method.items())
     hjb = g.self_check.hjb_residual.rel_mean_abs
-    return (f"ground truth ({g.method}): {methods} on {g.primary} states; "
+    return (f"ground truth ({g.method}): {_methods(g.primary_metrics)} on {g.primary} states; "
             f"own HJB residual {_fmt(hjb)} (relative); cache {_cache(a).get('status', '-')}")
 
 
@@ -213,7 +227,7 @@ def report_markdown(a: Audit) -> str:
     out += ["", "## Ground truth", ""]
     cache = _cache(a)
     out += [f"- method: {g.method}; per state on the {g.primary} distribution: "
-            + ", ".join(f"{k} {n}" for k, n in g.primary_metrics.method.items()),
+            + _methods(g.primary_metrics),
             (f"- trajectory distribution: {g.state_distributions['trajectory']} "
             f"(trajectories: {g.trajectories['method']}, dropped {g.trajectories['dropped']})"),
             f"- box distribution: {g.state_distributions['box']}",

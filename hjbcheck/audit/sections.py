@@ -173,12 +173,15 @@ class Sampled(Record):
     distribution: str
     count: int
     seed: int
-    method: Any  # a description, or {ground-truth method: states}
+    method: Any  # a description, or {ground-truth method: valid states measured}
+    # the distribution's states left out for invalid ground truth (absent from files before it)
+    excluded: int | None = field(default=None, metadata=OPTIONAL)
 
     def to_json(self) -> dict:
         # the measured numbers first, how they were made after them
         d = self._json_fields()
-        how = {k: d.pop(k) for k in ("distribution", "count", "seed", "method")}
+        how = {k: d.pop(k) for k in ("distribution", "count", "seed", "method", "excluded")
+               if k in d}
         return {**d, **how}
 
 
@@ -260,11 +263,14 @@ class ResidualStats(Record):
 
 @dataclass(kw_only=True)
 class TruthCoverage(Record):
-    """One distribution's ground truth: states, share valid, states per method."""
+    """One distribution's ground truth: states, share valid, states per method (all of them,
+    and those valid: the ones every metric is over)."""
 
     n_states: int
     valid_fraction: float | None
     method: dict[str, int]
+    valid_by_method: dict[str, int] | Skipped = field(
+        default=Skipped("not in this audit.json"), metadata=OPTIONAL)
 
 
 # --- sections -----------------------------------------------------------------------------------

@@ -23,7 +23,10 @@ from analytic.lqr import LQRSolution
 from analytic.problem import Problem
 from hjbcheck import groundtruth
 
-__all__ = ["OptimalTrajectories", "optimal_trajectories", "tail_time"]
+__all__ = ["CHUNK_ROWS", "OptimalTrajectories", "optimal_trajectories", "tail_time"]
+
+# Trajectories evaluated at once by OptimalTrajectories.at (memory bounded by a chunk).
+CHUNK_ROWS = 2048
 
 # RK4 step of the closed-form closed loop; linear interpolation between steps is then accurate
 # to ~h^2 |x''| / 8 ~ 1e-6.
@@ -80,9 +83,11 @@ class OptimalTrajectories:
         m = self._control_dim
         U = np.zeros((rows.size, k, m))
         if self._lqr is not None:
-            sel = np.flatnonzero(self._lqr_rows[rows])
-            if sel.size:
-                closed = self._lqr.A - self._lqr.B @ self._lqr.K
+            closed = self._lqr.A - self._lqr.B @ self._lqr.K
+            lqr_rows = np.flatnonzero(self._lqr_rows[rows])
+            # CHUNK_ROWS rows at a time: the exponentials of a chunk are (rows, K, n, n).
+            for lo in range(0, lqr_rows.size, CHUNK_ROWS):
+                sel = lqr_rows[lo:lo + CHUNK_ROWS]
                 # exp(Acl t) once per distinct time (rows usually share their times), batched in
                 # torch, whose matrix_exp is far faster on stacks than scipy's.
                 t_unique, where = np.unique(times[sel], return_inverse=True)

@@ -1,0 +1,162 @@
+"""Reliability of the audit on many states and on states without ground truth.
+
+- Memory: the audit calls critics, policies and models (and the true model) on chunks of
+  hjbcheck.audit.core.CHUNK_STATES rows, so that autograd graphs stay the size of a chunk; a
+  chunk of 7 rows gives the numbers of one call on all states.
+- Counts: each metric's `method` counts are of the valid states it is measured on, its
+  `excluded` the states left out; audit.json files written before these keys still read.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from analytic import lqr
+from hjbcheck import audit_critic, tasks
+from hjbcheck.audit import core, trajectories
+from hjbcheck.audit.report import report_markdown
+from hjbcheck.audit.sections import Skipped, read_audit
+from hjbcheck.audit.trajectories import optimal_trajectories
+from hjbcheck.config import RunConfig, TrainConfig
+from hjbcheck.run import ALGORITHMS
+from hjbcheck.tasks.oscillator import Oscillator
+from hjbcheck.train import train
+
+torch.set_num_threads(1)
+
+FIXTURES = Path(__file__).parent / "fixtures"
+SMALL = {"states": 48, "slice_resolution": 5, "dt_grid": (0.05, 0.2), "timings": False}
+
+
+@pytest.fixture(scope="module")
+def vip_run(tmp_path_factory):
+    """A tiny VIP run: network critic, policy and learned models, all through autograd."""
+    config = ALGORITHMS["vip"].make_config({"critic_hidden": (8,), "actor_hidden": (8,),
+                                            "model_hidden": (8,), "batch_size": 8})
+    run_config = RunConfig(train=TrainConfig(n_envs=4, log_every=6, checkpoint_every=6,
+                                             probe_states=16), algo=config)
+    task = tasks.make("oscillator", episode_steps=6)
+    out = tmp_path_factory.mktemp("vip") / "run.pt"
+    return train(task, "vip", run_config, seed=2, steps=12, out=out, progress=False)
+
+
+def _close(a, b, rtol, where="audit"):
+    """The same JSON document up to float rounding (rtol relative)."""
+    if isinstance(a, dict):
+        assert isinstance(b, dict) and a.keys() == b.keys(), where
+        for k in a:
+            _close(a[k], b[k], rtol, f"{where}.{k}")
+    elif isinstance(a, list):
+        assert isinstance(b, list) and len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b)):
+            _close(x, y, rtol, f"{where}[{i}]")
+    elif isinstance(a, float) and isinstance(b, float):
+        assert math.isclose(a, b, rel_tol=rtol, abs_tol=rtol * 1e-3), (where, a, b)
+    else:
+        assert a == b, (where, a, b)
+
+
+def test_an_audit_in_chunks_gives_the_numbers_of_one_call(vip_run, tmp_path, monkeypatch):
+    run = vip_run
+    sol = lqr.solve_problem(run.task)
+
+    def audits():
+        networks = audit_critic(run.critic, run.task, run.algo.policy, run.algo.models,
+                                cache_dir=tmp_path, **SMALL)
+        # a numpy critic: its gradient by central differences, also in chunks
+        plain = audit_critic(lambda x: sol.value(np.asarray(x)), run.task,
+                             cache_dir=tmp_path, **SMALL)
+        return networks, plain
+
+    whole = audits()
+    assert core.CHUNK_STATES >= 2 * SMALL["states"]  # one call on all states above
+    monkeypatch.setattr(core, "CHUNK_STATES", 7)
+    calls = []
+    original = core._in_chunks
+
+    def counted(fn, args):
+        calls.append(np.shape(args[0])[0])
+        return original(fn, args)
+
+    monkeypatch.setattr(core, "_in_chunks", counted)
+    chunked = audits()
+    assert max(calls) > 7  # batches larger than a chunk were split
+    # float32 networks: torch's kernels round differently at other batch sizes (a few ulps);
+    # the numpy critic in float64 the same to 1e-12
+    for one, other, rtol in zip(whole, chunked, (1e-6, 1e-12)):
+        a, b = one.to_dict(), other.to_dict()
+        for d in (a, b):  # the first audit computed the ground truth, the others read it
+            for k in ("cache", "uncached_cost_s"):
+                d["ground_truth"].pop(k)
+        _close(a, b, rtol)
+        for name in ("residual_true", "gradient_error", "value_error"):
+            np.testing.assert_allclose(getattr(one.maps, name), getattr(other.maps, name),
+                                       rtol=rtol, atol=rtol * 1e-3)
+
+
+def test_metric_counts_are_of_the_valid_states(tmp_path):
+    """An unstable oscillator whose input bound cannot hold the far box states (as in
+    tests/test_infeasible_bounds.py): each metric counts only the states it measures."""
+    task = Oscillator(k=-4.0, u_max=1.0, initial_position=(0.0, 0.3), box=(-0.5, 0.5))
+    sol = lqr.solve_problem(task)
+    result = audit_critic(lambda x: sol.value(np.asarray(x)), task,
+                          lambda x, dt: task.clip_action(sol.control(np.asarray(x))),
+                          states=16, dt_grid=[0.1], slice_resolution=3, cache=False,
+                          timings=False)
+    result.write(tmp_path)
+    audit = json.loads((tmp_path / "audit.json").read_text())
+    coverage = audit["ground_truth"]["by_distribution"]
+    box = coverage["box"]
+    valid = sum(box["valid_by_method"].values())
+    assert 0 < valid < box["n_states"]  # some box states have no valid ground truth
+    assert sum(box["method"].values()) == box["n_states"]
+    for d, c in coverage.items():
+        assert sum(c["valid_by_method"].values()) == round(c["n_states"] * c["valid_fraction"])
+        for k, n in c["valid_by_method"].items():
+            assert 0 < n <= c["method"][k], (d, c)
+    for section in ("value", "gradient", "policy"):
+        for d, m in audit[section]["by_distribution"].items():
+            assert m["method"] == coverage[d]["valid_by_method"], (section, d, m)
+            assert m["count"] == sum(m["method"].values()), (section, d, m)
+            assert m["excluded"] == coverage[d]["n_states"] - m["count"], (section, d, m)
+    assert audit["value"]["excluded"] == audit["value"]["by_distribution"]["trajectory"][
+        "excluded"]  # the primary distribution's copy at the section's top level
+    # the written file reads back to the same document
+    assert read_audit(tmp_path / "audit.json").to_json() == audit
+    report = (tmp_path / "report.md").read_text()
+    traj = coverage["trajectory"]
+    if traj["n_states"] > sum(traj["valid_by_method"].values()):
+        assert "excluded from every metric" in report
+
+
+@pytest.mark.parametrize("name", ["audit_v1_full.json", "audit_v1_critic_only.json"])
+def test_files_without_the_valid_counts_still_read(name):
+    audit = read_audit(FIXTURES / name)
+    coverage = audit.ground_truth.by_distribution["trajectory"]
+    assert isinstance(coverage.valid_by_method, Skipped)
+    assert audit.value.by_distribution["trajectory"].excluded is None
+    text = report_markdown(audit)
+    assert "per state on the trajectory distribution: " in text
+    assert "excluded" not in text
+    # written again: no key the file did not have
+    again = audit.ground_truth.to_json()["by_distribution"]["trajectory"]
+    assert "valid_by_method" not in again
+    assert "excluded" not in audit.value.to_json()
+
+
+def test_optimal_trajectories_in_chunks_give_the_same_states(monkeypatch):
+    task = Oscillator(u_max=None)
+    rng = np.random.default_rng(0)
+    trajs = optimal_trajectories(task, task.sample_initial(rng, 40), 3.0)
+    times = rng.uniform(0.0, 3.0, size=(40, 5))
+    whole = trajs.at(times)
+    monkeypatch.setattr(trajectories, "CHUNK_ROWS", 3)
+    chunked = trajs.at(times)
+    for one, other in zip(whole, chunked):
+        np.testing.assert_allclose(one, other, rtol=1e-12, atol=1e-15)
