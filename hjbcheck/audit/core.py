@@ -630,37 +630,62 @@ def _model_section(task, ref, pol, mod, true_next, seed) -> ModelSection | Skipp
         return Skipped("no models given")
     by_dist = {}
     rng = np.random.default_rng(seed + 1)
+    eye = np.eye(task.state_dim)[None]
+    checked = ("dynamics model", "dynamics model's Jacobian", "reward model",
+               "reward model's gradient", "dynamics model rate")
+    errors = ("dynamics", "next_state", "rate", "jacobian", "reward", "reward_grad")
+
+    def per_chunk(X, U, dt):
+        """The squared norms of rel_l2 (they add over chunks) and each checked output's
+        non-finite rows (NaN or inf per row, 0 where finite) of a chunk of states."""
+        xn, Jt = true_next.value_and_jacobian(X, U, dt)
+        xn = xn.reshape(X.shape)
+        xn_l, Jl = mod.next_state.value_and_jacobian(X, U, dt)
+        xn_l = xn_l.reshape(X.shape)
+        r = np.asarray(task.reward(X, U), dtype=float)
+        r_l, r_x_l = mod.reward.value_and_jacobian(X, U)
+        r_l, r_x_l = r_l.reshape(-1), r_x_l.reshape(X.shape)
+        r_x = np.asarray(task.jacobians(X, U)["r_x"], dtype=float).reshape(X.shape)
+        f = np.asarray(task.dynamics(X, U), dtype=float)
+        f_l = mod.rate(X, U, np.zeros(X.shape[0])).reshape(X.shape)
+        out = {f"bad.{label}": _non_finite_rows(values)
+               for label, values in zip(checked, (xn_l, Jl, r_l, r_x_l, f_l))}
+        pairs = ((xn_l - X, xn - X), (xn_l, xn), (f_l, f), (Jl - eye, Jt - eye), (r_l, r),
+                 (r_x_l, r_x))
+        for key, (pred, true) in zip(errors, pairs):
+            out[f"sq.{key}"] = metrics.squared_norms(pred, true)[None]
+        return out
+
     for name, truth in ref.distributions.items():
         X = truth.states[truth.valid]
         dt = rng.uniform(task.dt_range[0], task.dt_range[1], size=X.shape[0])
         U = truth.control[truth.valid] if pol is None else pol(X, dt)
-        xn, Jt = true_next.value_and_jacobian(X, U, dt)
-        xn_l, Jl = mod.next_state.value_and_jacobian(X, U, dt)
-        eye = np.eye(task.state_dim)[None]
-        r = np.asarray(task.reward(X, U), dtype=float)
-        r_l, r_x_l = mod.reward.value_and_jacobian(X, U)
-        r_l, r_x_l = r_l.reshape(-1), r_x_l.reshape(X.shape)
-        r_x = np.asarray(_jacobians(task, X, U)["r_x"], dtype=float).reshape(X.shape)
-        f = np.asarray(task.dynamics(X, U), dtype=float)
-        f_l = mod.rate(X, U, np.zeros(X.shape[0])).reshape(X.shape)
-        for label, values in (("dynamics model", xn_l), ("dynamics model's Jacobian", Jl),
-                              ("reward model", r_l), ("reward model's gradient", r_x_l),
-                              ("dynamics model rate", f_l)):
-            require_finite(values, label, f"{name} states", X)
-        fin = metrics.finite_or_none
+        parts = _in_chunks(per_chunk, (X, U, dt))
+        for label in checked:
+            require_finite(parts[f"bad.{label}"], label, f"{name} states", X)
+        rel = {k: metrics.finite_or_none(metrics.rel_l2_from(parts[f"sq.{k}"].sum(axis=0)))
+               for k in errors}
         by_dist[name] = ModelMetrics(
-            dynamics_rel_l2=fin(metrics.rel_l2(xn_l - X, xn.reshape(X.shape) - X)),
-            next_state_rel_l2=fin(metrics.rel_l2(xn_l, xn)),
-            rate_rel_l2=fin(metrics.rel_l2(f_l, f)),
-            jacobian_rel_l2=fin(metrics.rel_l2(Jl - eye, Jt - eye)),
-            reward_rel_l2=fin(metrics.rel_l2(r_l, r)),
-            reward_grad_rel_l2=fin(metrics.rel_l2(r_x_l, r_x)),
+            dynamics_rel_l2=rel["dynamics"],
+            next_state_rel_l2=rel["next_state"],
+            rate_rel_l2=rel["rate"],
+            jacobian_rel_l2=rel["jacobian"],
+            reward_rel_l2=rel["reward"],
+            reward_grad_rel_l2=rel["reward_grad"],
             **_how(name, X.shape[0], seed,
                    "policy actions (u* without a policy), dt ~ U(task.dt_range)"),
             excluded=len(truth) - X.shape[0],
         )
     return ModelSection(by_distribution=by_dist, primary=PRIMARY,
                         differentiation=mod.differentiation)
+
+
+def _non_finite_rows(values) -> np.ndarray:
+    """Per row: NaN where a number of the row is NaN, inf where one is infinite, else 0 (what
+    require_finite reads, for a check after the chunks)."""
+    rows = np.asarray(values, dtype=float).reshape(np.shape(values)[0], -1)
+    return np.where(np.isnan(rows).any(axis=1), np.nan,
+                    np.where(np.isfinite(rows).all(axis=1), 0.0, np.inf))
 
 
 def _contraction_states(ref, pol, dt_policy):
@@ -680,20 +705,29 @@ def _contraction_section(task, ref, pol, mod, true_next, cfg: AuditSettings
                          ) -> ContractionSection:
     grid = cfg.dt_grid
     X, U = _contraction_states(ref, pol, cfg.policy_dt)
-    jac = _jacobians(task, X, U)
-    f_x = jac["f_x"]
-    L_f = float(np.max(np.linalg.norm(f_x, ord=2, axis=(1, 2))))
-    mu = vgi.log_norm(f_x)
-    holds = bool(task.rho > mu.max())
     eye = np.eye(task.state_dim)[None]
-    true_mod, first_mod, learned_mod = [], [], []
-    for dt in grid:
-        true_mod.append(vgi.contraction_modulus(_true_jacobians(true_next, X, U, dt),
-                                                task.rho, dt))
-        first_mod.append(vgi.contraction_modulus(eye + dt * f_x, task.rho, dt))
-        if mod is not None:
-            Jl = mod.next_state.value_and_jacobian(X, U, np.full(X.shape[0], dt))[1]
-            learned_mod.append(vgi.contraction_modulus(Jl, task.rho, dt))
+
+    def per_state(Xc, Uc):
+        """||f_x||_2, mu_2(f_x) and the moduli per dt of a chunk: (M,) numbers only, so that no
+        (M, n, n) Jacobian of all states is ever held."""
+        f_x = task.jacobians(Xc, Uc)["f_x"]
+        out = {"L_f": np.linalg.norm(f_x, ord=2, axis=(1, 2)), "mu": vgi.log_norm(f_x)}
+        for k, dt in enumerate(grid):
+            out[f"true.{k}"] = vgi.contraction_modulus(
+                _true_jacobians(true_next, Xc, Uc, dt), task.rho, dt)
+            out[f"first.{k}"] = vgi.contraction_modulus(eye + dt * f_x, task.rho, dt)
+            if mod is not None:
+                Jl = mod.next_state.value_and_jacobian(Xc, Uc, np.full(Xc.shape[0], dt))[1]
+                out[f"learned.{k}"] = vgi.contraction_modulus(Jl, task.rho, dt)
+        return out
+
+    rows = _in_chunks(per_state, (X, U))
+    L_f = float(np.max(rows["L_f"]))
+    mu = rows["mu"]
+    holds = bool(task.rho > mu.max())
+    true_mod = [rows[f"true.{k}"] for k in range(len(grid))]
+    first_mod = [rows[f"first.{k}"] for k in range(len(grid))]
+    learned_mod = [rows[f"learned.{k}"] for k in range(len(grid))] if mod is not None else []
     learned: ModulusCurve | Skipped = (_curve(grid, learned_mod, "learned next_state")
                                        if mod is not None else Skipped("no models given"))
     in_range = [i for i, dt in enumerate(grid) if task.dt_range[0] <= dt <= task.dt_range[1]]

@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["finite_or_none", "gradient_errors", "policy_errors", "rel_l2", "value_errors"]
+__all__ = ["finite_or_none", "gradient_errors", "policy_errors", "rel_l2", "rel_l2_from",
+           "squared_norms", "value_errors"]
 
 
 def finite_or_none(x) -> float | None:
@@ -24,6 +25,21 @@ def rel_l2(pred: np.ndarray, true: np.ndarray) -> float:
     """||pred - true||_F / ||true||_F (inf when true is 0 and pred is not, 0 when both are)."""
     err = float(np.linalg.norm(np.asarray(pred) - np.asarray(true)))
     scale = float(np.linalg.norm(true))
+    if scale == 0.0:
+        return 0.0 if err == 0.0 else float("inf")
+    return err / scale
+
+
+def squared_norms(pred: np.ndarray, true: np.ndarray) -> np.ndarray:
+    """[||pred - true||_F^2, ||true||_F^2]: the parts of rel_l2, which add over row chunks."""
+    diff = np.asarray(pred, dtype=float) - np.asarray(true, dtype=float)
+    true = np.asarray(true, dtype=float)
+    return np.array([np.sum(diff * diff), np.sum(true * true)])
+
+
+def rel_l2_from(squared: np.ndarray) -> float:
+    """rel_l2 from the summed squared_norms of its chunks (the same cases at 0)."""
+    err, scale = float(np.sqrt(squared[0])), float(np.sqrt(squared[1]))
     if scale == 0.0:
         return 0.0 if err == 0.0 else float("inf")
     return err / scale
