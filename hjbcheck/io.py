@@ -10,6 +10,7 @@ import contextlib
 import io
 import json
 import os
+import re
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -99,12 +100,32 @@ def check_writable(path, kind: str = "file", option: str = "--out") -> Path:
     return path
 
 
+# atomic_path's temporaries: mkstemp's 8 random characters between ".NAME." and ".tmp".
+_TEMPORARY = r"\.{name}\.[a-z0-9_]{{8}}\.tmp"
+
+
+def temporaries(path) -> list[Path]:
+    """The temporary files of atomic writes of `path` (.NAME.XXXXXXXX.tmp beside it): a write
+    killed before its rename leaves one behind."""
+    path = Path(path)
+    pattern = re.compile(_TEMPORARY.format(name=re.escape(path.name)))
+    try:
+        names = os.listdir(path.parent)
+    except OSError:
+        return []
+    return sorted(path.parent / n for n in names if pattern.fullmatch(n))
+
+
 @contextlib.contextmanager
-def exclusive_lock(lock: Path, busy: str) -> Iterator[None]:
+def exclusive_lock(lock: Path, busy: str, guards=()) -> Iterator[None]:
     """Hold an advisory lock on the file `lock` (created, and removed on the way out), or raise
     UserError(busy) at once when another process holds it. The kernel releases the lock when
     the process ends, however it ends; a file left by a killed process is free and taken over.
-    Not POSIX: no lock."""
+    Not POSIX: no lock.
+
+    `guards` are the files that only the lock's holder writes. Once the lock is held, the
+    temporaries of their atomic writes (`temporaries`) are a killed holder's and are removed:
+    no writer of them can still be running, and this holder has not written yet."""
     try:
         import fcntl
     except ImportError:
@@ -125,6 +146,9 @@ def exclusive_lock(lock: Path, busy: str) -> Iterator[None]:
             pass
         fh.close()
     try:
+        for path in guards:
+            for tmp in temporaries(path):
+                tmp.unlink(missing_ok=True)
         yield
     finally:
         lock.unlink(missing_ok=True)

@@ -802,7 +802,8 @@ def _exclusive(out: Path):
     with its own view of them."""
     lock = out / ".study.lock"
     return hio.exclusive_lock(lock, f"another hjbcheck study is running in {out} (it holds "
-                                    f"{lock}); wait for it to end or choose another --out")
+                                    f"{lock}); wait for it to end or choose another --out",
+                              guards=[out / f"results.{ext}" for ext in ("csv", "json", "md")])
 
 
 def _run_study(study: Study, out: Path, executor, jobs: list[Job], budget: str,

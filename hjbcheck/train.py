@@ -520,7 +520,8 @@ def _exclusive(out: Path):
     and curves with this one's."""
     lock = out.with_name(f".{out.name}.lock")
     return hio.exclusive_lock(lock, f"another process is training into {out} (it holds {lock}); "
-                                    "wait for it to end or choose another --out")
+                                    "wait for it to end or choose another --out",
+                              guards=(out, curves_path(out)))  # a killed run's temporaries
 
 
 class _Trainer:
