@@ -883,7 +883,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    from hjbcheck.sweep import make_executor
+    from hjbcheck.sweep import check_executor_options, make_executor
 
     study = load_study(args.study)
     seeds = parse_seeds(args.seeds) if args.seeds is not None else None
@@ -899,12 +899,15 @@ def run(args) -> int:
                 state = f"refused: {exc}"
             print(f"{job.variant}\tseed {job.seed}\t{job.algo}\t{job.steps} steps\t{state}")
         return 0
-    executor = make_executor(args.executor, workers=args.workers, scheduler=args.scheduler)
-    try:
-        records = run_study(study, out, executor, jobs, budget=args.budget,
-                            progress=not args.quiet)
-    finally:
-        executor.close()
+    # The directory's lock before the executor: a second study refuses before it starts a
+    # cluster (seconds for Dask) or connects to one.
+    check_executor_options(args.executor, workers=args.workers, scheduler=args.scheduler)
+    with _exclusive(out):
+        executor = make_executor(args.executor, workers=args.workers, scheduler=args.scheduler)
+        try:
+            records = _run_study(study, out, executor, jobs, args.budget, not args.quiet)
+        finally:
+            executor.close()
     failed = [r for r in records if r["status"] == "failed"]
     print(f"wrote {out / 'results.md'}, results.csv and results.json: {len(records)} runs, "
           f"{len(records) - len(failed)} ok, {len(failed)} failed")

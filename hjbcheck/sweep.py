@@ -32,7 +32,8 @@ from typing import Any, Protocol, TypeVar
 
 from hjbcheck.errors import UserError
 
-__all__ = ["EXECUTORS", "DaskExecutor", "Executor", "LocalExecutor", "make_executor"]
+__all__ = ["EXECUTORS", "DaskExecutor", "Executor", "LocalExecutor", "check_executor_options",
+           "make_executor"]
 
 T = TypeVar("T")
 
@@ -191,13 +192,21 @@ class DaskExecutor:
 EXECUTORS = ("local", "dask")
 
 
+def check_executor_options(name: str = "local", workers: int | None = None,
+                           scheduler: str | None = None) -> None:
+    """UserError for options that no executor takes, before anything is started."""
+    if name not in EXECUTORS:
+        raise UserError(f"unknown executor {name!r}; use one of {', '.join(EXECUTORS)}")
+    if name == "local" and scheduler is not None:
+        raise UserError("--scheduler needs --executor dask")
+    if workers is not None:
+        _default_workers(workers)
+
+
 def make_executor(name: str = "local", workers: int | None = None,
                   scheduler: str | None = None) -> Executor:
     """The executor named on the command line (``--executor``, ``--workers``, ``--scheduler``)."""
-    if name not in EXECUTORS:
-        raise UserError(f"unknown executor {name!r}; use one of {', '.join(EXECUTORS)}")
+    check_executor_options(name, workers, scheduler)
     if name == "local":
-        if scheduler is not None:
-            raise UserError("--scheduler needs --executor dask")
         return LocalExecutor(workers)
     return DaskExecutor(scheduler, workers)
