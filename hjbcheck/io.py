@@ -105,15 +105,17 @@ _TEMPORARY = r"\.{name}\.[a-z0-9_]{{8}}\.tmp"
 
 
 def temporaries(path) -> list[Path]:
-    """The temporary files of atomic writes of `path` (.NAME.XXXXXXXX.tmp beside it): a write
-    killed before its rename leaves one behind."""
+    """The temporary files of atomic writes of `path` (.NAME.XXXXXXXX.tmp beside it), or of
+    every file in `path` where it is a directory: a write killed before its rename leaves one
+    behind."""
     path = Path(path)
-    pattern = re.compile(_TEMPORARY.format(name=re.escape(path.name)))
+    folder, name = (path, ".+") if path.is_dir() else (path.parent, re.escape(path.name))
+    pattern = re.compile(_TEMPORARY.format(name=name))
     try:
-        names = os.listdir(path.parent)
+        names = os.listdir(folder)
     except OSError:
         return []
-    return sorted(path.parent / n for n in names if pattern.fullmatch(n))
+    return sorted(folder / n for n in names if pattern.fullmatch(n))
 
 
 @contextlib.contextmanager
@@ -123,9 +125,9 @@ def exclusive_lock(lock: Path, busy: str, guards=()) -> Iterator[None]:
     the process ends, however it ends; a file left by a killed process is free and taken over.
     Not POSIX: no lock.
 
-    `guards` are the files that only the lock's holder writes. Once the lock is held, the
-    temporaries of their atomic writes (`temporaries`) are a killed holder's and are removed:
-    no writer of them can still be running, and this holder has not written yet."""
+    `guards` are the files (or directories) that only the lock's holder writes. Once the lock
+    is held, the temporaries of their atomic writes (`temporaries`) are a killed holder's and
+    are removed: no writer of them can still be running, and this holder has not written yet."""
     try:
         import fcntl
     except ImportError:

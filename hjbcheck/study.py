@@ -566,7 +566,12 @@ def _train_and_audit(job: Job, state: str) -> None:
         states=job.audit["states"], seed=job.audit["seed"], thresholds=job.audit["thresholds"],
         dt_grid=job.audit["dt_grid"], slice_resolution=job.audit["slice_resolution"],
         source=f"{job.run} ({run.algo_name}, seed {run.seed}, {run.steps} steps)")
-    result.write(job.audit_dir)
+    # Under a lock on the audit directory, whose next holder removes what a killed write left.
+    audit_dir = Path(job.audit_dir)
+    lock = audit_dir.with_name(f".{audit_dir.name}.lock")
+    with hio.exclusive_lock(lock, f"another process is writing the audit {audit_dir} (it holds "
+                                  f"{lock})", guards=[audit_dir]):
+        result.write(audit_dir)
 
 
 def execute(job: Job) -> dict:
@@ -803,7 +808,7 @@ def _exclusive(out: Path):
     lock = out / ".study.lock"
     return hio.exclusive_lock(lock, f"another hjbcheck study is running in {out} (it holds "
                                     f"{lock}); wait for it to end or choose another --out",
-                              guards=[out / f"results.{ext}" for ext in ("csv", "json", "md")])
+                              guards=[out])  # the results files, which only it writes
 
 
 def _run_study(study: Study, out: Path, executor, jobs: list[Job], budget: str,

@@ -115,3 +115,13 @@ def test_a_study_removes_the_killed_results_temporaries(tmp_path):
     # the lock is the study's: a second holder is refused
     with pytest.raises(UserError), hstudy._exclusive(out), hstudy._exclusive(out):
         pass
+
+
+def test_a_guarded_directory_covers_every_file_in_it(tmp_path):
+    audit_dir = tmp_path / "run-audit"
+    inside = [audit_dir / "audit.json", audit_dir / "residual_map.png"]
+    left = _killed_write(*inside, tmp_path / "run.pt")
+    assert hio.temporaries(audit_dir) == sorted(left[:2])
+    with hio.exclusive_lock(tmp_path / ".run-audit.lock", "busy", guards=[audit_dir]):
+        assert hio.temporaries(audit_dir) == []
+        assert hio.temporaries(tmp_path / "run.pt") == [left[2]]
