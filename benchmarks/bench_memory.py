@@ -91,7 +91,7 @@ def main(argv=None) -> int:
               f"the shared 2-core machine (load average {load:.1f} at the start): `hjbcheck "
               "groundtruth oscillator --states N --dist box --task-set u_max=none` and `hjbcheck "
               "audit RUN --states N --no-cache` (N states per distribution) of a 60-step VIP run "
-              "on that task. About 330 MB of an audit's peak is the imported libraries (torch, "
+              "on that task. About 285 MB of an audit's peak is the imported libraries (torch, "
               "CasADi, scipy, matplotlib)."), "", header, rule]
     for name, n, peak in rows:
         mb, wall = peak["this"]

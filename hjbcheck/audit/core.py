@@ -93,8 +93,8 @@ class _Timer:
 
 
 def _in_chunks(fn, args):
-    """fn(*args) evaluated CHUNK_STATES rows at a time, the outputs (arrays, or tuples of
-    arrays) concatenated along the rows."""
+    """fn(*args) evaluated CHUNK_STATES rows at a time, the outputs (arrays, or tuples or dicts
+    of arrays) concatenated along the rows."""
     count = np.shape(args[0])[0]
     if count <= CHUNK_STATES:
         return fn(*args)
