@@ -19,8 +19,7 @@ import torch
 
 from analytic import lqr
 from hjbcheck import audit_critic, tasks
-from hjbcheck.audit import core, trajectories
-from hjbcheck.audit.report import report_markdown
+from hjbcheck.audit import core, report, trajectories
 from hjbcheck.audit.sections import Skipped, read_audit
 from hjbcheck.audit.trajectories import optimal_trajectories
 from hjbcheck.config import RunConfig, TrainConfig
@@ -129,10 +128,13 @@ def test_metric_counts_are_of_the_valid_states(tmp_path):
         "excluded"]  # the primary distribution's copy at the section's top level
     # the written file reads back to the same document
     assert read_audit(tmp_path / "audit.json").to_json() == audit
-    report = (tmp_path / "report.md").read_text()
-    traj = coverage["trajectory"]
-    if traj["n_states"] > sum(traj["valid_by_method"].values()):
-        assert "excluded from every metric" in report
+    # report.md's ground-truth lines (on the primary distribution; here the box's, which has
+    # invalid states)
+    line = report._methods(read_audit(tmp_path / "audit.json").ground_truth.by_distribution["box"])
+    excluded = box["n_states"] - valid
+    assert line.endswith(f"; {excluded} excluded from every metric)"), line
+    assert "(valid: " + ", ".join(f"{k} {n}" for k, n in box["valid_by_method"].items()) in line
+    assert "per state on the trajectory distribution: " in (tmp_path / "report.md").read_text()
 
 
 @pytest.mark.parametrize("name", ["audit_v1_full.json", "audit_v1_critic_only.json"])
@@ -141,7 +143,7 @@ def test_files_without_the_valid_counts_still_read(name):
     coverage = audit.ground_truth.by_distribution["trajectory"]
     assert isinstance(coverage.valid_by_method, Skipped)
     assert audit.value.by_distribution["trajectory"].excluded is None
-    text = report_markdown(audit)
+    text = report.report_markdown(audit)
     assert "per state on the trajectory distribution: " in text
     assert "excluded" not in text
     # written again: no key the file did not have
