@@ -63,6 +63,7 @@ __all__ = [
 ]
 
 METHODS = ("auto", "lqr", "trajopt", "closed_form")
+TRAJOPT_CHUNK = 1024  # states per trajectory-optimisation call (memory bounded by a chunk)
 SCHEMA = "hjbcheck.groundtruth/1"
 _ARRAYS = ("states", "value", "grad", "control", "method", "valid", "status")
 
@@ -479,14 +480,21 @@ def _trajopt(problem, X, rows: _Rows, where, options, processes, info: dict):
     if where.size == 0:
         return
     check_problem(problem, casadi=True)
-    res = trajopt.solve(problem, X[where], processes=processes, **options)
-    status = np.array([f"trajopt: {s}" for s in res.status], dtype=object)
-    rows.put(where, "trajopt", res.ok, status, res.value, res.grad, res.control)
-    factors, counts = np.unique(np.round(res.horizons / res.horizon).astype(int),
-                                return_counts=True)
+    # TRAJOPT_CHUNK states per solve: trajopt.solve holds every state's optimal trajectory and
+    # multipliers until it returns, of which only V, grad V and u* at x0 are kept here. Each
+    # chunk starts its own warm-start chain, so the numbers agree to IPOPT's tolerance.
+    factors, iterations = [], 0
+    for lo in range(0, where.size, TRAJOPT_CHUNK):
+        part = where[lo:lo + TRAJOPT_CHUNK]
+        res = trajopt.solve(problem, X[part], processes=processes, **options)
+        status = np.array([f"trajopt: {s}" for s in res.status], dtype=object)
+        rows.put(part, "trajopt", res.ok, status, res.value, res.grad, res.control)
+        factors.append(np.round(res.horizons / res.horizon).astype(int))
+        iterations = max(iterations, int(np.max(res.iterations)))
+    names, counts = np.unique(np.concatenate(factors), return_counts=True)
     info["trajopt"] = {"horizon": res.horizon, "intervals": res.intervals, "degree": res.degree,
-                       "iterations_max": int(np.max(res.iterations)),
-                       "horizon_factors": {str(f): int(c) for f, c in zip(factors, counts)}}
+                       "iterations_max": iterations,
+                       "horizon_factors": {str(f): int(c) for f, c in zip(names, counts)}}
 
 
 def compute(

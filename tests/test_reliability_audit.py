@@ -18,7 +18,7 @@ import pytest
 import torch
 
 from analytic import lqr
-from hjbcheck import audit_critic, tasks
+from hjbcheck import audit_critic, groundtruth, tasks
 from hjbcheck.audit import core, report, trajectories
 from hjbcheck.audit.sections import Skipped, read_audit
 from hjbcheck.audit.trajectories import optimal_trajectories
@@ -162,3 +162,20 @@ def test_optimal_trajectories_in_chunks_give_the_same_states(monkeypatch):
     chunked = trajs.at(times)
     for one, other in zip(whole, chunked):
         np.testing.assert_allclose(one, other, rtol=1e-12, atol=1e-15)
+
+
+def test_trajectory_optimisation_in_chunks_gives_the_same_ground_truth(monkeypatch):
+    """Chunks of 2 states (each its own warm-start chain) against one solve of all: the same
+    validity and status, the numbers to far below the audit's thresholds (IPOPT tol 1e-10)."""
+    task = Oscillator()  # u_max = 1: trajectory optimisation where the bound is active
+    X = task.sample_box(np.random.default_rng(3), 5)
+    whole = groundtruth.compute(task, X, method="trajopt")
+    monkeypatch.setattr(groundtruth, "TRAJOPT_CHUNK", 2)
+    chunked = groundtruth.compute(task, X, method="trajopt")
+    assert whole.valid.any()
+    np.testing.assert_array_equal(whole.valid, chunked.valid)
+    np.testing.assert_array_equal(whole.status, chunked.status)
+    for name in ("value", "grad", "control"):
+        np.testing.assert_allclose(getattr(chunked, name), getattr(whole, name), rtol=1e-6,
+                                   atol=1e-8, err_msg=name)
+    assert chunked.info["trajopt"]["horizon_factors"] == whole.info["trajopt"]["horizon_factors"]
