@@ -566,7 +566,12 @@ def _train_and_audit(job: Job, state: str) -> None:
         states=job.audit["states"], seed=job.audit["seed"], thresholds=job.audit["thresholds"],
         dt_grid=job.audit["dt_grid"], slice_resolution=job.audit["slice_resolution"],
         source=f"{job.run} ({run.algo_name}, seed {run.seed}, {run.steps} steps)")
-    result.write(job.audit_dir)
+    # Under a lock on the audit directory, whose next holder removes what a killed write left.
+    audit_dir = Path(job.audit_dir)
+    lock = audit_dir.with_name(f".{audit_dir.name}.lock")
+    with hio.exclusive_lock(lock, f"another process is writing the audit {audit_dir} (it holds "
+                                  f"{lock})", guards=[audit_dir]):
+        result.write(audit_dir)
 
 
 def execute(job: Job) -> dict:
@@ -802,7 +807,8 @@ def _exclusive(out: Path):
     with its own view of them."""
     lock = out / ".study.lock"
     return hio.exclusive_lock(lock, f"another hjbcheck study is running in {out} (it holds "
-                                    f"{lock}); wait for it to end or choose another --out")
+                                    f"{lock}); wait for it to end or choose another --out",
+                              guards=[out])  # the results files, which only it writes
 
 
 def _run_study(study: Study, out: Path, executor, jobs: list[Job], budget: str,
@@ -882,7 +888,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    from hjbcheck.sweep import make_executor
+    from hjbcheck.sweep import check_executor_options, make_executor
 
     study = load_study(args.study)
     seeds = parse_seeds(args.seeds) if args.seeds is not None else None
@@ -898,12 +904,15 @@ def run(args) -> int:
                 state = f"refused: {exc}"
             print(f"{job.variant}\tseed {job.seed}\t{job.algo}\t{job.steps} steps\t{state}")
         return 0
-    executor = make_executor(args.executor, workers=args.workers, scheduler=args.scheduler)
-    try:
-        records = run_study(study, out, executor, jobs, budget=args.budget,
-                            progress=not args.quiet)
-    finally:
-        executor.close()
+    # The directory's lock before the executor: a second study refuses before it starts a
+    # cluster (seconds for Dask) or connects to one.
+    check_executor_options(args.executor, workers=args.workers, scheduler=args.scheduler)
+    with _exclusive(out):
+        executor = make_executor(args.executor, workers=args.workers, scheduler=args.scheduler)
+        try:
+            records = _run_study(study, out, executor, jobs, args.budget, not args.quiet)
+        finally:
+            executor.close()
     failed = [r for r in records if r["status"] == "failed"]
     print(f"wrote {out / 'results.md'}, results.csv and results.json: {len(records)} runs, "
           f"{len(records) - len(failed)} ok, {len(failed)} failed")
