@@ -23,6 +23,7 @@ COMMANDS = {
     "groundtruth": ("hjbcheck.groundtruth", "write ground truth (value, gradient, control) for states of a task"),
     "audit": ("hjbcheck.audit.command", "audit a run against ground truth: audit.json, report.md, figures"),
     "study": ("hjbcheck.study", "train and audit every run of a study file; results per variant"),
+    "figures": ("hjbcheck.figures_command", "draw the figures of runs, audits and studies (PNG, PDF)"),
 }
 
 

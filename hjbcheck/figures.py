@@ -2,13 +2,16 @@
 
 Each function takes plain arrays and returns a matplotlib Figure built on the Agg canvas
 (matplotlib.figure.Figure, no pyplot and no global backend change, so it is safe in servers,
-tests and notebooks alike); `save_png` writes one atomically. The audit report and the paper's
-figure scripts (paper_figs/) share these functions.
+tests and notebooks alike); `save_png` writes one atomically, `render` gives its PNG and PDF
+bytes. The audit report, `hjbcheck figures` (hjbcheck.paper_figures, hjbcheck.study_figures)
+and the paper's figure scripts (paper_figs/) share these functions, and one colour per method
+(`method_colours`).
 """
 
 from __future__ import annotations
 
 import io
+import zlib
 from typing import Any
 
 import numpy as np
@@ -19,14 +22,55 @@ from matplotlib.figure import Figure
 from hjbcheck import io as hio
 
 __all__ = [
+    "ALGORITHM_COLOURS",
+    "FORMATS",
+    "TRUTH_COLOUR",
     "contraction_figure",
     "dt_sweep_figure",
     "error_map_figure",
+    "method_colours",
     "new_figure",
+    "render",
     "residual_map_figure",
     "save_png",
     "slice_map",
 ]
+
+
+# One colour per registered algorithm (hjbcheck.run.ALGORITHMS), in every figure.
+ALGORITHM_COLOURS = {"vip": "#1f77b4", "vip-novgi": "#ff7f0e", "maddpg": "#d62728",
+                     "dpi": "#9467bd", "ipi": "#8c564b", "hjbppo": "#e377c2", "ctmbrl": "#bcbd22"}
+TRUTH_COLOUR = "k"  # ground truth and the optimum
+# Labels that share their algorithm with another label in a figure (variants of one method)
+# take one of these, none of them an algorithm's colour.
+VARIANT_COLOURS = ("#2ca02c", "#17becf", "#393b79", "#e6550d", "#31a354", "#843c39",
+                   "#3182bd", "#d6616b", "#637939", "#7b4173", "#e7ba52", "#00a087")
+FORMATS = ("png", "pdf")
+
+
+def method_colours(methods: dict) -> dict:
+    """{label: colour} for {label: algorithm name or None}: one mapping for every figure.
+
+    A label whose algorithm no other label has gets the algorithm's colour (vip is always the
+    same blue). The others (variants of one algorithm, unknown algorithms) get a colour of
+    VARIANT_COLOURS picked by a hash of the label, the next free one on a collision, taken in
+    sorted label order: a label has the same colour in every figure drawn for the same labels.
+    """
+    algos = list(methods.values())
+    out: dict = {}
+    for label, algo in methods.items():
+        if algo in ALGORITHM_COLOURS and algos.count(algo) == 1:
+            out[label] = ALGORITHM_COLOURS[algo]
+    taken = set(out.values())
+    for label in sorted(label for label in methods if label not in out):
+        start = zlib.crc32(label.encode("utf-8")) % len(VARIANT_COLOURS)
+        for k in range(len(VARIANT_COLOURS)):
+            colour = VARIANT_COLOURS[(start + k) % len(VARIANT_COLOURS)]
+            if colour not in taken:
+                break
+        out[label] = colour  # more labels than colours: repeats the last tried
+        taken.add(colour)
+    return {label: out[label] for label in methods}
 
 
 def new_figure(width: float = 6.4, height: float = 4.8) -> Figure:
@@ -38,9 +82,18 @@ def new_figure(width: float = 6.4, height: float = 4.8) -> Figure:
 
 def save_png(fig: Figure, path, dpi: int = 120) -> None:
     """Write the figure as PNG, atomically."""
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=dpi)
-    hio.write_bytes(path, buf.getvalue())
+    hio.write_bytes(path, render(fig, ("png",), dpi)["png"])
+
+
+def render(fig: Figure, formats=FORMATS, dpi: int = 120) -> dict:
+    """{format: the figure's bytes} for each of `formats` (rendered in memory, so that a
+    command can draw every figure before it writes any)."""
+    out = {}
+    for fmt in formats:
+        buf = io.BytesIO()
+        fig.savefig(buf, format=fmt, dpi=dpi)
+        out[fmt] = buf.getvalue()
+    return out
 
 
 def _mark_region(ax, points) -> None:
@@ -187,7 +240,7 @@ def contraction_figure(dt_grid, curves: dict, bound=None, dt_range=None,
     if dt_range is not None:
         ax.axvspan(dt_range[0], dt_range[1], color="0.9", zorder=0, label="task dt range")
     ax.axhline(1.0, color="r", lw=0.8, label=r"$\Vert A\Vert_2 = 1$: contracts below")
-    ax.set_xlabel(r"decision interval $dt$")
+    ax.set_xlabel(r"decision interval $dt$ (s)")
     ax.set_ylabel(r"$\Vert A\Vert_2 = e^{-\rho\,dt}\,\Vert\partial x'/\partial x\Vert_2$")
     ax.set_title("VGI contraction modulus" + (f"\n{title}" if title else ""), fontsize=9)
     ax.legend(fontsize=7)
@@ -196,7 +249,7 @@ def contraction_figure(dt_grid, curves: dict, bound=None, dt_range=None,
 
 def dt_sweep_figure(dt_grid, returns: dict, optimal: float | None,
                     random_dt: dict | None = None, dt_range=None, reference: dict | None = None,
-                    title: str | None = None) -> Figure:
+                    title: str | None = None, colours: dict | None = None) -> Figure:
     """Mean return against dt for each policy, beside the optimal mean return.
 
     Parameters
@@ -215,21 +268,26 @@ def dt_sweep_figure(dt_grid, returns: dict, optimal: float | None,
         drawn dashed in grey.
     title : str, optional
         The run and task.
+    colours : dict, optional
+        {label: colour} (method_colours); default matplotlib's cycle.
     """
     fig = new_figure(6.4, 4.6)
     ax = fig.subplots()
     dt = np.asarray(dt_grid, dtype=float)
     for i, (label, values) in enumerate(returns.items()):
-        ax.plot(dt, _floats(values), "-o", color=f"C{i}", label=label)
+        colour = (colours or {}).get(label, f"C{i}")
+        # later curves thinner, so that coinciding ones (untrained actors) stay visible
+        ax.plot(dt, _floats(values), "-o", color=colour, lw=max(3.0 - 0.8 * i, 1.0),
+                ms=max(8 - 2 * i, 4), label=label)
         if random_dt and label in random_dt and dt_range is not None:
             ax.errorbar([np.mean(dt_range)], [_floats([random_dt[label]])[0]],
                         xerr=[[np.mean(dt_range) - dt_range[0]], [dt_range[1] - np.mean(dt_range)]],
-                        fmt="s", color=f"C{i}", capsize=3, label=f"{label}, random dt")
+                        fmt="s", color=colour, capsize=3, label=f"{label}, random dt")
     for k, (label, values) in enumerate((reference or {}).items()):
         ax.plot(dt, _floats(values), "--^", color=f"{0.35 + 0.2 * k:.2f}", ms=5, label=label)
     if optimal is not None:
-        ax.axhline(optimal, color="k", ls=":", label="optimal V*(x0) (continuous time)")
-    ax.set_xlabel("decision interval dt (held fixed in each rollout)")
+        ax.axhline(optimal, color=TRUTH_COLOUR, ls=":", label="optimal V*(x0) (continuous time)")
+    ax.set_xlabel("decision interval dt (s, held fixed in each rollout)")
     ax.set_ylabel("mean discounted return")
     ax.set_title("return against decision interval" + (f"\n{title}" if title else ""),
                  fontsize=9)

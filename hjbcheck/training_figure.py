@@ -20,8 +20,9 @@ def _positive(values) -> bool:
     return bool(finite.size) and bool(np.all(finite > 0))
 
 
-def curves_figure(curves: dict, title: str):
-    """The figure of `curves` ({column: [float]}, as in run.pt and run.csv)."""
+def curves_figure(curves: dict, title: str, colour: str = "C2"):
+    """The figure of `curves` ({column: [float]}, as in run.pt and run.csv); the return in
+    `colour` (the method's, hjbcheck.figures.method_colours, where runs are compared)."""
     step = np.asarray(curves["step"], dtype=float)
     losses = {k[len("loss/"):]: np.asarray(v, dtype=float) for k, v in curves.items()
               if k.startswith("loss/")}
@@ -46,12 +47,14 @@ def curves_figure(curves: dict, title: str):
         # An actor loss can be negative: logarithmic away from 0, linear near it.
         ax.set_yscale("symlog", linthresh=1e-3 * float(np.max(np.abs(finite))))
     ax.set_title("losses (mean per log interval)", fontsize=10)
+    ax.set_ylabel("loss")
     if losses:
         ax.legend(fontsize=7, ncol=2)
 
     ax = axes[1]
-    ax.plot(step, ret, marker=".", color="C2")
+    ax.plot(step, ret, marker=".", color=colour)
     ax.set_title("discounted return of finished episodes")
+    ax.set_ylabel("discounted return")
 
     if probe:
         ax = axes[2]
@@ -60,6 +63,7 @@ def curves_figure(curves: dict, title: str):
         if all(_positive(v) for v in probe.values()):
             ax.set_yscale("log")
         ax.set_title(f"LQR probe ({_probe_count(curves)} states)")
+        ax.set_ylabel("relative L2 error")
         ax.legend(fontsize=8)
     for ax in axes:
         ax.set_xlabel("environment step")

@@ -1,133 +1,61 @@
-"""What the paper's figure scripts share: loading runs, the d1-d2 slice, LQR ground truth, main().
+"""What the paper's figure scripts share: loading the runs their options name, main().
 
-The scripts regenerate the coupled-oscillator figures of the paper from run files. Figures are
-built on the Agg canvas by hjbcheck.figures and written atomically as PNG.
+The figures are hjbcheck.paper_figures' (the per-run figures of `hjbcheck figures`); each
+script names its runs by method (--vip, --novgi, --maddpg) and checks that every file is a run
+of that method, of one task. Figures are written atomically as PNG (the --out path) and PDF
+beside it.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
-import numpy as np
-import torch
-
-from analytic import lqr
-from analytic.problem import LinearQuadraticProblem, ProblemError
-from hjbcheck import groundtruth
-from hjbcheck.audit.sections import Audit, read_audit
+from analytic.problem import ProblemError
+from hjbcheck import figure_inputs, figures, paper_figures
+from hjbcheck.audit.sections import read_audit
 from hjbcheck.errors import UserError
-from hjbcheck.io import check_writable
+from hjbcheck.io import check_writable, write_bytes
 from hjbcheck.run import load_run
 
 
 def load_runs(paths: dict, device="cpu") -> dict:
-    """{label: Run} for {label: path}; every run must be of the same task."""
+    """{label: Run} for {label: path}: each a run of the algorithm its label names, one task."""
     runs = {label: load_run(path, device) for label, path in paths.items()}
-    first_label, first = next(iter(runs.items()))
     for label, run in runs.items():
-        if run.task.params() != first.task.params():
-            raise UserError(
-                f"{paths[label]} is a run of another task than {paths[first_label]}; a figure "
-                "compares critics of one task"
-            )
+        figure_inputs.check_label(label, run.algo_name, paths[label])
+    paper_figures.check_same_task({label: run.task.params() for label, run in runs.items()},
+                                  paths)
     return runs
 
 
-def load_audits(paths: dict) -> dict[str, Audit]:
-    """{label: Audit} read from {label: audit.json path}; every audit must be of the same task."""
+def load_audits(paths: dict) -> dict:
+    """{label: Audit} read from {label: audit.json path}, of one task."""
     audits = {label: read_audit(path) for label, path in paths.items()}
-    first_label, first = next(iter(audits.items()))
-    for label, audit in audits.items():
-        if audit.task.params != first.task.params:
-            raise UserError(f"{paths[label]} is an audit of another task than "
-                            f"{paths[first_label]}; a figure compares critics of one task")
+    paper_figures.audits_of_one_task(audits, paths)
     return audits
 
 
-def critic_on(run, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The run's learned V (M,) and grad V (M, n) at the states X (M, n), as numpy float64."""
-    X = np.asarray(X, dtype=float)
-    with torch.no_grad():
-        value = run.algo.value(X)
-    grad = run.algo.value_grad(X)
-    return _numpy(value), _numpy(grad)
+def check_audit_labels(audits: dict, paths: dict) -> None:
+    """UserError unless each audit ({label: Audit}) audits a run of the algorithm its label
+    names (where its critic's source names one)."""
+    for label, audit in audits.items():
+        figure_inputs.check_label(label, figure_inputs.audit_algorithm(audit), paths[label])
 
 
-def policy_on(run):
-    """The run's deterministic policy as act(x (M, n), dt (M,)) -> u (M, m), numpy float64."""
-
-    def act(x, dt):
-        with torch.no_grad():
-            return _numpy(run.algo.policy(np.asarray(x, dtype=float), np.asarray(dt, dtype=float)))
-
-    return act
+def colours(runs: dict) -> dict:
+    """The figures' colour per label ({label: Run or Audit}), by the runs' algorithms."""
+    return figures.method_colours({label: figure_inputs.claimed_algorithm(label)
+                                   for label in runs})
 
 
-def _numpy(t) -> np.ndarray:
-    return t.detach().cpu().double().numpy()
-
-
-def slice_states(task, dims, resolution: int) -> tuple[np.ndarray, np.ndarray]:
-    """The 2-D slice: coordinates dims over the task's box, all others 0.
-
-    Returns axes (2, R) and the states (R * R, n), row ia * R + ib at (axes[0][ia], axes[1][ib])
-    (the layout of the audit's slice).
-    """
-    i, j = (int(d) for d in dims)
-    n = task.state_dim
-    if not (0 <= i < n and 0 <= j < n and i != j):
-        raise UserError(f"slice dims must be two different coordinates in 0..{n - 1}, got {dims}")
-    if resolution < 2:
-        raise UserError(f"the slice needs a resolution >= 2, got {resolution}")
-    axes = np.stack([np.linspace(task.box_low[i], task.box_high[i], resolution),
-                     np.linspace(task.box_low[j], task.box_high[j], resolution)])
-    a, b = np.meshgrid(axes[0], axes[1], indexing="ij")
-    X = np.zeros((resolution * resolution, n))
-    X[:, i], X[:, j] = a.ravel(), b.ravel()
-    return axes, X
-
-
-def lqr_truth(task, X: np.ndarray):
-    """LQR V* (M,), grad V* (M, n) and validity (M,) at X; NaN where the input bound is active.
-
-    LQR is the ground truth only where |K x(t)| stays within u_max along the optimal trajectory
-    (analytic.lqr.bound_validity); elsewhere the figure leaves the ground truth blank.
-    """
-    if not isinstance(task, LinearQuadraticProblem):
-        raise UserError(f"the paper's figures need a linear-quadratic task (LQR ground truth), "
-                        f"got {task.name!r}")
-    sol = lqr.solve_problem(task)
-    if task.u_max is None:
-        valid = np.ones(len(X), dtype=bool)
-    else:
-        valid = lqr.bound_validity(sol, X, task.u_max).valid
-    value = np.where(valid, sol.value(X), np.nan)
-    grad = np.where(valid[:, None], sol.grad(X), np.nan)
-    return value, grad, valid
-
-
-def slice_truth(task, X: np.ndarray, method: str, processes: int = 1):
-    """Ground truth V*, grad V*, validity at X: "lqr" (`lqr_truth`) or "auto" (full).
-
-    "auto" is hjbcheck.groundtruth.compute: LQR where the bound stays inactive, CasADi
-    trajectory optimisation where it is active; states whose solve failed stay NaN.
-    """
-    if method == "lqr":
-        return lqr_truth(task, X)
-    truth = groundtruth.compute(task, X, processes=processes)
-    valid = np.asarray(truth.valid, dtype=bool)
-    value = np.where(valid, truth.value, np.nan)
-    grad = np.where(valid[:, None], truth.grad, np.nan)
-    return value, grad, valid
-
-
-def rel_l2(estimate: np.ndarray, truth: np.ndarray, valid: np.ndarray) -> float:
-    """||estimate - truth|| / ||truth|| over the valid rows (NaN when none is valid)."""
-    if not np.any(valid):
-        return float("nan")
-    diff = np.asarray(estimate)[valid] - np.asarray(truth)[valid]
-    return float(np.linalg.norm(diff) / np.linalg.norm(np.asarray(truth)[valid]))
+def save(fig, out) -> None:
+    """The figure as PNG at `out` and as PDF beside it, each atomically."""
+    data = figures.render(fig)
+    write_bytes(out, data["png"])
+    write_bytes(Path(out).with_suffix(".pdf"), data["pdf"])
+    print(f"wrote {out} and {Path(out).with_suffix('.pdf')}")
 
 
 def parse_args(parser: argparse.ArgumentParser, argv=None) -> argparse.Namespace:
@@ -135,6 +63,8 @@ def parse_args(parser: argparse.ArgumentParser, argv=None) -> argparse.Namespace
     line and exit status 2 through run_main when it cannot be written)."""
     args = parser.parse_args(argv)
     check_writable(args.out)
+    if Path(args.out).suffix.lower() != ".png":
+        raise UserError(f"--out {args.out}: give a .png path (the PDF is written beside it)")
     return args
 
 

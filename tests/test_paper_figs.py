@@ -1,4 +1,5 @@
-"""paper_figs/: every script turns tiny runs into a non-empty PNG; bad input exits with status 2."""
+"""paper_figs/: every script turns tiny runs into a non-empty PNG (and a PDF); bad input and runs
+of another method than the option names exit with status 2."""
 
 import copy
 import importlib
@@ -13,6 +14,7 @@ import scipy.linalg
 import torch
 
 from analytic import lqr
+from hjbcheck import paper_figures
 from hjbcheck.config import RunConfig, TrainConfig
 from hjbcheck.run import get_algorithm
 from hjbcheck.tasks import Simulator, make
@@ -54,6 +56,7 @@ def tiny_config(algo):
 def assert_png(path):
     data = Path(path).read_bytes()
     assert data.startswith(PNG_SIGNATURE) and len(data) > 1000
+    assert Path(path).with_suffix(".pdf").read_bytes().startswith(b"%PDF")
 
 
 def test_value_contours(scripts, runs, tmp_path, capsys):
@@ -76,16 +79,17 @@ def test_value_contours_with_trajectory_optimisation_where_the_bound_is_active(s
     assert "over 25 valid slice states" in capsys.readouterr().out  # LQR alone: fewer
 
 
-def test_slice_is_the_d1_d2_frame_and_lqr_is_blank_where_the_bound_is_active(scripts):
-    common = scripts["_common"]
+def test_slice_is_the_d1_d2_frame_and_lqr_is_blank_where_the_bound_is_active():
     task = make("oscillator")
-    axes, X = common.slice_states(task, task.position_dims[:2], 5)
+    axes, X = paper_figures.slice_states(task, task.position_dims[:2], 5)
     assert task.position_dims[:2] == (0, 2)
     np.testing.assert_array_equal(X[:, [1, 3]], 0.0)
     np.testing.assert_array_equal(X[1 * 5 + 3, [0, 2]], [axes[0][1], axes[1][3]])
-    value, grad, valid = common.lqr_truth(task, X)
+    value, grad, _, valid = paper_figures.truth_at(task, X, "lqr")
     assert 0 < valid.mean() < 1  # u_max = 10 is active on part of [-1, 1]^2
     assert np.all(np.isnan(value[~valid])) and np.all(np.isfinite(grad[valid]))
+    sol = lqr.solve_problem(task)
+    np.testing.assert_allclose(value[valid], sol.value(X[valid]), rtol=1e-12)
 
 
 def test_gradient_surface(scripts, runs, tmp_path, capsys):
@@ -97,10 +101,11 @@ def test_gradient_surface(scripts, runs, tmp_path, capsys):
     assert "max |grad V - grad V*|" in capsys.readouterr().out
 
 
-def test_optimal_episode_follows_the_lqr_closed_loop(scripts):
+def test_optimal_trajectory_follows_the_lqr_closed_loop():
     task = make("oscillator")
-    X = scripts["fig_gradient_surface"].optimal_episode(task, seed=3, steps=5)
-    assert X.shape == (5, 4)
+    X, grad = paper_figures.optimal_trajectory(task, seed=3, steps=5, ground_truth="lqr")
+    assert X.shape == grad.shape == (5, 4)
+    np.testing.assert_allclose(grad, lqr.solve_problem(task).grad(X), rtol=1e-12)
     assert np.all((X[0, 0::2] >= 0.9) & (X[0, 0::2] <= 1.1)) and np.all(X[0, 1::2] == 0)
     # Each step holds u = -K x_k over the dt the seeded simulator draws: x_{k+1} = Phi x_k + Gamma u.
     sim = Simulator(task, seed=3)
@@ -122,9 +127,10 @@ def test_dt_sensitivity_from_runs(scripts, runs, tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "VIP: mean return dt 0.05:" in printed and "MADDPG: mean return" in printed
     # the LQR law under the same hold: near the optimum at a small dt, lower at a large one
-    sweep = scripts["fig_dt_sensitivity"].from_runs({"VIP": runs["vip"]}, [0.01, 0.3], 4, 0)
-    (law,) = sweep["reference"].values()
-    assert abs(law[0] - sweep["optimal"]) < 0.005 * abs(sweep["optimal"])
+    loaded = scripts["_common"].load_runs({"VIP": runs["vip"]})
+    sweep = paper_figures.dt_sweep_from_runs(loaded, [0.01, 0.3], 4, 0)
+    (law,) = sweep.reference.values()
+    assert abs(law[0] - sweep.optimal) < 0.005 * abs(sweep.optimal)
     assert law[1] < law[0]
 
 
@@ -146,10 +152,11 @@ def test_dt_sensitivity_from_audit_json(scripts, tmp_path):
             "--out", str(out)]
     assert scripts["_common"].run_main(scripts["fig_dt_sensitivity"].main, argv) == 0
     assert_png(out)
-    sweep = scripts["fig_dt_sensitivity"].from_audits({"a": tmp_path / "vip.json"})
-    assert sweep["returns"] == {"a": [-0.08, -0.09]} and sweep["optimal"] == -0.07
-    assert sweep["random_dt"] == {"a": -0.08} and sweep["dt_range"] == [0.01, 0.1]
-    assert sweep["reference"] is None  # a /1 file of main has no LQR law curve
+    paths = {"a": tmp_path / "vip.json"}
+    sweep = paper_figures.dt_sweep_from_audits(scripts["_common"].load_audits(paths), paths)
+    assert sweep.returns == {"a": [-0.08, -0.09]} and sweep.optimal == -0.07
+    assert sweep.random_dt == {"a": -0.08} and sweep.dt_range == (0.01, 0.1)
+    assert sweep.reference is None  # a /1 file of main has no LQR law curve
 
 
 def test_bad_input_is_one_line_and_exit_status_2(runs, tmp_path):
@@ -164,6 +171,16 @@ def test_bad_input_is_one_line_and_exit_status_2(runs, tmp_path):
     mixed = run("fig_dt_sensitivity.py", "--vip", runs["vip"], "--maddpg", tmp_path / "a.json",
                 "--out", tmp_path / "y.png")
     assert mixed.returncode == 2 and "both as run files or both as audit.json" in mixed.stderr
+
+
+def test_a_run_of_another_method_than_its_option_is_refused(scripts, runs, tmp_path):
+    out = tmp_path / "x.png"
+    swapped = ["--vip", str(runs["vip-novgi"]), "--novgi", str(runs["vip"]), "--out", str(out)]
+    with pytest.raises(Exception, match="says vip, but the file is a run of vip-novgi"):
+        scripts["fig_value_contours"].main(swapped)
+    maddpg = ["--vip", str(runs["vip"]), "--maddpg", str(runs["vip"]), "--out", str(out)]
+    assert scripts["_common"].run_main(scripts["fig_dt_sensitivity"].main, maddpg) == 2
+    assert not out.exists()
 
 
 def test_runs_of_different_tasks_are_refused(scripts, runs, tmp_path):

@@ -1,0 +1,263 @@
+"""The inputs of `hjbcheck figures`, read for what they are rather than what a flag says.
+
+An input is a run file (RUN.pt, with its audit directory <stem>-audit/ when there is one), an
+audit directory (AUDIT_DIR/audit.json, with the run file beside it when there is one) or a study
+directory (STUDY_DIR/results.json of `hjbcheck study`). The algorithm and the task come from the
+files: a run file's "algo" and "task", an audit's task section and the algorithm in its critic's
+source ("PATH (ALGO, seed S, N steps)", as `hjbcheck audit` and `hjbcheck study` write it), a
+study's variants. A label that names another algorithm than its file's, or a run and an audit
+that disagree, is a UserError (one line).
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from hjbcheck.errors import UserError
+
+__all__ = [
+    "AUDIT_SOURCE",
+    "RunInput",
+    "StudyInput",
+    "audit_algorithm",
+    "check_label",
+    "claimed_algorithm",
+    "read",
+    "run_labels",
+]
+
+# `hjbcheck audit` and `hjbcheck study` write the critic's source as "PATH (ALGO, seed S, N steps)".
+AUDIT_SOURCE = re.compile(r"\((?P<algo>[A-Za-z0-9_-]+), seed (?P<seed>-?\d+), (?P<steps>\d+) steps\)$")
+MONTE_CARLO_SCHEMA = "hjbcheck.audit.monte_carlo/1"
+
+# The words by which a label names an algorithm, the more specific first ("VIP w/o VGI" names
+# vip-novgi, not vip).
+_CLAIMS = (
+    ("vip-novgi", ("vip-novgi", "novgi", "no-vgi", "w/o vgi", "without vgi")),
+    ("vip", ("vip",)),
+    ("maddpg", ("maddpg",)),
+    ("dpi", ("dpi",)),
+    ("ipi", ("ipi",)),
+    ("hjbppo", ("hjbppo", "hjb-ppo")),
+    ("ctmbrl", ("ctmbrl", "ct-mbrl")),
+)
+
+
+def claimed_algorithm(label: str) -> str | None:
+    """The registered algorithm a label names as a whole word (case-insensitive), or None."""
+    text = label.lower()
+    for name, words in _CLAIMS:
+        for word in words:
+            if re.search(rf"(?<![\w-]){re.escape(word)}(?![\w-])", text):
+                return name
+    return None
+
+
+def check_label(label: str, algo: str | None, where) -> None:
+    """UserError when `label` names another algorithm than the file's `algo`."""
+    claimed = claimed_algorithm(label)
+    if claimed is not None and algo is not None and claimed != algo:
+        raise UserError(f"{where}: the label {label!r} says {claimed}, but the file is a run of "
+                        f"{algo}; give the {claimed} run or another label")
+
+
+@dataclass
+class RunInput:
+    """One run: its run file (loaded) and/or its audit.
+
+    Attributes
+    ----------
+    where : str
+        The path as given.
+    algo : str or None
+        The algorithm, from the run file or the audit's source (None: the audit names none).
+    task_params : dict
+    run : Run or None
+    audit : Audit or None
+        The analytic audit (None without one, or for a Monte-Carlo audit).
+    audit_path : Path or None
+        The audit.json read.
+    label : str
+    """
+
+    where: str
+    algo: str | None
+    task_params: dict
+    run: Any = None
+    audit: Any = None
+    audit_path: Path | None = None
+    label: str = ""
+
+    @property
+    def files(self) -> list[str]:
+        """The files this input was read from."""
+        out = [str(self.run.path)] if self.run is not None else []
+        return out + ([str(self.audit_path)] if self.audit_path is not None else [])
+
+
+@dataclass
+class StudyInput:
+    """A study directory and its results.json (`hjbcheck study`).
+
+    Attributes
+    ----------
+    path : Path
+    results : dict
+        results.json as written.
+    name, task : str
+    algos : dict
+        {variant: algorithm}, in the study's order (the first is the baseline).
+    audits : dict
+        {(variant, seed): Audit} of the runs that finished, read from their audit.json.
+    """
+
+    path: Path
+    results: dict
+    name: str
+    task: str
+    algos: dict
+    audits: dict = field(default_factory=dict)
+
+    def audit_path(self, variant: str, seed: int) -> Path:
+        """A run's audit.json, by the study's layout (DIR/runs/<variant>/seed-<seed>/)."""
+        return self.path / "runs" / variant / f"seed-{seed}" / "run-audit" / "audit.json"
+
+
+def audit_algorithm(audit) -> str | None:
+    """The algorithm named in an audit's critic source, or None."""
+    match = AUDIT_SOURCE.search(audit.critic.source)
+    return match["algo"] if match else None
+
+
+def _read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise UserError(f"{path}: not readable JSON ({exc})") from None
+
+
+def _audit(path: Path):
+    """The analytic Audit of an audit.json, or None for a Monte-Carlo one."""
+    from hjbcheck.audit.sections import read_audit
+
+    d = _read_json(path)
+    if isinstance(d, dict) and d.get("schema") == MONTE_CARLO_SCHEMA:
+        return None
+    return read_audit(path)
+
+
+def _run_input(where: str, run_path: Path | None, audit_path: Path | None, device) -> RunInput:
+    from hjbcheck.run import load_run
+
+    run = load_run(run_path, device) if run_path is not None else None
+    audit = _audit(audit_path) if audit_path is not None else None
+    if run is None:
+        if audit is None:
+            raise UserError(f"{audit_path}: a Monte-Carlo audit without its run file; give "
+                            "the run file")
+        return RunInput(where=where, algo=audit_algorithm(audit), task_params=audit.task.params,
+                        audit=audit, audit_path=audit_path)
+    algo, params = run.algo_name, run.task.params()
+    if audit is not None:
+        if audit.task.params != params:
+            raise UserError(f"{audit_path} is the audit of another task than {run_path}; "
+                            "audit the run again (hjbcheck audit)")
+        named = audit_algorithm(audit)
+        if named is not None and named != run.algo_name:
+            raise UserError(f"{audit_path} audits a {named} run, but {run_path} is a run of "
+                            f"{run.algo_name}; audit the run again (hjbcheck audit)")
+    return RunInput(where=where, algo=algo, task_params=params, run=run, audit=audit,
+                    audit_path=audit_path)
+
+
+def _study(path: Path) -> StudyInput:
+    from hjbcheck.audit.sections import Audit
+
+    results = _read_json(path / "results.json")
+    if not isinstance(results, dict) or results.get("schema") != "hjbcheck.study/1":
+        raise UserError(f"{path / 'results.json'}: not the results of `hjbcheck study` (schema "
+                        "hjbcheck.study/1)")
+    try:
+        header, records = results["study"], results["runs"]
+        algos = dict(header["algos"])
+        study = StudyInput(path=path, results=results, name=str(header["name"]),
+                           task=str(header["task"]), algos=algos)
+        finished = [(r["variant"], int(r["seed"])) for r in records if r["status"] == "ok"]
+    except (KeyError, TypeError, ValueError) as exc:
+        raise UserError(f"{path / 'results.json'}: malformed ({type(exc).__name__}: {exc})") \
+            from None
+    if not finished:
+        raise UserError(f"{path}: no finished run in this study yet; nothing to draw")
+    for variant, seed in finished:
+        if variant not in algos:
+            raise UserError(f"{path / 'results.json'}: run of an unknown variant {variant!r}")
+        audit_path = study.audit_path(variant, seed)
+        if not audit_path.is_file():
+            raise UserError(f"{audit_path}: missing, though results.json lists the run as "
+                            "finished; run the study again to audit it")
+        audit = _audit(audit_path)
+        if not isinstance(audit, Audit):
+            raise UserError(f"{audit_path}: a Monte-Carlo audit; the study figures read the "
+                            "analytic audit's dt sweep")
+        if audit.task.name != study.task:
+            raise UserError(f"{audit_path}: an audit of task {audit.task.name!r}, but the "
+                            f"study is of {study.task!r}")
+        named = audit_algorithm(audit)
+        if named is not None and named != algos[variant]:
+            raise UserError(f"{audit_path}: audits a {named} run, but variant {variant!r} of "
+                            f"the study is {algos[variant]}")
+        study.audits[(variant, seed)] = audit
+    return study
+
+
+def read(where: str, device="cpu") -> RunInput | StudyInput:
+    """One input of `hjbcheck figures` (see the module docstring); UserError when it is none."""
+    from hjbcheck.audit.command import default_out_dir
+
+    path = Path(where)
+    if not path.exists():
+        raise UserError(f"{path}: no such file or directory")
+    if path.is_dir():
+        if (path / "results.json").is_file():
+            return _study(path)
+        if (path / "audit.json").is_file():
+            run = path.parent / f"{path.name.removesuffix('-audit')}.pt"
+            has_run = path.name.endswith("-audit") and run.is_file()
+            return _run_input(where, run if has_run else None, path / "audit.json", device)
+        raise UserError(f"{path}: a directory with neither results.json (a study directory) "
+                        "nor audit.json (an audit directory)")
+    if path.name == "results.json":
+        return _study(path.parent)
+    if path.suffix == ".json":
+        return _run_input(where, None, path, device)
+    audit = default_out_dir(path) / "audit.json"
+    return _run_input(where, path, audit if audit.is_file() else None, device)
+
+
+def run_labels(inputs: list[RunInput], labels: list[str]) -> None:
+    """Give each run input its label: `labels` in order (each checked against its file's
+    algorithm), else the algorithm's name, with the seed or the path where two would clash."""
+    if labels and len(labels) != len(inputs):
+        raise UserError(f"--label was given {len(labels)} times for {len(inputs)} runs; give "
+                        "one per run (study directories take none) or none")
+    if labels:
+        for item, label in zip(inputs, labels):
+            check_label(label, item.algo, item.where)
+            item.label = label
+        if len(set(labels)) != len(labels):
+            raise UserError("--label: two runs have the same label")
+        return
+    base = [item.algo or Path(item.where).stem for item in inputs]
+    for item, name in zip(inputs, base):
+        item.label = name
+        if base.count(name) > 1:
+            seed = item.run.seed if item.run is not None else None
+            item.label = f"{name} seed {seed}" if seed is not None else f"{name} ({item.where})"
+    labels_now = [item.label for item in inputs]
+    for item in inputs:
+        if labels_now.count(item.label) > 1:
+            item.label = f"{item.label} ({item.where})"

@@ -1,0 +1,317 @@
+"""`hjbcheck figures`: every figure kind from tiny runs, audits and a tiny study, as PNG and PDF,
+with the numbers it shows; labels and tasks checked against the files; bad input is one line,
+exit status 2, and nothing written."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hjbcheck import cli, figure_inputs, figures, paper_figures, study_figures
+from hjbcheck import study as hstudy
+from hjbcheck.config import RunConfig, TrainConfig
+from hjbcheck.run import get_algorithm, load_run
+from hjbcheck.tasks import make
+from hjbcheck.train import train
+
+PNG = b"\x89PNG\r\n\x1a\n"
+TASK = {"episode_steps": 10}
+ALGO = {"critic_hidden": [16, 16], "model_hidden": [16], "actor_hidden": [8], "batch_size": 32}
+
+STUDY = """
+description = "vip against vip-novgi on tiny networks"
+task = "oscillator"
+steps = 30
+seeds = [1, 2]
+[task_params]
+episode_steps = 10
+[set]
+"algo.critic_hidden" = [16, 16]
+"algo.model_hidden" = [16]
+"algo.actor_hidden" = [8]
+"algo.batch_size" = 32
+"train.log_every" = 10
+"train.checkpoint_every" = 10
+"train.probe_states" = 8
+[audit]
+states = 32
+dt_grid = [0.05, 0.2]
+slice_resolution = 5
+[variants.vip]
+algo = "vip"
+[variants.novgi]
+algo = "vip-novgi"
+"""
+
+
+class Serial:
+    """Runs each study job in this process."""
+
+    workers = 1
+
+    def map_unordered(self, fn, items):
+        for item in items:
+            yield item, fn(item)
+
+    def close(self):
+        pass
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    with pytest.MonkeyPatch.context() as mp:
+        d = tmp_path_factory.mktemp("figures-cache")
+        mp.setenv("HJBCHECK_CACHE", str(d))
+        yield d
+
+
+def _train(path: Path, algo: str, steps: int = 60, **task) -> Path:
+    config = RunConfig(train=TrainConfig(probe_states=8, log_every=20),
+                       algo=get_algorithm(algo).make_config(dict(ALGO)))
+    train(make("oscillator", **{**TASK, **task}), algo, config, seed=0, steps=steps, out=path,
+          progress=False)
+    return path
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory, cache):
+    """Tiny vip and vip-novgi runs of one task, the vip run audited beside it (run-audit/)."""
+    root = tmp_path_factory.mktemp("runs")
+    paths = {algo: _train(root / algo / "run.pt", algo) for algo in ("vip", "vip-novgi")}
+    for path in paths.values():
+        assert cli.main(["audit", str(path), "--states", "16", "--dt-grid", "0.05,0.2",
+                         "--slice-resolution", "5"]) == 0
+    return paths
+
+
+@pytest.fixture(scope="module")
+def study_dir(tmp_path_factory, cache):
+    root = tmp_path_factory.mktemp("study")
+    (root / "tiny.toml").write_text(STUDY)
+    study = hstudy.load_study(root / "tiny.toml")
+    out = root / "out"
+    records = hstudy.run_study(study, out, Serial(), hstudy.expand(study, out), progress=False)
+    assert all(r["status"] == "ok" for r in records), records
+    return out
+
+
+def figures_main(*args) -> int:
+    return cli.main(["figures", *map(str, args)])
+
+
+def assert_written(out: Path, name: str) -> None:
+    png, pdf = (out / f"{name}.png").read_bytes(), (out / f"{name}.pdf").read_bytes()
+    assert png.startswith(PNG) and len(png) > 5000 and pdf.startswith(b"%PDF")
+
+
+def listing(out: Path) -> dict:
+    doc = json.loads((out / "figures.json").read_text())
+    assert doc["schema"] == "hjbcheck.figures/1"
+    return {f["name"]: f for f in doc["figures"]} | {"_skipped": doc["skipped"]}
+
+
+def test_every_run_figure_from_run_files(runs, tmp_path, capsys):
+    out = tmp_path / "figs"
+    assert figures_main(runs["vip"], runs["vip-novgi"], "--out", out, "--resolution", "7",
+                        "--steps", "4", "--ground-truth", "lqr") == 0
+    names = ["value_contours", "value_difference", "gradient_surface", "training_vip",
+             "training_vip-novgi", "dt_sweep"]
+    for name in names:
+        assert_written(out, name)
+    listed = listing(out)
+    assert set(listed) == {*names, "_skipped"} and listed["_skipped"] == []
+    printed = capsys.readouterr().out
+    assert all(f"wrote {name}.{{png,pdf}}" in printed for name in names)
+    # The slice's errors are the critics' against LQR over the valid states, as drawn.
+    task = make("oscillator", **TASK)
+    _, X = paper_figures.slice_states(task, (0, 2), 7)
+    value, grad, _, valid = paper_figures.truth_at(task, X, "lqr")
+    assert 0 < valid.sum() < len(X)  # the bound is active in corners: blank there
+    contours = listed["value_contours"]
+    assert contours["inputs"] == [str(runs["vip"]), str(runs["vip-novgi"])]
+    for algo, path in runs.items():
+        v, g = paper_figures.critic_on(load_run(path), X)
+        errors = contours["numbers"]["errors"][algo]
+        want = np.linalg.norm(v[valid] - value[valid]) / np.linalg.norm(value[valid])
+        assert errors["value_rel_l2"] == pytest.approx(want, rel=1e-9)
+        want = np.linalg.norm(g[valid] - grad[valid]) / np.linalg.norm(grad[valid])
+        assert errors["gradient_rel_l2"] == pytest.approx(want, rel=1e-9)
+    assert contours["numbers"]["valid_fraction"] == pytest.approx(valid.mean())
+    # Both runs have audits beside them: the dt sweep is theirs, number for number.
+    sweep = listed["dt_sweep"]["numbers"]
+    audit = json.loads((runs["vip"].parent / "run-audit" / "audit.json").read_text())
+    assert sweep["dt_grid"] == [0.05, 0.2]
+    assert sweep["mean_return"]["vip"] == audit["dt_sweep"]["policies"]["audited"]["mean_return"]
+    assert sweep["optimal"] == audit["dt_sweep"]["mean_optimal_return"]
+
+
+def test_the_panels_share_colour_limits_and_the_methods_their_colours(runs):
+    loaded = {"vip": load_run(runs["vip"]), "vip-novgi": load_run(runs["vip-novgi"])}
+    data = paper_figures.contour_data(loaded, 7, ground_truth="lqr")
+    colours = figures.method_colours({k: k for k in loaded})
+    fig = paper_figures.value_contours_figure(data, colours)
+    axes = [ax for ax in fig.axes if ax.get_label() != "<colorbar>"]
+    for row in (axes[:3], axes[3:]):
+        levels = [ax.collections[0].levels for ax in row]
+        assert all(np.array_equal(levels[0], lv) for lv in levels)  # one scale per row
+    assert [ax.title.get_color() for ax in axes[1:3]] == [figures.ALGORITHM_COLOURS["vip"],
+                                                          figures.ALGORITHM_COLOURS["vip-novgi"]]
+    fig = paper_figures.difference_figure(data, colours)
+    meshes = [ax.collections[0] for ax in fig.axes if ax.get_label() != "<colorbar>"]
+    assert meshes[0].norm.vmax == meshes[1].norm.vmax  # V - V*, both runs
+    assert meshes[2].norm.vmax == meshes[3].norm.vmax  # |grad V - grad V*|
+    peak = max(np.nanmax(np.abs(d)) for d in data.value_diff.values())
+    assert meshes[0].norm.vmax == pytest.approx(peak)
+
+
+def test_an_audit_directory_with_its_run_beside_it(runs, tmp_path):
+    out = tmp_path / "figs"
+    assert figures_main(runs["vip"].parent / "run-audit", "--out", out, "--resolution", "5",
+                        "--steps", "3") == 0
+    listed = listing(out)
+    assert {"value_contours", "training_vip", "dt_sweep"} <= set(listed)
+    assert str(runs["vip"].parent / "run-audit" / "audit.json") in listed["dt_sweep"]["inputs"]
+    # Alone, an audit.json gives its dt sweep; the figures that need the run say why not.
+    lone = tmp_path / "lone" / "some-audit"
+    shutil.copytree(runs["vip"].parent / "run-audit", lone)
+    out2 = tmp_path / "figs2"
+    assert figures_main(lone, "--out", out2) == 0
+    listed = listing(out2)
+    assert set(listed) == {"dt_sweep", "_skipped"}
+    assert_written(out2, "dt_sweep")
+    assert listed["_skipped"][0]["reason"] == "no run file among the inputs"
+
+
+def test_a_label_that_contradicts_the_file_is_refused(runs, tmp_path, capsys):
+    out = tmp_path / "figs"
+    for labels in (["maddpg", "vip-novgi"], ["VIP w/o VGI", "VIP w/ VGI"]):
+        args = [runs["vip"], runs["vip-novgi"], "--out", out]
+        assert figures_main(*args, *(a for lab in labels for a in ("--label", lab))) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "but the file is a run of vip" in err[0]
+    assert figures_main(runs["vip"], "--label", "a", "--label", "b", "--out", out) == 2
+    assert "--label was given 2 times for 1 runs" in capsys.readouterr().err
+    assert not out.exists()
+    # Labels that name no other algorithm are the user's.
+    assert figures_main(runs["vip"], runs["vip-novgi"], "--label", "VIP w/ VGI", "--label",
+                        "VIP w/o VGI", "--out", out, "--resolution", "5", "--steps", "3") == 0
+    assert_written(out, "training_VIP-w-o-VGI")
+
+
+def test_runs_of_different_tasks_do_not_share_a_panel(runs, tmp_path, capsys):
+    other = _train(tmp_path / "other.pt", "vip-novgi", steps=4, rho=0.5)
+    out = tmp_path / "figs"
+    assert figures_main(runs["vip"], other, "--out", out) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "another task" in err[0] and not out.exists()
+
+
+def test_bad_paths_are_one_line_exit_2_and_nothing_written(runs, study_dir, tmp_path):
+    def run(*args):
+        return subprocess.run([sys.executable, "-m", "hjbcheck.cli", "figures",
+                               *map(str, args)], capture_output=True, text=True, check=False)
+
+    out = tmp_path / "figs"
+    cases = {
+        "no such file or directory": (runs["vip"], tmp_path / "missing.pt"),
+        "neither results.json": (tmp_path,),
+        "junk.pt: ": (tmp_path / "junk.pt",),
+    }
+    (tmp_path / "junk.pt").write_bytes(b"not a torch file")
+    for message, inputs in cases.items():
+        done = run(*inputs, "--out", out)
+        assert done.returncode == 2, done.stderr
+        assert len(done.stderr.strip().splitlines()) == 1 and message in done.stderr
+        assert "Traceback" not in done.stderr and not out.exists()
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    (broken / "results.json").write_text('{"schema": "hjbcheck.study/1", "study": {}}')
+    done = run(broken, "--out", out)
+    assert done.returncode == 2 and "results.json: malformed" in done.stderr
+    # A study figure that fails after the runs' figures were drawn: still nothing written.
+    assert figures_main(runs["vip"], study_dir, "--baseline", "relu", "--out", out,
+                        "--resolution", "5", "--steps", "3") == 2
+    assert not out.exists()
+    (tmp_path / "a-file").write_text("")
+    assert figures_main(runs["vip"], "--out", tmp_path / "a-file") == 2
+
+
+def test_study_figures(study_dir, tmp_path, capsys):
+    out = tmp_path / "figs"
+    assert figures_main(study_dir, "--out", out) == 0
+    results = json.loads((study_dir / "results.json").read_text())
+    listed = listing(out)
+    names = ["study-tiny_metrics", "study-tiny_paired", "study-tiny_dt_sweep"]
+    assert set(listed) == {*names, "_skipped"}
+    for name in names:
+        assert_written(out, name)
+    shown = listed["study-tiny_metrics"]["numbers"]["per_variant"]
+    for v in ("vip", "novgi"):
+        for m in ("value_rel_l2", "gradient_rel_l2", "policy_rel_l2", "return_gap"):
+            assert shown[v][m] == results["per_variant"][v][m]
+    paired = listed["study-tiny_paired"]["numbers"]
+    assert paired["baseline"] == "vip"
+    assert paired["paired"]["novgi"]["gradient_rel_l2"] == \
+        results["paired"]["novgi"]["gradient_rel_l2"]
+    # Against another baseline: the differences change sign, seed for seed.
+    out2 = tmp_path / "figs2"
+    assert figures_main(study_dir, "--baseline", "novgi", "--out", out2) == 0
+    flipped = listing(out2)["study-tiny_paired"]["numbers"]["paired"]["vip"]["gradient_rel_l2"]
+    assert flipped["mean"] == pytest.approx(-results["paired"]["novgi"]["gradient_rel_l2"]["mean"])
+    assert figures_main(study_dir, "--baseline", "relu", "--out", tmp_path / "x") == 2
+    assert "not a variant of study tiny" in capsys.readouterr().err
+
+
+def test_study_dt_sweep_is_the_mean_of_the_audits(study_dir):
+    from hjbcheck.audit.sections import AUDITED
+
+    data = study_figures.study_data(figure_inputs.read(str(study_dir)))
+    fig = study_figures.dt_sweep_figure(
+        data, figures.method_colours({"vip": "vip", "novgi": "vip-novgi"}))
+    line = next(ln for ln in fig.axes[0].get_lines() if ln.get_label().startswith("vip"))
+    returns = [json.loads((study_dir / "runs" / "vip" / f"seed-{s}" / "run-audit" /
+                           "audit.json").read_text())["dt_sweep"]["policies"][AUDITED]
+               ["mean_return"] for s in (1, 2)]
+    np.testing.assert_allclose(line.get_ydata(), np.mean(returns, axis=0), rtol=1e-12)
+    assert line.get_color() == figures.ALGORITHM_COLOURS["vip"]
+
+
+def test_a_study_whose_audit_is_of_another_algorithm_is_refused(study_dir, tmp_path, capsys):
+    copy = tmp_path / "study"
+    shutil.copytree(study_dir, copy)
+    path = copy / "runs" / "novgi" / "seed-2" / "run-audit" / "audit.json"
+    audit = json.loads(path.read_text())
+    audit["critic"]["source"] = audit["critic"]["source"].replace("(vip-novgi,", "(maddpg,")
+    path.write_text(json.dumps(audit))
+    assert figures_main(copy, "--out", tmp_path / "figs") == 2
+    err = capsys.readouterr().err
+    assert "audits a maddpg run, but variant 'novgi' of the study is vip-novgi" in err
+    assert not (tmp_path / "figs").exists()
+
+
+def test_labels_name_algorithms_as_words():
+    claimed = figure_inputs.claimed_algorithm
+    assert claimed("VIP w/o VGI") == "vip-novgi" and claimed("novgi") == "vip-novgi"
+    assert claimed("VIP w/ VGI") == "vip" and claimed("vip (seed 3)") == "vip"
+    assert claimed("MADDPG, dt 0.05") == "maddpg" and claimed("HJB-PPO") == "hjbppo"
+    assert claimed("vip-relu") is None and claimed("tanh") is None
+
+
+def test_one_colour_per_method_in_every_figure():
+    first = figures.method_colours({"vip": "vip", "novgi": "vip-novgi", "maddpg": "maddpg"})
+    assert first == {"vip": figures.ALGORITHM_COLOURS["vip"],
+                     "novgi": figures.ALGORITHM_COLOURS["vip-novgi"],
+                     "maddpg": figures.ALGORITHM_COLOURS["maddpg"]}
+    # variants of one algorithm: distinct colours, none an algorithm's, the same every time
+    variants = {"tanh": "vip", "relu": "vip", "tanh_everywhere": "vip", "dpi": "dpi"}
+    colours = figures.method_colours(variants)
+    assert len(set(colours.values())) == 4 and colours["dpi"] == figures.ALGORITHM_COLOURS["dpi"]
+    assert not {colours[k] for k in ("tanh", "relu", "tanh_everywhere")} & set(
+        figures.ALGORITHM_COLOURS.values())
+    assert figures.method_colours(dict(reversed(variants.items()))) == colours
