@@ -33,6 +33,7 @@ __all__ = [
     "render",
     "residual_map_figure",
     "save_png",
+    "shared_limit",
     "slice_map",
 ]
 
@@ -148,7 +149,9 @@ def slice_map(ax, axes: np.ndarray, values: np.ndarray, names, title: str,
     return mesh
 
 
-def _shared_limit(maps) -> float:
+def shared_limit(maps) -> float:
+    """The largest finite |value| over the maps (1 where there is none): one colour limit for
+    panels that are compared."""
     finite = [np.abs(m[np.isfinite(m)]) for m in map(np.asarray, maps)]
     peak = max((float(f.max()) for f in finite if f.size), default=1.0)
     return peak or 1.0
@@ -158,7 +161,7 @@ def _slice_panels(panels, axes, names, *, diverging: bool, label: str, fixed: st
                   title: str | None) -> Figure:
     """Panels side by side on one colour scale (one colour bar), the region outlined."""
     fig = new_figure(4.6 * len(panels) + 1.2, 4.8)
-    limit = _shared_limit([values for _, values in panels])
+    limit = shared_limit([values for _, values in panels])
     axs = fig.subplots(1, len(panels), squeeze=False)[0]
     meshes = [slice_map(ax, axes, values, names, name, diverging=diverging, limit=limit,
                         region=region) for ax, (name, values) in zip(axs, panels)]

@@ -251,8 +251,7 @@ def value_contours_figure(data: ContourData, colours: dict, title: str = ""):
         for col, label in enumerate(labels):
             ax = grid[row, col]
             values = np.ma.masked_invalid(np.asarray(maps[label], dtype=float)).T
-            cs = ax.contourf(data.axes[0], data.axes[1], values, levels=levels, cmap="viridis",
-                             extend="both")
+            cs = ax.contourf(data.axes[0], data.axes[1], values, levels=levels, cmap="viridis")
             ax.contour(data.axes[0], data.axes[1], values, levels=levels, colors="k",
                        linewidths=0.3)
             if label == "truth":
@@ -280,7 +279,7 @@ def difference_figure(data: ContourData, colours: dict, title: str = ""):
     rows = (("V − V*", data.value_diff, True, "value_rel_l2"),
             ("|∇V − ∇V*|", data.grad_error, False, "gradient_rel_l2"))
     for row, (quantity, maps, diverging, key) in enumerate(rows):
-        limit = figures._shared_limit(list(maps.values()))
+        limit = figures.shared_limit(list(maps.values()))
         meshes = []
         for col, label in enumerate(labels):
             ax = grid[row, col]
@@ -378,7 +377,7 @@ def gradient_surface_figure(data: SurfaceData, colours: dict, title: str = ""):
     truth's range, so that its ridges stay visible beside a critic far off.
     """
     panels = {"truth": data.truth, **data.grads}
-    fig = figures.new_figure(4.6 * len(panels), 4.6)
+    fig = figures.new_figure(5.0 * len(panels), 4.6)
     lo = min(float(np.min(g)) for g in panels.values())
     hi = max(float(np.max(g)) for g in panels.values())
     c_lo, c_hi = float(np.min(data.truth)), float(np.max(data.truth))
@@ -391,7 +390,7 @@ def gradient_surface_figure(data: SurfaceData, colours: dict, title: str = ""):
         ax.set_xlabel("decision step k")
         ax.set_ylabel("component i")
         ax.set_yticks(np.arange(g.shape[1]), list(data.names))
-        ax.set_zlabel("dV/dx_i")
+        ax.set_zlabel("dV/dx_i", labelpad=10)
         letter = "abcdefghijklmnopqrstuvwxyz"[col % 26]
         if label == "truth":
             _title(ax, f"({letter}) ground truth gradient ({data.source})", figures.TRUTH_COLOUR)
