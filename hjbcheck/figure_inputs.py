@@ -32,7 +32,6 @@ __all__ = [
 
 # `hjbcheck audit` and `hjbcheck study` write the critic's source as "PATH (ALGO, seed S, N steps)".
 AUDIT_SOURCE = re.compile(r"\((?P<algo>[A-Za-z0-9_-]+), seed (?P<seed>-?\d+), (?P<steps>\d+) steps\)$")
-MONTE_CARLO_SCHEMA = "hjbcheck.audit.monte_carlo/1"
 
 # The words by which a label names an algorithm, the more specific first ("VIP w/o VGI" names
 # vip-novgi, not vip).
@@ -142,6 +141,7 @@ def _read_json(path: Path) -> Any:
 
 def _audit(path: Path):
     """The analytic Audit of an audit.json, or None for a Monte-Carlo one."""
+    from hjbcheck.audit.command import MONTE_CARLO_SCHEMA
     from hjbcheck.audit.sections import read_audit
 
     d = _read_json(path)
@@ -176,11 +176,12 @@ def _run_input(where: str, run_path: Path | None, audit_path: Path | None, devic
 
 def _study(path: Path) -> StudyInput:
     from hjbcheck.audit.sections import Audit
+    from hjbcheck.study import SCHEMA
 
     results = _read_json(path / "results.json")
-    if not isinstance(results, dict) or results.get("schema") != "hjbcheck.study/1":
+    if not isinstance(results, dict) or results.get("schema") != SCHEMA:
         raise UserError(f"{path / 'results.json'}: not the results of `hjbcheck study` (schema "
-                        "hjbcheck.study/1)")
+                        f"{SCHEMA})")
     try:
         header, records = results["study"], results["runs"]
         algos = dict(header["algos"])

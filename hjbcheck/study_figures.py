@@ -119,7 +119,9 @@ def _spread_panel(ax, labels, stats: dict, points: dict, colours: dict, ylabel: 
         if s["n"]:
             ax.errorbar([k], [s["mean"]], yerr=[[s["std"] or 0.0], [s["std"] or 0.0]], fmt="s",
                         color=colour, capsize=4, ms=7)
-    ax.set_xticks(range(len(labels)), labels, rotation=30, ha="right")
+    # the seeds behind each mean (0: no finished run yet)
+    ax.set_xticks(range(len(labels)), [f"{label} ({stats[label]['n']})" for label in labels],
+                  rotation=30, ha="right")
     ax.set_xlim(-0.6, len(labels) - 0.4)
     ax.set_ylabel(ylabel, fontsize=8)
     ax.grid(axis="y", alpha=0.3)
@@ -133,19 +135,24 @@ def _legend(fig, note: str) -> None:
     fig.legend(handles=handles, loc="outside lower center", ncol=2, fontsize=8)
 
 
+def _panel_width(labels: int) -> float:
+    """Inches per panel: room for the labels' ticks."""
+    return max(3.3, 1.4 + 0.5 * labels)
+
+
 def metrics_figure(data: StudyData, colours: dict):
     """One panel per headline metric: each variant's mean ± std and its seeds."""
-    fig = figures.new_figure(3.3 * len(HEADLINE), 4.0)
+    fig = figures.new_figure(_panel_width(len(data.variants)) * len(HEADLINE), 4.0)
     axes = fig.subplots(1, len(HEADLINE), squeeze=False)[0]
     for ax, (metric, ylabel) in zip(axes, HEADLINE.items()):
         stats = {v: data.per_variant[v][metric] for v in data.variants}
         points = {v: [m.get(metric) for _, m in sorted(data.per_seed[v].items())]
                   for v in data.variants}
         _spread_panel(ax, data.variants, stats, points, colours, ylabel)
-        if all(s["n"] and s["min"] > 0 for s in stats.values()):
+        if all(s["min"] > 0 for s in stats.values() if s["n"]):
             ax.set_yscale("log")
     fig.suptitle(f"study {data.name} (task {data.task}): per variant over seeds", fontsize=10)
-    _legend(fig, "one seed")
+    _legend(fig, "one seed; (n): seeds of the mean")
     return fig
 
 
@@ -154,7 +161,7 @@ def paired_figure(data: StudyData, colours: dict):
     others = [v for v in data.variants if v != data.baseline]
     if not others:
         raise UserError(f"study {data.name} has one variant; paired differences need two")
-    fig = figures.new_figure(3.3 * len(HEADLINE), 4.0)
+    fig = figures.new_figure(_panel_width(len(others)) * len(HEADLINE), 4.0)
     axes = fig.subplots(1, len(HEADLINE), squeeze=False)[0]
     base = data.per_seed[data.baseline]
     for ax, (metric, ylabel) in zip(axes, HEADLINE.items()):
@@ -171,7 +178,7 @@ def paired_figure(data: StudyData, colours: dict):
         ax.axhline(0.0, color=colours[data.baseline], lw=1.0, ls="--")
     fig.suptitle(f"study {data.name}: variant − {data.baseline} on the same seed (dashed: "
                  f"{data.baseline})", fontsize=10)
-    _legend(fig, "one seed's difference")
+    _legend(fig, "one seed's difference; (n): seeds of the mean")
     return fig
 
 
