@@ -34,6 +34,10 @@ class Capabilities:
         The task defines each agent's local observation (besides the whole state).
     input_bounds : bool
         The inputs are bounded, |u_j| <= u_max_j.
+    terminations : bool
+        Some states are terminal (hjbcheck.tasks.Step.terminal): an episode ends there, no
+        reward accrues after it and the value there is 0. The algorithm must handle terminal
+        transitions (hjbcheck.algorithm.Requirements.terminations).
     """
 
     analytic_dynamics: bool
@@ -42,6 +46,7 @@ class Capabilities:
     settable_state: bool = True
     local_observations: bool = False
     input_bounds: bool = False
+    terminations: bool = False
 
     def __post_init__(self):
         if self.linear_quadratic and not self.analytic_dynamics:

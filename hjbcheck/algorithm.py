@@ -38,17 +38,36 @@ from hjbcheck.tasks.protocol import Task
 
 __all__ = [
     "BATCH_KEYS",
+    "TERMINAL_KEY",
     "Algorithm",
     "AlgorithmConfig",
     "Requirements",
     "check_requirements",
+    "complete_batch",
     "observation_indices",
 ]
 
 # The replay batch every update receives: tensors with a leading batch axis M.
 #   x (M, n), u (M, m), r (M,) the reward rate at the step start, R (M,) the discounted reward
-#   integral over the step, x_next (M, n), dt (M,).
+#   integral over the step, x_next (M, n), dt (M,) the interval run.
 BATCH_KEYS = ("x", "u", "r", "R", "x_next", "dt")
+# And, in the trainer's batches: terminal (M,) 1.0 where the transition ended in a terminal
+# state (the value after it is 0), else 0.0 (a time limit too). Updates read it through
+# complete_batch, so that a batch without it (a task without terminations, built by hand) works.
+TERMINAL_KEY = "terminal"
+
+
+def complete_batch(batch: Mapping[str, Any]) -> dict[str, Any]:
+    """The entries BATCH_KEYS and TERMINAL_KEY of `batch`; without "terminal" none is
+    terminal (zeros like its "R")."""
+    out = {k: batch[k] for k in BATCH_KEYS}
+    if TERMINAL_KEY in batch:
+        out[TERMINAL_KEY] = batch[TERMINAL_KEY]
+    else:
+        R = batch["R"]
+        out[TERMINAL_KEY] = torch.zeros_like(R) if isinstance(R, torch.Tensor) else \
+            torch.zeros(len(R))
+    return out
 
 
 @dataclass(frozen=True)
@@ -69,12 +88,16 @@ class Requirements:
         collected since the previous update, in collection order (n_envs rows per step), each
         time they fill its buffer (replay_size, a multiple of n_envs), then empties it;
         False: a replay sample of batch_size every step.
+    terminations : bool
+        Handles terminal transitions (the batch's "terminal"): every bootstrap term is masked
+        by 1 - terminal. Tasks with capabilities.terminations need it.
     """
 
     analytic_dynamics: bool = False
     local_observations: bool = False
     training_dt: float | None = None
     on_policy: bool = False
+    terminations: bool = False
 
 
 def check_requirements(name: str, requirements: Requirements, task: Task) -> None:
@@ -86,6 +109,9 @@ def check_requirements(name: str, requirements: Requirements, task: Task) -> Non
     if requirements.local_observations and not caps.local_observations:
         raise UserError(f"task {task.name!r} defines no local observations; "
                         "use algo.observation = full")
+    if caps.terminations and not requirements.terminations:
+        raise UserError(f"task {task.name!r} has terminal states and {name} does not handle "
+                        "terminal transitions; choose an algorithm that does")
 
 
 def observation_indices(task: Task, observation: str) -> tuple[tuple[int, ...], ...]:
@@ -147,8 +173,8 @@ class Algorithm(Protocol):
         ...
 
     def update(self, batch: Mapping[str, Any], step: int) -> dict[str, float]:
-        """One update on a replay batch (BATCH_KEYS) at environment step `step`; the losses
-        and diagnostics as floats."""
+        """One update on a replay batch (BATCH_KEYS, and TERMINAL_KEY: see complete_batch) at
+        environment step `step`; the losses and diagnostics as floats."""
         ...
 
     def value(self, x: Any) -> torch.Tensor:

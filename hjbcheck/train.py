@@ -6,18 +6,20 @@ decision step:
     dt ~ the task's law per episode     (U(task.dt_range); or the algorithm's fixed training
                                         dt, requirements.training_dt: MADDPG)
     u  = algo.act(x, dt, step, explore=True)    joint action of all agents, with exploration
-    x', r, R = env.step(u, dt)          r the reward rate at the step start,
-                                        R = integral_0^dt e^{-rho s} r ds
-    replay <- (x, u, r, R, x', dt)      n_envs transitions
+    x', r, R, done = env.step(u, dt)    r the reward rate at the step start,
+                                        R = integral_0^dt e^{-rho s} r ds, done: terminal
+    replay <- (x, u, r, R, x', dt, done)  n_envs transitions
     updates_per_step x algo.update(minibatch, step)   model, critic and actor updates in one call
 
 The loop knows tasks and algorithms only through their protocols (hjbcheck.tasks.Task,
 hjbcheck.algorithm.Algorithm): an analytic task is stepped through its environment adapter
 (hjbcheck.tasks.environment), an environment task directly.
 
-Episodes last task.episode_steps steps and all restart together; their end is a time limit,
-not a terminal state, so no done flag enters the targets. Updates start once the buffer holds
-one minibatch. `steps` (``--steps``) counts environment steps: a run of N steps collects
+Each copy's episode lasts task.episode_steps steps, a time limit and not a terminal state
+(terminal 0 in the replay), or ends earlier where the copy reaches a terminal state (tasks with
+capabilities.terminations; terminal 1, the algorithm masks its bootstrap there). A copy whose
+episode ended restarts alone (env.reset_copies); where all end together (every task without
+terminations) all restart by one env.reset. Updates start once the buffer holds one minibatch. `steps` (``--steps``) counts environment steps: a run of N steps collects
 N * n_envs transitions and makes N * updates_per_step updates.
 
 Every `checkpoint_every` steps the run file is rewritten atomically with everything a resume
@@ -102,7 +104,8 @@ PROBE_SEED = 0
 class ReplayBuffer:
     """A ring buffer of transitions as torch tensors, sampled uniformly with its own generator.
 
-    Keys: x (n), u (m), r (), R (), x_next (n), dt (), matching `algo.update`'s batch.
+    Keys: x (n), u (m), r (), R (), x_next (n), dt (), terminal () as 0.0 / 1.0, matching
+    `algo.update`'s batch (hjbcheck.algorithm.BATCH_KEYS).
     """
 
     def __init__(self, capacity: int, state_dim: int, action_dim: int, seed: int, device="cpu"):
@@ -112,7 +115,7 @@ class ReplayBuffer:
         self.device = torch.device(device)
         dtype = torch.get_default_dtype()
         shapes = {"x": (state_dim,), "u": (action_dim,), "r": (), "R": (), "x_next": (state_dim,),
-                  "dt": ()}
+                  "dt": (), "terminal": ()}
         self.data = {k: torch.zeros((self.capacity, *s), dtype=dtype, device=self.device)
                      for k, s in shapes.items()}
         self.pos = 0
@@ -124,11 +127,13 @@ class ReplayBuffer:
         return self.size
 
     def add(self, **batch) -> None:
-        """Append a batch of transitions (arrays or tensors with a leading batch axis)."""
+        """Append a batch of transitions (arrays or tensors with a leading batch axis; without
+        "terminal", none is terminal)."""
         count = len(batch["x"])
         idx = (self.pos + torch.arange(count, device=self.device)) % self.capacity
         for k, store in self.data.items():
-            store[idx] = torch.as_tensor(np.asarray(batch[k]), dtype=store.dtype, device=self.device)
+            value = batch[k] if k != "terminal" or k in batch else np.zeros(count)
+            store[idx] = torch.as_tensor(np.asarray(value), dtype=store.dtype, device=self.device)
         self.pos = (self.pos + count) % self.capacity
         self.size = min(self.size + count, self.capacity)
 
@@ -152,6 +157,9 @@ class ReplayBuffer:
         if size > self.capacity:
             raise UserError(f"saved replay buffer holds {size} > capacity {self.capacity}")
         for k, v in self.data.items():
+            if k == "terminal" and k not in state["data"]:  # run files before terminations
+                v[:size] = 0.0
+                continue
             v[:size] = state["data"][k].to(self.device)
         self.pos, self.size = int(state["pos"]), size
         self.generator.set_state(state["generator"].cpu())
@@ -546,9 +554,10 @@ class _Trainer:
                                    device=device)
         self.probe = lqr_probe(task, tc.probe_states)
         self.step, self.updates, self.time_s = 0, 0, 0.0
-        # The episodes in flight: states, step within the episode, return and time so far.
+        # The episodes in flight: states, step within each copy's episode, return and time
+        # so far.
         self.x = np.zeros((n, task.state_dim))
-        self.episode_step = 0
+        self.episode_step = np.zeros(n, dtype=np.int64)
         self.episode_return, self.episode_time = np.zeros(n), np.zeros(n)
         # Accumulators of the current log row.
         # Per key: an algorithm may report a loss only on some updates (VIP's delayed actor).
@@ -578,7 +587,9 @@ class _Trainer:
         self.step, self.updates, self.time_s = previous.steps, int(r["updates"]), float(r["time_s"])
         self.x = r["x"].cpu().numpy()
         self.env.set_state(self.x)
-        self.episode_step = int(r["episode_step"])
+        # One step for all copies in run files from before per-copy episodes.
+        self.episode_step = np.broadcast_to(torch.as_tensor(r["episode_step"]).cpu().numpy().astype(np.int64),
+                                            (self.config.train.n_envs,)).copy()
         self.episode_return = r["episode_return"].cpu().numpy()
         self.episode_time = r["episode_time"].cpu().numpy()
         self.loss_sums = dict(r["loss_sums"])
@@ -597,7 +608,7 @@ class _Trainer:
         for name, (got, want) in shapes.items():
             if tuple(got) != want:
                 raise ValueError(f"{name} has shape {tuple(got)}, not {want}")
-        if not 0 <= self.episode_step < self.task.episode_steps:
+        if not np.all((0 <= self.episode_step) & (self.episode_step < self.task.episode_steps)):
             raise ValueError(f"episode_step {self.episode_step} outside the episode")
         if not (0 <= self.buffer.pos < self.buffer.capacity and self.buffer.size >= 0):
             raise ValueError(f"replay position {self.buffer.pos} outside the buffer")
@@ -619,7 +630,7 @@ class _Trainer:
             "simulator_rng": self.env.random_state(),
             "torch_rng": torch.get_rng_state(),
             "updates": self.updates, "time_s": self.time_s,
-            "x": torch.as_tensor(self.x), "episode_step": self.episode_step,
+            "x": torch.as_tensor(self.x), "episode_step": torch.as_tensor(self.episode_step),
             "episode_return": torch.as_tensor(self.episode_return),
             "episode_time": torch.as_tensor(self.episode_time),
             "loss_sums": dict(self.loss_sums), "loss_counts": self.loss_counts,
@@ -652,10 +663,13 @@ class _Trainer:
         """Advance every episode by one decision step, store the transitions, then update."""
         task, tc, ac = self.task, self.config.train, self.config.algo
         n, dtype = tc.n_envs, torch.get_default_dtype()
-        if self.episode_step == 0:
+        start = self.episode_step == 0
+        if start.all():
             self.x = self.env.reset(n)
-            self.episode_return[:] = 0.0
-            self.episode_time[:] = 0.0
+        elif start.any():
+            self.x = self.env.reset_copies(start)
+        self.episode_return[start] = 0.0
+        self.episode_time[start] = 0.0
         x = self.x
         dt = self.env.draw_dt(n) if self.fixed_dt is None else np.full(n, float(self.fixed_dt))
         with torch.no_grad():
@@ -664,15 +678,18 @@ class _Trainer:
                                explore=True)
         u = task.clip_action(u.detach().cpu().double().numpy())
         s = self.env.step(u, dt)
-        self.buffer.add(x=x, u=u, r=s.reward_rate, R=s.discounted_reward, x_next=s.x_next, dt=dt)
+        # s.dt: the interval run (shorter where a copy reached a terminal state in it).
+        self.buffer.add(x=x, u=u, r=s.reward_rate, R=s.discounted_reward, x_next=s.x_next,
+                        dt=s.dt, terminal=s.terminal)
         # An episode's return is its discounted reward integral from the episode start.
         self.episode_return += np.exp(-task.rho * self.episode_time) * s.discounted_reward
-        self.episode_time += dt
+        self.episode_time += s.dt
         self.x = s.x_next
         self.episode_step += 1
-        if self.episode_step == task.episode_steps:  # a time limit, not a terminal state
-            self.returns.extend(self.episode_return.tolist())
-            self.episode_step = 0
+        # A time limit (no terminal state) or a terminal state ends a copy's episode.
+        ended = s.terminal | (self.episode_step == task.episode_steps)
+        self.returns.extend(self.episode_return[ended].tolist())
+        self.episode_step[ended] = 0
         if self.on_policy:  # the whole rollout once it fills the buffer
             batches = [self.buffer.drain()] if len(self.buffer) == ac.replay_size else []
         else:

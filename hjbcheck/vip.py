@@ -20,6 +20,11 @@ The actors (Section 3.2.2)
     L_pi_i     = -mean A(x, u) log pi_i(u_i | o_i, dt)                        eq. agent_i_loss
 with u = (u_i, u_-i) drawn afresh from the current policies at the batch states.
 
+Terminal states (tasks with capabilities.terminations; DESIGN.md, "Terminal states"): after
+one no reward accrues and V = 0, so a transition that ended in one (terminal = 1) has
+R_t = R (the bootstrap is masked by 1 - terminal) and is left out of L_res and L_vgi, whose
+ODE ends inside its step.
+
 The defaults depart from these equations where hjbcheck measured a reason; each departure is a
 VIPConfig field whose docstring gives the paper's form, and ``hjbcheck train --preset paper``
 sets all of them back (hjbcheck.config.PRESETS). They are: u = pi(x) in the residual and in
@@ -46,7 +51,7 @@ from torch import nn
 from torch.func import vjp
 
 from analytic.problem import Problem
-from hjbcheck.algorithm import BATCH_KEYS, Requirements, check_requirements, observation_indices
+from hjbcheck.algorithm import Requirements, check_requirements, complete_batch, observation_indices
 from hjbcheck.errors import UserError
 from hjbcheck.exploration import exploration_std
 from hjbcheck.models import DynamicsModel, RewardModel, TrueModel, ValueNetwork, mlp
@@ -376,8 +381,10 @@ def hjb_residual(value_net, x, f, r, rho: float, create_graph: bool = True) -> t
 
 
 @torch.no_grad()
-def anchor_target(target_value_net, x_next, step_reward, dt, rho: float) -> torch.Tensor:
-    """The one-step return R_t = R + e^{-rho dt} V_target(x') (paper eq. anchor_loss), detached.
+def anchor_target(target_value_net, x_next, step_reward, dt, rho: float,
+                  terminal=None) -> torch.Tensor:
+    """The one-step return R_t = R + (1 - terminal) e^{-rho dt} V_target(x') (paper eq.
+    anchor_loss; the mask is ours: the value of a terminal state is 0), detached.
 
     The paper writes the step's reward as r(x, u) dt (config.anchor_reward "left"), a
     left-point rule for the discounted reward over the step, R = integral_0^dt e^{-rho s}
@@ -394,8 +401,14 @@ def anchor_target(target_value_net, x_next, step_reward, dt, rho: float) -> torc
         The discounted reward over the step: R, or r dt in the paper's form.
     dt : (M,)
     rho : float
+    terminal : (M,), optional
+        1 where the transition ended in a terminal state (no bootstrap), 0 elsewhere; None:
+        none did.
     """
-    return step_reward + torch.exp(-rho * dt) * target_value_net(x_next)
+    bootstrap = torch.exp(-rho * dt) * target_value_net(x_next)
+    if terminal is not None:
+        bootstrap = (1.0 - terminal) * bootstrap
+    return step_reward + bootstrap
 
 
 # --------------------------------------------------------------------------------------------
@@ -521,7 +534,11 @@ def critic_loss(value_net, target_value_net, dynamics, reward_model, batch: dict
     value_net, target_value_net : ValueNetwork
     dynamics : object with rate(x, u, dt) and next_state(x, u, dt)
     reward_model : object with reward(x, u)
-    batch : dict of tensors x, u, r, R, x_next, dt
+    batch : dict of tensors x, u, r, R, x_next, dt, terminal
+        A transition that ended in a terminal state (terminal 1) enters the anchor with the
+        terminal value 0 and is left out of the residual and VGI terms: the ODE ends inside
+        its step, the state is within one step of the exit set, where V (0 beyond it) is in
+        general not differentiable, and g's backup through x' would carry V(x') across it.
     rho : float
     config : VIPConfig
     policy : callable (x, dt) -> u, optional
@@ -537,6 +554,10 @@ def critic_loss(value_net, target_value_net, dynamics, reward_model, batch: dict
         The raw terms (res, anchor, vgi) and their scales (s_r, s_V, s_g).
     """
     x, u, r, R, x_next, dt = (batch[k] for k in ("x", "u", "r", "R", "x_next", "dt"))
+    terminal = batch.get("terminal")
+    # The residual's and VGI's weights: 1 on transitions that did not terminate.
+    alive = torch.ones_like(dt) if terminal is None else 1.0 - terminal
+    alive_mean = lambda e: (alive * e).sum() / alive.sum().clamp_min(1.0)
     # The anchor's step reward: the exact integral R, or the paper's r dt at the data's r.
     step_reward = R if config.anchor_reward == "exact" else r * dt
     if policy is None and "policy" in (config.residual_action, config.vgi_action):
@@ -554,15 +575,15 @@ def critic_loss(value_net, target_value_net, dynamics, reward_model, batch: dict
         else:
             u_res = u
         f = dynamics.rate(xs, u_res, torch.zeros_like(dt))
-    l_res = instantaneous_advantage(V, grad_V, f, r, rho).abs().mean()             # eq. res
-    R_t = anchor_target(target_value_net, x_next, step_reward, dt, rho)
+    l_res = alive_mean(instantaneous_advantage(V, grad_V, f, r, rho).abs())         # eq. res
+    R_t = anchor_target(target_value_net, x_next, step_reward, dt, rho, terminal)
     V_x = V if xs is x else value_net(x)
     l_anchor = ((V_x - R_t) ** 2).mean()                                            # eq. anchor_loss
     parts = {"res": l_res.item(), "anchor": l_anchor.item()}
     tiny = torch.finfo(V.dtype).tiny
     if config.loss_scale == "relative":
         s_V2 = (R_t ** 2).mean().clamp_min(tiny)
-        s_r = (r.abs().mean() + rho * torch.sqrt(s_V2)).clamp_min(tiny)
+        s_r = (alive_mean(r.abs()) + rho * torch.sqrt(s_V2)).clamp_min(tiny)
         loss = l_res / s_r + config.lambda_anchor * l_anchor / s_V2
         parts.update(s_r=s_r.item(), s_V=math.sqrt(s_V2.item()))
     else:
@@ -573,10 +594,10 @@ def critic_loss(value_net, target_value_net, dynamics, reward_model, batch: dict
                        reward_sign=config.defects.vgi_reward_sign,
                        policy=policy if config.vgi_action == "policy" else None,
                        quadrature=config.vgi_quadrature)
-        l_vgi = ((grad_V - g) ** 2).sum(dim=1).mean()                   # eq. vgi_consistency_loss
+        l_vgi = alive_mean(((grad_V - g) ** 2).sum(dim=1))              # eq. vgi_consistency_loss
         parts["vgi"] = l_vgi.item()
         if config.loss_scale == "relative":
-            s_g2 = (g ** 2).sum(dim=1).mean().clamp_min(tiny)
+            s_g2 = alive_mean((g ** 2).sum(dim=1)).clamp_min(tiny)
             loss = loss + config.lambda_g * torch.sqrt(l_vgi / s_g2 + tiny)
             parts["s_g"] = math.sqrt(s_g2.item())
         else:
@@ -696,7 +717,8 @@ class VIP:
         self.config = config = config if config is not None else VIPConfig()
         self.name = config.variant
         self.requirements = Requirements(analytic_dynamics=config.oracle,
-                                         local_observations=config.observation == "local")
+                                         local_observations=config.observation == "local",
+                                         terminations=True)
         check_requirements(self.name, self.requirements, task)
         self.device = torch.device(device)
         self.rho = float(task.rho)
@@ -802,7 +824,7 @@ class VIP:
         Returns the losses and diagnostics as floats.
         """
         self.env_step = int(step)
-        batch = {k: self._tensor(batch[k]) for k in BATCH_KEYS}
+        batch = {k: self._tensor(v) for k, v in complete_batch(batch).items()}
         factor = learning_rate_factor(self.config, self.env_step)
         for optim, lr in self._base_learning_rates():
             for group in optim.param_groups:

@@ -89,11 +89,13 @@ def _rollout(env: EnvironmentTask, policy: Policy, states: np.ndarray, dt: float
     dts = np.full(count, float(dt))
     total = np.zeros(count)
     rates = np.zeros((steps, count))
+    alive = np.ones(count)  # 0 after a terminal state: no reward accrues after it
     for k in range(steps):
         x = env.get_state()
         s = env.step(env.clip_action(np.asarray(policy(x, dts), dtype=float)), dts)
-        total += math.exp(-env.rho * k * dt) * s.discounted_reward
-        rates[k] = s.reward_rate
+        total += alive * math.exp(-env.rho * k * dt) * s.discounted_reward
+        rates[k] = alive * s.reward_rate
+        alive = alive * (1.0 - s.terminal)
     return total, rates
 
 

@@ -47,7 +47,7 @@ import torch
 from torch import nn
 
 from analytic.problem import Problem
-from hjbcheck.algorithm import BATCH_KEYS, Requirements, check_requirements, observation_indices
+from hjbcheck.algorithm import Requirements, check_requirements, complete_batch, observation_indices
 from hjbcheck.baselines.policy_iteration import relative_square
 from hjbcheck.errors import UserError
 from hjbcheck.exploration import check_exploration, exploration_std
@@ -265,7 +265,8 @@ class CTMBRL:
     def __init__(self, task: Task, config: CTMBRLConfig, seed: int = 0, device="cpu"):
         self.task, self.config = task, config
         self.requirements = Requirements(analytic_dynamics=config.reward == "exact",
-                                         local_observations=config.observation == "local")
+                                         local_observations=config.observation == "local",
+                                         terminations=True)
         check_requirements(self.name, self.requirements, task)
         self.device = torch.device(device)
         self.rho = float(task.rho)
@@ -361,8 +362,9 @@ class CTMBRL:
         """One model step, one critic step on imagined returns, one actor step through the
         imagined trajectories (from environment step actor_delay_steps on), then the soft
         target update."""
-        data = {k: self._tensor(batch[k]) for k in BATCH_KEYS}
+        data = {k: self._tensor(v) for k, v in complete_batch(batch).items()}
         x, u, r, x_next, dt = (data[k] for k in ("x", "u", "r", "x_next", "dt"))
+        terminal = data["terminal"]
         c = self.config
         if not self.ensemble.fitted:
             self.ensemble.fit_normalisation(x, u, dt, x_next)
@@ -383,6 +385,9 @@ class CTMBRL:
         J, x_H = imagine(x, self._policy, field, self.reward_model.reward, self.rho, horizon,
                          c.horizon_steps)
         y = (J + discount * self.critic_target(x_H)).detach()
+        # The learned ODE knows no terminal states: a row whose observed transition ended in
+        # one takes its observed return R (the value after it is 0) instead.
+        y = torch.where(terminal > 0, data["R"], y)
         critic_loss = relative_square(self.critic(x) - y, J / (1.0 - discount))
         self.critic_optim.zero_grad(set_to_none=True)
         critic_loss.backward()
@@ -391,7 +396,10 @@ class CTMBRL:
         out = {k: v.item() for k, v in model_losses.items()}
         out["critic"] = critic_loss.item()
         if int(step) >= c.actor_delay_steps:
-            actor_loss = -(J + discount * self.critic(x_H)).mean()
+            # Not through imagined trajectories that run past an observed terminal state.
+            alive = 1.0 - terminal
+            actor_loss = -(alive * (J + discount * self.critic(x_H))).sum() / \
+                alive.sum().clamp_min(1.0)
             self.actor_optim.zero_grad(set_to_none=True)
             actor_loss.backward()
             self.actor_optim.step()

@@ -122,13 +122,16 @@ class DPI(PolicyIteration):
         super().__init__(task, config, seed=seed, device=device)
 
     def evaluation_loss(self, batch: Mapping[str, torch.Tensor]) -> torch.Tensor:
-        """mean R^2 / mean r^2 of R = -rho V + grad V' f(x, pi(x)) + r(x, pi(x))."""
+        """mean R^2 / mean r^2 of R = -rho V + grad V' f(x, pi(x)) + r(x, pi(x)), over the
+        transitions that did not end in a terminal state (the ODE ends inside their step:
+        vip.critic_loss)."""
         x = batch["x"]
         with torch.no_grad():
             u = self._policy(x)
             f = self.dynamics.rate(x, u, x.new_zeros(x.shape[0]))
             r = self.reward_model.reward(x, u)
-        return relative_square(hjb_residual(self.critic, x, f, r, self.rho), r)
+        alive = 1.0 - batch["terminal"] if "terminal" in batch else None
+        return relative_square(hjb_residual(self.critic, x, f, r, self.rho), r, alive)
 
     def update(self, batch: Mapping[str, Any], step: int) -> dict[str, float]:
         """One step of the current phase on a replay batch (and one of the learned models).

@@ -23,7 +23,9 @@ The residual is VIP's hjb_residual with the observed mean rate (x' - x)/dt in pl
 model-free PINN (HJBPPO's MuJoCo setting has no model), which differs from f(x, u) by O(dt).
 GAE runs along the rollout's chains (hjbcheck.baselines.rollouts); a row without successor
 ends its chain and its advantage is its TD error (the time limit bootstraps from V(x'), it is
-not terminal).
+not terminal). A transition that ended in a terminal state (batch "terminal") ends its chain
+too, with no bootstrap (delta = R - V(x)), and has no HJB residual term (the ODE ends inside
+its step; DESIGN.md, "Terminal states").
 
 Multi-agent: one Gaussian policy per agent, pi_i = N(mu_i(o_i), sigma^2), each agent's ratio
 clipped on its own with the shared advantage (as MAPPO does), one shared critic V(x).
@@ -49,7 +51,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from hjbcheck.algorithm import BATCH_KEYS, Requirements, check_requirements, observation_indices
+from hjbcheck.algorithm import Requirements, check_requirements, complete_batch, observation_indices
 from hjbcheck.baselines.policy_iteration import relative_square
 from hjbcheck.baselines.rollouts import rollout_successors
 from hjbcheck.errors import UserError
@@ -185,7 +187,7 @@ class HJBPPO:
     def __init__(self, task: Task, config: HJBPPOConfig, seed: int = 0, device="cpu"):
         self.task, self.config = task, config
         self.requirements = Requirements(local_observations=config.observation == "local",
-                                         on_policy=True)
+                                         on_policy=True, terminations=True)
         check_requirements(self.name, self.requirements, task)
         self.device = torch.device(device)
         self.rho = float(task.rho)
@@ -275,14 +277,17 @@ class HJBPPO:
     def update(self, batch: Mapping[str, Any], step: int) -> dict[str, float]:
         """One PPO update on the rollout `batch` (the transitions since the last update, in
         order), then the std of the next rollout from the schedule at `step`."""
-        data = {k: self._tensor(batch[k]) for k in BATCH_KEYS}
+        data = {k: self._tensor(v) for k, v in complete_batch(batch).items()}
         x, u, R, x_next, dt = (data[k] for k in ("x", "u", "R", "x_next", "dt"))
+        alive = 1.0 - data["terminal"]  # a terminal state's value is 0: no bootstrap there
         M, c = len(x), self.config
         with torch.no_grad():
             V, V_next = self.critic(x), self.critic(x_next)
             discount = torch.exp(-self.rho * dt)
-            advantage = generalised_advantages(R + discount * V_next - V, discount,
-                                               rollout_successors(x, x_next), c.gae_lambda)
+            successors = rollout_successors(x, x_next)
+            successors[alive.cpu().numpy() == 0] = -1  # the chain ends at a terminal state
+            advantage = generalised_advantages(R + alive * discount * V_next - V, discount,
+                                               successors, c.gae_lambda)
             target = V + advantage
             scale = R / (1.0 - discount)  # the step's reward held forever: V's scale
             adv = (advantage - advantage.mean()) / advantage.std(unbiased=False).clamp_min(1e-8)
@@ -295,7 +300,8 @@ class HJBPPO:
                 idx = order[start:start + c.batch_size]
                 mb = {k: v[idx] for k, v in data.items()}
                 value_term = relative_square(self.critic(mb["x"]) - target[idx], scale[idx])
-                hjb_term = relative_square(self.hjb_residual(mb), mb["r"])
+                # Not on terminal transitions: the ODE ends inside their step.
+                hjb_term = relative_square(self.hjb_residual(mb), mb["r"], alive[idx])
                 critic_loss = value_term + c.lambda_hjb * hjb_term
                 self.critic_optim.zero_grad(set_to_none=True)
                 critic_loss.backward()

@@ -182,10 +182,14 @@ class IPI(PolicyIteration):
         return self.reward_model.reward(x, u) + (grad_V * coupled).sum(dim=1)
 
     def segment_batch(self, batch: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """The batch with every row's segment: R_T, discount_T = e^{-rho T} and x_T."""
-        discount = torch.exp(-self.rho * batch["dt"])
-        R_T, discount_T, x_T = segments(batch["R"], discount, batch["x_next"],
-                                        rollout_successors(batch["x"], batch["x_next"]),
+        """The batch with every row's segment: R_T, discount_T = e^{-rho T} and x_T. A segment
+        ends at a terminal transition, and its bootstrap's discount is 0 there (the value of a
+        terminal state)."""
+        terminal = batch.get("terminal", torch.zeros_like(batch["R"]))
+        discount = torch.exp(-self.rho * batch["dt"]) * (1.0 - terminal)
+        successors = rollout_successors(batch["x"], batch["x_next"])
+        successors[terminal.detach().cpu().numpy() > 0] = -1
+        R_T, discount_T, x_T = segments(batch["R"], discount, batch["x_next"], successors,
                                         self.config.segment_steps)
         return {**batch, "R_T": R_T, "discount_T": discount_T, "x_T": x_T}
 

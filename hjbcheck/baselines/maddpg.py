@@ -34,7 +34,7 @@ from typing import Any, Literal
 import torch
 from torch import nn
 
-from hjbcheck.algorithm import Requirements, check_requirements, observation_indices
+from hjbcheck.algorithm import Requirements, check_requirements, complete_batch, observation_indices
 from hjbcheck.errors import UserError
 from hjbcheck.exploration import check_exploration, exploration_std
 from hjbcheck.models import mlp
@@ -135,7 +135,7 @@ class MADDPG:
     def __init__(self, task: Task, config: MADDPGConfig, seed: int = 0, device="cpu"):
         self.task, self.config = task, config
         self.requirements = Requirements(local_observations=config.observation == "local",
-                                         training_dt=config.train_dt)
+                                         training_dt=config.train_dt, terminations=True)
         check_requirements(self.name, self.requirements, task)
         self.device = torch.device(device)
         self.gamma = math.exp(-task.rho * config.train_dt)
@@ -217,16 +217,22 @@ class MADDPG:
         """One critic step on the fixed-dt Bellman target, one actor step, soft target updates.
 
         Nothing of MADDPG's update depends on the environment step (its exploration is the
-        acting's); `step` is the shared interface's."""
-        x, u, R, x_next, dt = (self._tensor(batch[k]) for k in ("x", "u", "R", "x_next", "dt"))
-        if torch.any(torch.abs(dt - self.config.train_dt) > 1e-5 * self.config.train_dt):
+        acting's); `step` is the shared interface's. A transition that ended in a terminal state
+        (batch "terminal" 1; its dt is the time until then) has the target R: the value of a
+        terminal state is 0."""
+        batch = complete_batch(batch)
+        x, u, R, x_next, dt, terminal = (self._tensor(batch[k]) for k in
+                                         ("x", "u", "R", "x_next", "dt", "terminal"))
+        alive = 1.0 - terminal
+        off = torch.abs(dt - self.config.train_dt) > 1e-5 * self.config.train_dt
+        if torch.any(off & (alive > 0)):
             raise ValueError(
                 f"MADDPG trains at the fixed dt {self.config.train_dt}; the batch holds dt in "
                 f"[{float(dt.min()):.4g}, {float(dt.max()):.4g}]"
             )
         with torch.no_grad():
             u_next = self._joint_action(self.target_actors, x_next)
-            y = R + self.gamma * self._q(self.target_critics, x_next, u_next)  # (n_critics, M)
+            y = R + alive * self.gamma * self._q(self.target_critics, x_next, u_next)  # (critics, M)
         critic_loss = ((self._q(self.critics, x, u) - y) ** 2).mean(dim=1).sum()
         self.critic_opt.zero_grad()
         critic_loss.backward()

@@ -44,7 +44,7 @@ import torch
 from torch import nn
 
 from analytic.problem import Problem
-from hjbcheck.algorithm import BATCH_KEYS, Requirements, check_requirements, observation_indices
+from hjbcheck.algorithm import Requirements, check_requirements, complete_batch, observation_indices
 from hjbcheck.errors import UserError
 from hjbcheck.exploration import check_exploration, exploration_std
 from hjbcheck.models import DynamicsModel, RewardModel, TrueModel, ValueNetwork, mlp
@@ -268,7 +268,7 @@ class PolicyIteration:
         self.task, self.config = task, config
         self.requirements = Requirements(analytic_dynamics=config.model == "exact",
                                          local_observations=config.observation == "local",
-                                         on_policy=self.on_policy)
+                                         on_policy=self.on_policy, terminations=True)
         check_requirements(self.name, self.requirements, task)
         self.device = torch.device(device)
         self.rho = float(task.rho)
@@ -400,7 +400,7 @@ class PolicyIteration:
         return -loss.item()
 
     def _batch(self, batch: Mapping[str, Any]) -> dict[str, torch.Tensor]:
-        return {k: self._tensor(batch[k]) for k in BATCH_KEYS}
+        return {k: self._tensor(v) for k, v in complete_batch(batch).items()}
 
     # -- persistence --------------------------------------------------------------------------
     def state_dict(self) -> dict:
@@ -432,8 +432,13 @@ class PolicyIteration:
         self.generator.set_state(state["generator"].cpu())
 
 
-def relative_square(residual: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
-    """mean residual^2 / mean scale^2, the scale without gradient: a dimensionless loss."""
-    s = (scale.detach() ** 2).mean().clamp_min(torch.finfo(residual.dtype).tiny)
-    return (residual ** 2).mean() / s
+def relative_square(residual: torch.Tensor, scale: torch.Tensor,
+                    weight: torch.Tensor | None = None) -> torch.Tensor:
+    """mean residual^2 / mean scale^2, the scale without gradient: a dimensionless loss. With
+    `weight` (M,) of 0/1 (e.g. 1 - terminal), both means are over the rows it keeps."""
+    if weight is None:
+        s = (scale.detach() ** 2).mean().clamp_min(torch.finfo(residual.dtype).tiny)
+        return (residual ** 2).mean() / s
+    s = (weight * scale.detach() ** 2).sum().clamp_min(torch.finfo(residual.dtype).tiny)
+    return (weight * residual ** 2).sum() / s
 

@@ -123,7 +123,9 @@ class EnvironmentTask(abc.ABC):
     methods. The full simulator state is the critic's input; every state can be read and set
     (`get_state`, `set_state`), which is what makes an audit without a closed form possible.
     The reward is a rate r (per unit time): a step returns r at its start and the discounted
-    integral of r over the step. Continuous time means the ODE does not depend on dt.
+    integral of r over the step. Continuous time means the ODE does not depend on dt. A task
+    with capabilities.terminations has terminal states: a copy that reaches one stops there
+    (Step.terminal), earns nothing after it (its value is 0) and is restarted by the trainer.
 
     Attributes
     ----------
@@ -176,13 +178,24 @@ class EnvironmentTask(abc.ABC):
     def reset(self, count: int) -> np.ndarray:
         """Start `count` copies from the initial distribution; their states (count, n)."""
 
+    def reset_copies(self, which: np.ndarray) -> np.ndarray:
+        """Restart the copies where `which` (count,) is True from the initial distribution (a
+        terminal state or a time limit reached); the others keep theirs. All states (count, n).
+        """
+        which = np.asarray(which, dtype=bool)
+        x = self.get_state()
+        x[which] = self.reset(int(which.sum()))
+        self.set_state(x)
+        return x
+
     @abc.abstractmethod
     def draw_dt(self, count: int) -> np.ndarray:
         """The decision intervals of the next step, one per copy (count,), by the task's law."""
 
     @abc.abstractmethod
     def step(self, u: np.ndarray, dt: np.ndarray) -> Step:
-        """Advance every copy by its dt under its action held constant; the transitions."""
+        """Advance every copy by its dt under its action held constant; the transitions (a
+        copy that reaches a terminal state stops there: Step.terminal, Step.dt)."""
 
     @abc.abstractmethod
     def get_state(self) -> np.ndarray:

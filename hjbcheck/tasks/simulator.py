@@ -32,12 +32,26 @@ IntegratorChoice = Literal["auto", "exact", "rk4", "euler"]
 
 @dataclass
 class Step:
-    """One batched transition."""
+    """One batched transition.
+
+    A copy that reaches a terminal state (capabilities.terminations: e.g. an unhealthy robot)
+    stops there: its x_next is the terminal state, its dt the time until it was reached, its
+    discounted reward the integral up to it, and no reward accrues after it (its value is 0).
+    The end of an episode by the time limit is no terminal state.
+    """
 
     x_next: np.ndarray  # (M, n)
     reward_rate: np.ndarray  # (M,)  r(x, u) at the start of the step
     discounted_reward: np.ndarray  # (M,)  integral_0^dt e^{-rho s} r ds
-    dt: np.ndarray  # (M,)
+    dt: np.ndarray  # (M,)  the interval run: the one asked for, or less where terminal
+    # (M,) bool: the copy reached a terminal state in this step; None gives all False.
+    terminal: np.ndarray = None  # type: ignore[assignment]
+
+    def __post_init__(self):
+        if self.terminal is None:
+            self.terminal = np.zeros(np.shape(self.dt), dtype=bool)
+        else:
+            self.terminal = np.asarray(self.terminal, dtype=bool)
 
 
 class Simulator:
