@@ -20,7 +20,7 @@ from results import code_version, command_line, publish
 from threadpoolctl import threadpool_limits
 
 from hjbcheck import tasks
-from hjbcheck.tasks.mamujoco import SCENARIOS
+from hjbcheck.tasks.mamujoco import GYMNASIUM_ARGS, SCENARIOS
 
 SECTION = "MaMuJoCo overhead"
 
@@ -32,19 +32,24 @@ def _ours(name: str, count: int, steps: int) -> float:
     dt = np.full(count, env.dt0)
     t0 = time.process_time()
     for _ in range(steps):
-        env.step(u, dt)
+        s = env.step(u, dt)
+        if s.terminal.any():  # restarted, as the raw robots are, so both step whole steps
+            env.reset_copies(s.terminal)
     return steps * count / (time.process_time() - t0)
 
 
 def _raw(name: str, count: int, steps: int) -> float:
-    envs = [gymnasium.make(f"{SCENARIOS[name][0]}-v5").unwrapped for _ in range(count)]
+    scenario = SCENARIOS[name][0]
+    envs = [gymnasium.make(f"{scenario}-v5", **GYMNASIUM_ARGS.get(scenario, {})).unwrapped
+            for _ in range(count)]
     for k, e in enumerate(envs):
         e.reset(seed=k)
     u = np.random.default_rng(0).uniform(-1, 1, (count, envs[0].action_space.shape[0]))
     t0 = time.process_time()
     for _ in range(steps):
         for e, a in zip(envs, u):
-            e.step(a)
+            if e.step(a)[2]:  # terminated
+                e.reset()
     return steps * count / (time.process_time() - t0)
 
 
@@ -66,7 +71,9 @@ def main(argv=None) -> int:
         f"Command: `{command_line(__file__, argv)}` ({code_version()}; CPU time, one thread).", "",
         "Both step frame_skip frames of the same model per transition; hjbcheck steps frame by",
         "frame to integrate the discounted reward (MuJoCo's mj_step per frame, a Python loop",
-        "over the copies).", "", *rows, ""])
+        "over the copies), with the solver's warm start off (the raw robots keep it), and",
+        "where the robot terminates checks the healthy ranges after every frame; terminal",
+        "copies are restarted in both.", "", *rows, ""])
     publish(SECTION, text, write=not args.no_write)
     return 0
 

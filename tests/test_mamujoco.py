@@ -12,6 +12,9 @@ from hjbcheck.tasks.mamujoco import SCENARIOS, MaMuJoCoTask
 
 pytestmark = pytest.mark.marl
 NAMES = list(SCENARIOS)
+TERMINATING = [n for n in NAMES if SCENARIOS[n][0] in ("Ant", "Walker2d")]
+# An unhealthy state of each terminating robot: the coordinate and a value outside its range.
+UNHEALTHY = {"Ant": (2, 0.1), "Walker2d": (1, 0.5)}
 
 
 @pytest.fixture(scope="module", params=NAMES)
@@ -46,7 +49,9 @@ def test_local_observations_are_upstream_observations(task):
 
 
 def test_a_step_of_frame_skip_frames_is_upstreams_step(task):
-    """The same physics and, with a vanishing discount, upstream's per-step reward."""
+    """The same physics and, with a vanishing discount, upstream's per-step reward (but for
+    the ant: its contact cost per frame, its forward term from qpos rather than the torso's
+    xpos, one frame old after mj_step; test_one_frame_rewards_are_upstreams_terms)."""
     flat = MaMuJoCoTask(task.kind, rho=1e-9)
     env = tasks.environment(flat, 2)
     x = env.reset(1)
@@ -59,10 +64,40 @@ def test_a_step_of_frame_skip_frames_is_upstreams_step(task):
     assert not terminated
     upstream = np.concatenate([single.data.qpos, single.data.qvel])
     np.testing.assert_allclose(s.x_next[0], upstream, rtol=0, atol=1e-10)
-    assert s.discounted_reward[0] == pytest.approx(reward, rel=1e-7, abs=1e-9)
+    if not flat.contact_weight:
+        assert s.discounted_reward[0] == pytest.approx(reward, rel=1e-7, abs=1e-9)
     # The rate at the start: upstream's terms divided by dt0.
-    expected = (flat.forward_weight * x[0, flat.nq] - flat.ctrl_weight * np.sum(u ** 2)) / flat.dt0
-    assert s.reward_rate[0] == pytest.approx(expected)
+    expected = (flat.forward_weight * x[0, flat.nq] + flat.healthy_reward -
+                flat.ctrl_weight * np.sum(u ** 2)) / flat.dt0
+    if not flat.contact_weight:
+        assert s.reward_rate[0] == pytest.approx(expected)
+    assert not s.terminal[0]
+
+
+def test_one_frame_rewards_are_upstreams_terms(task):
+    """A one-frame step against upstream's step with frame_skip 1: every term but the forward
+    one is upstream's reward times h / dt0 (a rate per dt0 over one frame), the forward term
+    w_f times qpos's x displacement / dt0."""
+    flat = MaMuJoCoTask(task.kind, rho=1e-9)
+    env = tasks.environment(flat, 5)
+    x = env.reset(1)
+    u = np.random.default_rng(3).uniform(-1, 1, (1, flat.action_dim))
+    s = env.step(u, np.array([flat.timestep]))
+    single = flat.single
+    single.set_state(x[0, : flat.nq], x[0, flat.nq:])
+    single.frame_skip = 1
+    try:
+        _, reward, terminated, _, info = single.step(u[0])
+    finally:
+        single.frame_skip = flat.frame_skip
+    assert bool(terminated) == bool(s.terminal[0])
+    np.testing.assert_allclose(s.x_next[0, : flat.nq], single.data.qpos, rtol=0, atol=1e-12)
+    forward = flat.forward_weight * (single.data.qpos[0] - x[0, 0]) / flat.dt0
+    expected = flat.timestep / flat.dt0 * (reward - info["reward_forward"]) + forward
+    assert s.discounted_reward[0] == pytest.approx(expected, rel=1e-7, abs=1e-10)
+    if flat.contact_weight:  # the start rate's contact term: the first frame's solve
+        rate = flat.reward_rate(x, u)[0] + info["reward_contact"] / flat.dt0
+        assert s.reward_rate[0] == pytest.approx(rate, rel=1e-9)
 
 
 def test_the_trajectory_does_not_depend_on_how_frames_are_grouped(task):
@@ -93,6 +128,96 @@ def test_set_get_round_trip_and_steps_from_a_set_state_are_reproducible(task):
     assert env.get_state().shape == (1, task.state_dim)
 
 
+@pytest.mark.parametrize("name", TERMINATING)
+def test_the_healthy_check_is_upstreams(name):
+    task = tasks.make(name)
+    env = tasks.environment(task, 6)
+    x = env.reset(40)
+    rng = np.random.default_rng(0)
+    x[:, : task.nq] += rng.uniform(-0.8, 0.8, (40, task.nq))  # many of them unhealthy
+    ours = task.healthy(x)
+    upstream = []
+    for state in x:
+        task.single.set_state(state[: task.nq], state[task.nq:])
+        upstream.append(bool(task.single.is_healthy))
+    assert ours.tolist() == upstream and 0 < ours.sum() < len(x)
+
+
+@pytest.mark.parametrize("name", TERMINATING)
+def test_an_unhealthy_copy_stops_after_one_frame_beside_a_healthy_one(name):
+    task = tasks.make(name)
+    env = tasks.environment(task, 7)
+    x = env.reset(2)
+    index, value = UNHEALTHY[task.scenario]
+    x[0, index] = value
+    env.set_state(x)
+    s = env.step(np.zeros((2, task.action_dim)), np.full(2, 5 * task.timestep))
+    assert s.terminal.tolist() == [True, False]
+    np.testing.assert_allclose(s.dt, [task.timestep, 5 * task.timestep])
+    # The stopped copy earned no healthy reward, the other one its full rate.
+    assert s.reward_rate[0] < s.reward_rate[1] - 0.5 * task.healthy_reward / task.dt0
+    assert np.array_equal(env.get_state(), s.x_next)
+
+
+@pytest.mark.parametrize("name", TERMINATING)
+def test_the_terminal_frame_does_not_depend_on_how_frames_are_grouped(name):
+    task = tasks.make(name)
+    env = tasks.environment(task, 8)
+    x = env.reset(1)
+    index = UNHEALTHY[task.scenario][0]
+    high = task.single._healthy_z_range[1]
+    x[0, index] = high - 0.02  # just below the upper height bound, rising
+    x[0, task.nq + index] = 3.0
+    u = np.zeros((1, task.action_dim))
+    h = task.timestep
+    env.set_state(x)
+    one = env.step(u, np.array([9 * h]))
+    assert one.terminal[0] and one.dt[0] < 9 * h
+    env.set_state(x)
+    total, elapsed, last = 0.0, 0.0, None
+    for k in (2, 3, 4):
+        last = env.step(u, np.array([k * h]))
+        total += np.exp(-task.rho * elapsed) * last.discounted_reward[0]
+        elapsed += last.dt[0]
+        if last.terminal[0]:
+            break
+    assert last is not None and last.terminal[0]
+    assert elapsed == pytest.approx(one.dt[0], abs=1e-12)
+    np.testing.assert_array_equal(last.x_next, one.x_next)
+    assert total == pytest.approx(one.discounted_reward[0], rel=1e-12, abs=1e-14)
+
+
+def test_the_trainer_restarts_only_the_copy_that_reached_a_terminal_state(tmp_path):
+    import torch
+
+    from hjbcheck.config import RunConfig, TrainConfig
+    from hjbcheck.run import get_algorithm
+    from hjbcheck.train import _Trainer
+
+    task = tasks.make("mamujoco-ant-2x4", episode_steps=10)
+    spec = get_algorithm("maddpg")
+    config = RunConfig(train=TrainConfig(n_envs=3),
+                       algo=spec.make_config({"critic_hidden": (8,), "actor_hidden": (8,),
+                                              "batch_size": 64}))
+    trainer = _Trainer(task, spec, config, 0, tmp_path / "run.pt", torch.device("cpu"),
+                       None)
+    trainer.env_step()  # starts all three episodes
+    x = trainer.x.copy()
+    x[1, 2] = 0.1  # copy 1's torso below the healthy range
+    trainer.env.set_state(x)
+    trainer.x = x
+    trainer.env_step()
+    assert trainer.episode_step.tolist() == [2, 0, 2]
+    assert trainer.buffer.data["terminal"][3:6].tolist() == [0.0, 1.0, 0.0]
+    assert len(trainer.returns) == 1  # copy 1's episode ended
+    before = trainer.x.copy()
+    trainer.env_step()
+    assert trainer.episode_step.tolist() == [3, 1, 3]
+    stored = trainer.buffer.data["x"][6:9].double().numpy()
+    np.testing.assert_allclose(stored[[0, 2]], before[[0, 2]], rtol=1e-6)  # went on
+    assert task.healthy(stored[1:2])[0] and not np.allclose(stored[1], before[1])  # restarted
+
+
 def test_seeded_resets_are_reproducible(task):
     a = tasks.environment(task, 7).reset(3)
     b = tasks.environment(task, 7).reset(3)
@@ -100,8 +225,11 @@ def test_seeded_resets_are_reproducible(task):
     assert np.array_equal(a, b) and not np.allclose(a, c)
 
 
-@pytest.mark.parametrize("algo", ["vip", "vip-novgi", "maddpg"])
-@pytest.mark.parametrize("name", NAMES)
+@pytest.mark.parametrize(("name", "algo"), [
+    *((name, algo) for name in ("mamujoco-swimmer-2x1", "mamujoco-halfcheetah-6x1",
+                                "mamujoco-ant-2x4") for algo in ("vip", "vip-novgi", "maddpg")),
+    ("mamujoco-walker2d-2x3", "maddpg"),  # falls within a few of its 0.05 s steps
+])
 def test_training_resumes_bit_identically(tmp_path, name, algo):
     import torch
 
@@ -132,3 +260,41 @@ def test_training_resumes_bit_identically(tmp_path, name, algo):
             assert torch.equal(v, b[key][k]), (key, k)
     for k in full.resume["replay"]["data"]:
         assert torch.equal(full.resume["replay"]["data"][k], resumed.resume["replay"]["data"][k])
+    if name == "mamujoco-walker2d-2x3":  # terminal copies restarted alone, before the resume too
+        terminal = full.resume["replay"]["data"]["terminal"]
+        assert terminal[:10].any() and terminal[10:].any()
+
+
+@pytest.mark.parametrize("algo", ["vip", "vip-novgi", "maddpg", "dpi", "ipi", "hjbppo", "ctmbrl"])
+@pytest.mark.parametrize("name", ["mpe-spread", "mamujoco-ant-2x4"])
+def test_every_algorithm_trains_and_audits_on_a_marl_task(tmp_path, capsys, name, algo):
+    """A tiny run of every registered method and its Monte-Carlo audit (issue 11); rho 30
+    makes the audit's rollouts short (horizon ln(1000) / rho, 0.23 s)."""
+    import json
+    import math
+
+    from hjbcheck import cli
+    from hjbcheck.run import ALGORITHMS
+
+    if name.startswith("mpe"):
+        pytest.importorskip("mpe2")
+    assert set(ALGORITHMS) == {"vip", "vip-novgi", "maddpg", "dpi", "ipi", "hjbppo", "ctmbrl"}
+    fields = set(ALGORITHMS[algo].config.__dataclass_fields__)
+    small = {"critic_hidden": "[8]", "actor_hidden": "[8]", "model_hidden": "[8]",
+             "batch_size": "4", "replay_size": "8", "actor_delay_steps": "0",
+             "observation": "'local'", "evaluation_steps": "2", "improvement_steps": "1",
+             "segment_steps": "2", "epochs": "1", "ensemble_size": "2", "horizon_steps": "2"}
+    sets = [f"algo.{k}={v}" for k, v in small.items() if k in fields]
+    out = tmp_path / "run.pt"
+    args = ["train", name, "--algo", algo, "--steps", "6", "--quiet", "--out", str(out),
+            "--task-set", "episode_steps=3", "--task-set", "rho=30.0", "--set", "train.n_envs=2"]
+    for s in sets:
+        args += ["--set", s]
+    assert cli.main(args) == 0
+    code = cli.main(["audit", str(out), "--out", str(tmp_path / "audit"), "--mc-states", "1",
+                     "--mc-dt", "0.01"])
+    capsys.readouterr()
+    assert code == 0
+    report = json.loads((tmp_path / "audit" / "audit.json").read_text())
+    assert report["value"]["method"] == "monte_carlo"
+    assert math.isfinite(report["value"]["rel_l2"])

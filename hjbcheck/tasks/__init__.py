@@ -15,11 +15,14 @@ from analytic.capabilities import Capabilities
 from analytic.closed_form import CoupledDuffing
 from analytic.problem import LinearQuadraticProblem, Problem, ProblemError
 from hjbcheck.tasks.as_environment import AsEnvironment
-from hjbcheck.tasks.mamujoco import MaMuJoCoTask  # mujoco itself is imported when one is built
+from hjbcheck.tasks.mamujoco import SCENARIOS as MAMUJOCO_SCENARIOS  # mujoco: when one is built
+from hjbcheck.tasks.mamujoco import MaMuJoCoTask
 from hjbcheck.tasks.mpe import MPESpread, MPETag  # mpe2 likewise
 from hjbcheck.tasks.oscillator import Oscillator
 from hjbcheck.tasks.protocol import AnalyticTask, EnvironmentTask, Task
 from hjbcheck.tasks.simulator import IntegratorChoice, Simulator, Step
+
+MAMUJOCO_TASKS = tuple(MAMUJOCO_SCENARIOS)
 
 # Any user linear-quadratic problem is a task as it stands; the name says so at call sites.
 LinearQuadraticTask = LinearQuadraticProblem
@@ -43,12 +46,11 @@ TASKS: dict[str, Callable[..., Task]] = {
     "coupled_duffing": CoupledDuffing,
     "mpe-spread": MPESpread,
     "mpe-tag": MPETag,
-    "mamujoco-swimmer-2x1": functools.partial(MaMuJoCoTask, "mamujoco-swimmer-2x1"),
-    "mamujoco-halfcheetah-6x1": functools.partial(MaMuJoCoTask, "mamujoco-halfcheetah-6x1"),
+    **{name: functools.partial(MaMuJoCoTask, name) for name in MAMUJOCO_TASKS},
 }
 
 # The entries above that are environment tasks (no analytic dynamics; they need the marl extra).
-ENVIRONMENT_TASKS = ("mpe-spread", "mpe-tag", "mamujoco-swimmer-2x1", "mamujoco-halfcheetah-6x1")
+ENVIRONMENT_TASKS = ("mpe-spread", "mpe-tag", *MAMUJOCO_TASKS)
 
 # Kinds that from_params rebuilds but that are no task of their own on the command line.
 _WRAPPERS: dict[str, Callable[..., Task]] = {AsEnvironment.KIND: _as_environment}

@@ -1,28 +1,52 @@
-"""Continuous-time multi-agent MuJoCo: `mamujoco-swimmer-2x1` and `mamujoco-halfcheetah-6x1`.
+"""Continuous-time multi-agent MuJoCo: `mamujoco-ant-2x4`, `mamujoco-ant-2x4d` (the diagonal
+partition), `mamujoco-ant-4x2`, `mamujoco-halfcheetah-6x1`, `mamujoco-walker2d-2x3`,
+`mamujoco-swimmer-2x1`.
 
 Built on gymnasium-robotics `mamujoco_v1` (the `marl` extra), which partitions a Gymnasium
 MuJoCo robot's actuators among agents and gives each agent the observation of its nearest
-joints. Its single-agent environment supplies the model, the initial distribution
-(`reset_model`) and the reward weights; what continuous time needs is replaced:
+joints. Its single-agent environment (Gymnasium's v5) supplies the model, the initial
+distribution (`reset_model`), the reward weights and the healthy ranges; what continuous time
+needs is replaced:
 
 Time. Upstream repeats an action for `frame_skip` physics frames of the model's timestep h
-(swimmer 4 x 0.01 s, half-cheetah 5 x 0.01 s: the step dt0). Here the number of frames per
-decision step is drawn from UniformInt(1, 9) (the paper's continuous-time MuJoCo), so
-dt = k h. The physics is MuJoCo's own `mj_step` frame by frame, so the trajectory under a held
-action does not depend on how the frames are grouped into steps.
+(swimmer 4 x 0.01 s, half-cheetah and ant 5 x 0.01 s, walker 4 x 0.002 s: the step dt0). Here
+the number of frames per decision step is drawn from UniformInt(1, 9) (the paper's
+continuous-time MuJoCo), so dt = k h. The physics is MuJoCo's own `mj_step` frame by frame,
+with the solver's warm start disabled (mjDSBL_WARMSTART): a frame then depends on (qpos, qvel)
+and the action only, so the trajectory under a held action does not depend on how the frames
+are grouped into steps, and a state set with `set_state` (a reset, a resumed run, an audit's
+start) steps exactly as the same state reached by stepping.
 
-Rewards. Both robots' upstream reward per step is forward_reward_weight times the mean x
-velocity over the step, (x_after - x_before) / dt0, minus ctrl_cost_weight |u|^2. Every term
-becomes a rate by dividing by dt0: r = (w_f xdot - w_c |u|^2) / dt0, so a step of length dt0
-earns upstream's reward, and the total over any time is w_f (distance travelled) / dt0 minus
-the control cost per dt0 of time. A step returns the rate at its start (xdot = qvel[0]) and
-R = integral_0^dt e^{-rho s} r ds: per frame the displacement's term at the frame's midpoint
-discount, the control term exactly. Neither robot terminates, so no termination enters.
+Rewards. Every upstream reward term is a per-step amount; each becomes a rate by dividing by
+dt0, so a step of length dt0 earns upstream's reward: forward w_f xdot / dt0 (upstream: the
+mean x velocity over the step, (x_after - x_before) / dt0, times w_f), control -w_c |u|^2 / dt0,
+and where upstream has them, the healthy reward +w_h / dt0 while healthy and the ant's contact
+cost -w_k |clip(cfrc_ext)|^2 / dt0. A step returns the rate at its start and
+R = integral_0^dt e^{-rho s} r ds, frame by frame: the displacement's term at the frame's
+midpoint discount (the x of qpos; upstream's ant reads the torso's xpos, which after mj_step
+is one frame old), the control term exactly; the healthy term exactly over each frame whose
+end state is healthy (upstream's rule per step, at frame resolution); the contact term exactly
+over each frame with that frame's contact forces (mj_rnePostConstraint after its mj_step, as
+upstream evaluates them after its last frame).
 
-State (the critic's input; `get_state`, `set_state`): (qpos, qvel) of the model, the x
-position included (it enters no observation and no reward rate, but makes every state
-settable). Each agent observes upstream's local observation of its joints; every entry of it
-is a qpos or qvel entry, so `local_observations` is that index set in state coordinates.
+Terminations (ant, walker: upstream's `terminate_when_unhealthy`). Upstream's healthy checks
+(ant: qpos and qvel finite and the torso's z in healthy_z_range; walker: z and the torso angle
+strictly inside healthy_z_range and healthy_angle_range) are evaluated after every frame, not
+only at the step's end, so that the exit time (to within one frame h) and everything after it
+do not depend on the decision steps' lengths. A copy that becomes unhealthy stops at that
+frame: its Step has terminal True, x_next the unhealthy state, dt the frames run, R the reward
+up to it; after it no reward accrues and the value is 0 (DESIGN.md, "Terminal states"): the
+healthy reward rate simply stops, and there is no further terminal penalty.
+
+State (the critic's input; `get_state`, `set_state`): (qpos, qvel) of the model, the x (and
+for the ant y) position included (they enter no observation and no reward rate, but make every
+state settable). Each agent observes upstream's local observation of its joints; every entry
+of it is a qpos or qvel entry, so `local_observations` is that index set in state coordinates.
+Two departures: the ant's observations leave out the contact forces cfrc_ext (Gymnasium's
+include_cfrc_ext_in_observation=False, and mamujoco's local categories without "cfrc_ext"):
+they are no state coordinates but outputs of the constraint solve (functions of the state and
+the action), and the protocol's observations are index sets of the state; the walker's actors
+see qvel unclipped (upstream clips its observed velocities to [-10, 10]).
 """
 
 from __future__ import annotations
@@ -41,7 +65,15 @@ __all__ = ["MaMuJoCoTask"]
 
 # registry name -> (mamujoco scenario, agent configuration)
 SCENARIOS = {"mamujoco-swimmer-2x1": ("Swimmer", "2x1"),
-             "mamujoco-halfcheetah-6x1": ("HalfCheetah", "6x1")}
+             "mamujoco-halfcheetah-6x1": ("HalfCheetah", "6x1"),
+             "mamujoco-ant-2x4": ("Ant", "2x4"),
+             "mamujoco-ant-2x4d": ("Ant", "2x4d"),
+             "mamujoco-ant-4x2": ("Ant", "4x2"),
+             "mamujoco-walker2d-2x3": ("Walker2d", "2x3")}
+# Arguments of the Gymnasium robot and mamujoco's local observation categories per scenario
+# (the ant: no contact forces observed; module docstring, "State").
+GYMNASIUM_ARGS: dict[str, dict[str, Any]] = {"Ant": {"include_cfrc_ext_in_observation": False}}
+LOCAL_CATEGORIES: dict[str, list[list[str]]] = {"Ant": [["qpos", "qvel"], ["qpos"]]}
 
 
 class MaMuJoCoTask(EnvironmentTask):
@@ -78,14 +110,23 @@ class MaMuJoCoTask(EnvironmentTask):
         self._mujoco = mujoco
         self.kind, self.name = kind, kind
         scenario, conf = SCENARIOS[kind]
-        self.multi: Any = mamujoco_v1.parallel_env(scenario, conf).unwrapped
+        self.scenario = scenario
+        self.multi: Any = mamujoco_v1.parallel_env(
+            scenario, conf, local_categories=LOCAL_CATEGORIES.get(scenario),
+            **GYMNASIUM_ARGS.get(scenario, {})).unwrapped
         self.single: Any = self.multi.single_agent_env.unwrapped
         self.model = self.single.model
+        # A frame that depends on (qpos, qvel, u) only (module docstring, "Time").
+        self.model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_WARMSTART)
         self.frame_skip = int(self.single.frame_skip)
         self.timestep = float(self.model.opt.timestep)
         self.dt0 = self.frame_skip * self.timestep
         self.forward_weight = float(self.single._forward_reward_weight)
         self.ctrl_weight = float(self.single._ctrl_cost_weight)
+        # The terms only some robots have (0 where upstream has none).
+        self.terminates = bool(getattr(self.single, "_terminate_when_unhealthy", False))
+        self.healthy_reward = float(getattr(self.single, "_healthy_reward", 0.0))
+        self.contact_weight = float(getattr(self.single, "_contact_cost_weight", 0.0))
         self.nq, self.nv = int(self.model.nq), int(self.model.nv)
 
         self.rho, self.max_frames = float(rho), int(max_frames)
@@ -101,18 +142,19 @@ class MaMuJoCoTask(EnvironmentTask):
         self.u_max = np.asarray(high, dtype=float)
         self._local = self._local_indices()
         self.capabilities = Capabilities(analytic_dynamics=False, settable_state=True,
-                                         local_observations=True, input_bounds=True)
+                                         local_observations=True, input_bounds=True,
+                                         terminations=self.terminates)
         self._rng = np.random.default_rng(0)
         self._data: list[Any] = []
 
     def _local_indices(self) -> tuple[tuple[int, ...], ...]:
         """Upstream's local observations (indices into the single-agent observation) mapped to
         (qpos, qvel) coordinates."""
-        struct = self.single.observation_structure
-        if set(struct) != {"skipped_qpos", "qpos", "qvel"}:
+        struct = {k: v for k, v in self.single.observation_structure.items() if v}
+        if set(struct) - {"skipped_qpos"} != {"qpos", "qvel"}:
             raise ProblemError(f"{self.kind}: observations beyond qpos and qvel "
                                f"({', '.join(struct)}) are not state coordinates")
-        skipped, n_qpos = int(struct["skipped_qpos"]), int(struct["qpos"])
+        skipped, n_qpos = int(struct.get("skipped_qpos", 0)), int(struct["qpos"])
 
         def state_index(j: int) -> int:
             return skipped + j if j < n_qpos else self.nq + (j - n_qpos)
@@ -146,10 +188,38 @@ class MaMuJoCoTask(EnvironmentTask):
     def draw_dt(self, count: int) -> np.ndarray:
         return self._rng.integers(1, self.max_frames + 1, size=int(count)) * self.timestep
 
+    def healthy(self, x: np.ndarray) -> np.ndarray:
+        """Upstream's healthy check at states x (M, n): (M,) bool (all True for a robot that
+        does not terminate)."""
+        x = np.atleast_2d(np.asarray(x, dtype=float))
+        return np.array([self._healthy(s[: self.nq], s[self.nq:]) for s in x], dtype=bool)
+
+    def _healthy(self, qpos: np.ndarray, qvel: np.ndarray) -> bool:
+        """Upstream's `is_healthy` of one state (checked after every frame, so kept cheap)."""
+        if not self.terminates:
+            return True
+        if self.scenario == "Ant":
+            low, high = self.single._healthy_z_range
+            return bool(low <= qpos[2] <= high and np.isfinite(qpos).all() and
+                        np.isfinite(qvel).all())
+        if self.scenario == "Walker2d":
+            (z_low, z_high), (a_low, a_high) = (self.single._healthy_z_range,
+                                                self.single._healthy_angle_range)
+            return bool(z_low < qpos[1] < z_high and a_low < qpos[2] < a_high)
+        raise ProblemError(f"{self.kind}: no healthy check for {self.scenario}")
+
+    def contact_cost(self, data: Any) -> float:
+        """w_k |clip(cfrc_ext)|^2 of one copy's MjData (its last constraint solve)."""
+        low, high = self.single._contact_force_range
+        force = np.clip(data.cfrc_ext, low, high).ravel()
+        return self.contact_weight * float(force @ force)
+
     def reward_rate(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """r = (w_f xdot - w_c |u|^2) / dt0 at states x (M, n) and actions u (M, m): (M,)."""
+        """The rate at states x (M, n) and actions u (M, m) without the contact cost (which
+        needs the constraint solve: `step` adds it): (M,),
+        r = (w_f xdot + w_h [healthy] - w_c |u|^2) / dt0."""
         x, u = np.atleast_2d(x), np.atleast_2d(u)
-        return (self.forward_weight * x[:, self.nq] -
+        return (self.forward_weight * x[:, self.nq] + self.healthy_reward * self.healthy(x) -
                 self.ctrl_weight * np.sum(u ** 2, axis=1)) / self.dt0
 
     def step(self, u: np.ndarray, dt: np.ndarray) -> Step:
@@ -165,26 +235,42 @@ class MaMuJoCoTask(EnvironmentTask):
                                f"timestep {self.timestep}")
         x = self.get_state()
         rate = self.reward_rate(x, u)
-        # Per frame f: the displacement's discount at the frame's midpoint; the constant
-        # control term's discount integrated exactly, over the first k frames.
+        # Per frame f: the displacement's discount at the frame's midpoint; the discount of
+        # the terms constant over a frame integrated exactly over it (held[f + 1] - held[f]).
         h, rho, steps = self.timestep, self.rho, int(frames.max())
         midpoint = [math.exp(-rho * (f + 0.5) * h) for f in range(steps)]
-        held = [(1.0 - math.exp(-rho * k * h)) / rho for k in range(steps + 1)]
+        held = [-math.expm1(-rho * k * h) / rho for k in range(steps + 1)]
         control = self.ctrl_weight * np.sum(u ** 2, axis=1) / self.dt0
         discounted = np.zeros(count)
+        terminal = np.zeros(count, dtype=bool)
         for i, data in enumerate(self._data):
             data.ctrl[:] = u[i]
-            travelled, before = 0.0, float(data.qpos[0])
+            travelled, before, constant = 0.0, float(data.qpos[0]), 0.0
             for f in range(frames[i]):
                 self._mujoco.mj_step(self.model, data)
                 after = float(data.qpos[0])
                 travelled += midpoint[f] * (after - before)
                 before = after
-            self._mujoco.mj_rnePostConstraint(self.model, data)
-            discounted[i] = self.forward_weight / self.dt0 * travelled - \
-                control[i] * held[frames[i]]
+                frame_rate = -control[i]
+                if self.contact_weight:
+                    self._mujoco.mj_rnePostConstraint(self.model, data)
+                    contact = self.contact_cost(data) / self.dt0
+                    frame_rate -= contact
+                    if f == 0:  # the first frame's solve is at the step's start
+                        rate[i] -= contact
+                if self.terminates:
+                    healthy = self._healthy(data.qpos, data.qvel)
+                    frame_rate += self.healthy_reward / self.dt0 * healthy
+                    terminal[i] = not healthy
+                constant += frame_rate * (held[f + 1] - held[f])
+                if terminal[i]:  # the copy stops at its terminal state
+                    frames[i] = f + 1
+                    break
+            if not self.contact_weight:
+                self._mujoco.mj_rnePostConstraint(self.model, data)
+            discounted[i] = self.forward_weight / self.dt0 * travelled + constant
         return Step(x_next=self.get_state(), reward_rate=rate, discounted_reward=discounted,
-                    dt=dt)
+                    dt=np.where(terminal, frames * self.timestep, dt), terminal=terminal)
 
     def get_state(self) -> np.ndarray:
         if not self._data:
@@ -200,11 +286,24 @@ class MaMuJoCoTask(EnvironmentTask):
             self._data.append(self._mujoco.MjData(self.model))
         del self._data[len(x):]
         for data, state in zip(self._data, x):
-            data.qpos[:], data.qvel[:] = state[: self.nq], state[self.nq:]
-            data.time = 0.0
-            data.act[:] = 0.0
-            data.qacc_warmstart[:] = 0.0
-            self._mujoco.mj_forward(self.model, data)
+            self._set(data, state)
+
+    def _set(self, data: Any, state: np.ndarray) -> None:
+        data.qpos[:], data.qvel[:] = state[: self.nq], state[self.nq:]
+        data.time = 0.0
+        data.act[:] = 0.0
+        data.qacc_warmstart[:] = 0.0
+        self._mujoco.mj_forward(self.model, data)
+
+    def reset_copies(self, which: np.ndarray) -> np.ndarray:
+        """The protocol's reset_copies (the same draws), in place: the other copies' MjData
+        are left alone, and none is reallocated."""
+        self.single.np_random = self._rng
+        for i in np.flatnonzero(np.asarray(which, dtype=bool)):
+            self.single.reset_model()
+            self._set(self._data[i], np.concatenate([self.single.data.qpos,
+                                                     self.single.data.qvel]))
+        return self.get_state()
 
     def random_state(self) -> dict:
         return dict(self._rng.bit_generator.state)
