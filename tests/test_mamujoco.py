@@ -265,7 +265,11 @@ def test_training_resumes_bit_identically(tmp_path, name, algo):
         assert terminal[:10].any() and terminal[10:].any()
 
 
-@pytest.mark.parametrize("algo", ["vip", "vip-novgi", "maddpg", "dpi", "ipi", "hjbppo", "ctmbrl"])
+LIBRARY_ALGORITHMS = ("mappo", "matd3", "maddpg-torchrl")  # the baselines extra (torchrl)
+
+
+@pytest.mark.parametrize("algo", ["vip", "vip-novgi", "maddpg", "dpi", "ipi", "hjbppo", "ctmbrl",
+                                  *LIBRARY_ALGORITHMS])
 @pytest.mark.parametrize("name", ["mpe-spread", "mamujoco-ant-2x4"])
 def test_every_algorithm_trains_and_audits_on_a_marl_task(tmp_path, capsys, name, algo):
     """A tiny run of every registered method and its Monte-Carlo audit (issue 11); rho 30
@@ -278,7 +282,10 @@ def test_every_algorithm_trains_and_audits_on_a_marl_task(tmp_path, capsys, name
 
     if name.startswith("mpe"):
         pytest.importorskip("mpe2")
-    assert set(ALGORITHMS) == {"vip", "vip-novgi", "maddpg", "dpi", "ipi", "hjbppo", "ctmbrl"}
+    if algo in LIBRARY_ALGORITHMS:
+        pytest.importorskip("torchrl")
+    assert set(ALGORITHMS) == {"vip", "vip-novgi", "maddpg", "dpi", "ipi", "hjbppo", "ctmbrl",
+                               *LIBRARY_ALGORITHMS}
     fields = set(ALGORITHMS[algo].config.__dataclass_fields__)
     small = {"critic_hidden": "[8]", "actor_hidden": "[8]", "model_hidden": "[8]",
              "batch_size": "4", "replay_size": "8", "actor_delay_steps": "0",

@@ -31,6 +31,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from hjbcheck.algorithm import TERMINAL_KEY
 from hjbcheck.errors import UserError
 from hjbcheck.models import mlp
 from hjbcheck.tasks.protocol import Task
@@ -100,11 +101,15 @@ class CentralCritic(nn.Module):
         return self.net(x if a is None else torch.cat([x, a], dim=-1))
 
 
-def check_fixed_dt(name: str, dt: torch.Tensor, train_dt: float) -> None:
-    """ValueError unless every transition of the batch is at the fixed training dt."""
-    if torch.any(torch.abs(dt - train_dt) > 1e-5 * train_dt):
+def check_fixed_dt(name: str, dt: torch.Tensor, train_dt: float, terminal=None) -> None:
+    """ValueError unless every transition of the batch is at the fixed training dt; a terminal
+    transition ends at its exit time, earlier (it is not bootstrapped, so its dt is unused)."""
+    off = torch.abs(dt - train_dt) > 1e-5 * train_dt
+    if terminal is not None:
+        off &= torch.as_tensor(terminal, device=dt.device) < 0.5
+    if torch.any(off):
         raise ValueError(f"{name} trains at the fixed dt {train_dt}; the batch holds dt in "
-                         f"[{float(dt.min()):.4g}, {float(dt.max()):.4g}]")
+                         f"[{float(dt[off].min()):.4g}, {float(dt[off].max()):.4g}]")
 
 
 def transitions(lib, batch: Mapping[str, Any], scale: torch.Tensor, device) -> Any:
@@ -114,7 +119,7 @@ def transitions(lib, batch: Mapping[str, Any], scale: torch.Tensor, device) -> A
     dtype = torch.get_default_dtype()
     x, u, R, x_next = (torch.as_tensor(batch[k], dtype=dtype, device=device)
                        for k in ("x", "u", "R", "x_next"))
-    terminal = batch.get("terminal")
+    terminal = batch.get(TERMINAL_KEY)
     ended = (torch.zeros(len(x), dtype=torch.bool, device=device) if terminal is None
              else torch.as_tensor(terminal, device=device) > 0.5)
     return lib.TensorDict({

@@ -33,7 +33,7 @@ from typing import Any, Literal
 
 import torch
 
-from hjbcheck.algorithm import Requirements, check_requirements, observation_indices
+from hjbcheck.algorithm import TERMINAL_KEY, Requirements, check_requirements, observation_indices
 from hjbcheck.baselines.torchrl_common import (
     CentralCritic,
     DecentralisedActors,
@@ -162,7 +162,7 @@ class _CentralisedDeterministic:
         self.lib = lib = library(self.name)
         self.task, self.config = task, config
         self.requirements = Requirements(local_observations=config.observation == "local",
-                                         training_dt=config.train_dt)
+                                         training_dt=config.train_dt, terminations=True)
         check_requirements(self.name, self.requirements, task)
         self.device = torch.device(device)
         self.gamma = math.exp(-task.rho * config.train_dt)
@@ -248,7 +248,8 @@ class _CentralisedDeterministic:
     def update(self, batch: Mapping[str, Any], step: int) -> dict[str, float]:
         """One step of the library's losses on a replay batch at the fixed dt; nothing of it
         depends on the environment step (the shared interface's `step`)."""
-        check_fixed_dt(self.name, self._tensor(batch["dt"]), self.config.train_dt)
+        check_fixed_dt(self.name, self._tensor(batch["dt"]), self.config.train_dt,
+                       batch.get(TERMINAL_KEY))
         td = transitions(self.lib, batch, self.scale, self.device)
         with private_rng(self.generator):
             losses = self._losses(td)

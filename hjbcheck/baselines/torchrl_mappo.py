@@ -40,7 +40,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from hjbcheck.algorithm import Requirements, check_requirements, observation_indices
+from hjbcheck.algorithm import TERMINAL_KEY, Requirements, check_requirements, observation_indices
 from hjbcheck.baselines.rollouts import rollout_successors
 from hjbcheck.baselines.torchrl_common import (
     CentralCritic,
@@ -203,7 +203,8 @@ class MAPPO:
         self.lib = lib = library(self.name)
         self.task, self.config = task, config
         self.requirements = Requirements(local_observations=config.observation == "local",
-                                         training_dt=config.train_dt, on_policy=True)
+                                         training_dt=config.train_dt, on_policy=True,
+                                         terminations=True)
         check_requirements(self.name, self.requirements, task)
         self.device = torch.device(device)
         self.gamma = math.exp(-task.rho * config.train_dt)
@@ -292,7 +293,8 @@ class MAPPO:
     def update(self, batch: Mapping[str, Any], step: int) -> dict[str, float]:
         """One PPO update on the rollout `batch` (the transitions since the last update, in
         order), then the std of the next rollout from the schedule at `step`."""
-        check_fixed_dt(self.name, self._tensor(batch["dt"]), self.config.train_dt)
+        check_fixed_dt(self.name, self._tensor(batch["dt"]), self.config.train_dt,
+                       batch.get(TERMINAL_KEY))
         td = self.rollout(batch)
         c, M = self.config, td.batch_size[0]
         sums = {"critic": 0.0, "actor": 0.0, "clip_fraction": 0.0}
