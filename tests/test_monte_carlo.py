@@ -10,6 +10,7 @@ from hjbcheck.audit.monte_carlo import (
     compare_value,
     finite_difference_gradient,
     monte_carlo_value,
+    sample_states,
 )
 from hjbcheck.errors import UserError
 from hjbcheck.tasks import AsEnvironment, Oscillator
@@ -164,3 +165,23 @@ def test_audit_run_on_a_trained_mpe_run(tmp_path):
     assert report["value"]["states"] == 2 and np.isfinite(report["value"]["rel_l2"])
     assert set(report["gradient"]) >= {"all", "positions", "velocities"}
     assert np.isfinite(report["gradient"]["all"]["uncertainty"])
+
+
+def test_sampled_states_never_lie_past_a_terminal_state():
+    """A walker driven at full negative input falls within its episodes; those copies restart, so
+    every sampled state is healthy (the critic's V means nothing past the exit set)."""
+    pytest.importorskip("gymnasium_robotics")
+    from hjbcheck import tasks
+
+    env = tasks.environment(tasks.make("mamujoco-walker2d-2x3"), seed=0)
+
+    def push(x, dt):
+        return -np.ones((len(x), env.action_dim))
+
+    env.seed(3)
+    x, fell = env.reset(16), False
+    for _ in range(env.episode_steps):
+        s = env.step(push(x, None), env.draw_dt(16))
+        x, fell = s.x_next, fell or bool(s.terminal.any())
+    assert fell, "the push must make some walker fall, or the test shows nothing"
+    assert env.healthy(sample_states(env, push, 16, seed=3)).all()

@@ -359,7 +359,8 @@ def sample_states(env: EnvironmentTask, policy: Policy, count: int, seed: int = 
                   ) -> np.ndarray:
     """States (count, n) along the policy's own episodes: from the initial distribution, each
     taken after a uniform number of steps in [0, episode_steps) at the task's dt law (the
-    region the critic was trained on)."""
+    region the critic was trained on). A copy that reaches a terminal state restarts from the
+    initial distribution, as in training: no sampled state lies past a terminal one."""
     if count < 1:
         raise UserError(f"the Monte-Carlo audit needs at least one state, got {count}")
     env.seed(int(seed))
@@ -368,7 +369,8 @@ def sample_states(env: EnvironmentTask, policy: Policy, count: int, seed: int = 
     out = x.copy()
     for k in range(int(stop.max())):
         dt = env.draw_dt(count)
-        x = env.step(env.clip_action(np.asarray(policy(x, dt), dtype=float)), dt).x_next
+        s = env.step(env.clip_action(np.asarray(policy(x, dt), dtype=float)), dt)
+        x = env.reset_copies(s.terminal) if s.terminal.any() else s.x_next
         out[stop == k + 1] = x[stop == k + 1]
     return out
 
