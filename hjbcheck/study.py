@@ -13,7 +13,8 @@ A study file (TOML) names a task, a budget, seeds and variants:
     [task_params]                  # optional: task constructor parameters for every variant
     rho = 0.95
     [audit]                        # optional: states, seed, dt_grid, slice_resolution,
-    states = 512                   #   thresholds = { "gradient.rel_l2" = 0.05 }
+    states = 512                   #   thresholds = { "gradient.rel_l2" = 0.05 }; for an
+                                   #   environment task seed, mc_states, mc_dt
     [variants.vip]                 # the first variant is the baseline of the paired differences
     algo = "vip"
     [variants.relu]
@@ -29,9 +30,12 @@ A variant's settings are, each over the one before: its preset, its config file 
 study's), the study's task_params and set, its own task_params and set.
 
 Each run is its own directory DIR/runs/<variant>/seed-<seed>/ with run.pt (hjbcheck.train) and
-run-audit/ (the files of `hjbcheck audit`). The runs go to an executor (hjbcheck.sweep: local
-processes or Dask); each returns its metrics, and only this process writes DIR/results.csv,
-results.json and results.md (after every finished run, atomically).
+run-audit/ (the files of `hjbcheck audit`; for an environment task, which has no analytic
+truth, its Monte-Carlo audit with --mc-states, --mc-dt and --seed from [audit], and beside it
+policy-return.json, the policy's mean discounted return over the audit's states). The runs go
+to an executor (hjbcheck.sweep: local processes or Dask); each returns its metrics, and only
+this process writes DIR/results.csv, results.json and results.md (after every finished run,
+atomically).
 
 Resuming: a run whose run file has every step, the study's settings and a readable audit.json
 of the study's audit settings is not run again; a run file with fewer steps is resumed from its
@@ -45,6 +49,7 @@ input (nothing run).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import io
 import json
@@ -80,19 +85,31 @@ __all__ = [
 ]
 
 SCHEMA = "hjbcheck.study/1"
+# Beside an environment task's Monte-Carlo audit.json: the mean return over its states.
+POLICY_RETURN = "policy-return.json"
+POLICY_RETURN_SCHEMA = "hjbcheck.study.policy_return/1"
 
 # The headline metrics, in the order of the tables (read_metrics adds one return gap per dt of
-# the audit's dt sweep after them).
+# the audit's dt sweep after them): the analytic audit's, the Monte-Carlo audit's (environment
+# tasks), the training's own. A run has None for those its kind of audit does not give.
 METRICS = ("value_rel_l2", "gradient_rel_l2", "policy_rel_l2", "return_gap", "pass",
+           "mc_value_rel_err", "mc_value_uncertainty", "fd_gradient_rel_err",
+           "fd_gradient_uncertainty", "fd_gradient_cosine", "mc_return", "train_return",
            "train_time_s")
 _LABELS = {"value_rel_l2": "V rel L2", "gradient_rel_l2": "grad V rel L2",
            "policy_rel_l2": "u rel L2", "return_gap": "return gap", "pass": "pass rate",
-           "train_time_s": "train s"}
+           "mc_value_rel_err": "V rel L2 (MC)", "mc_value_uncertainty": "± (MC)",
+           "fd_gradient_rel_err": "grad V rel L2 (FD)", "fd_gradient_uncertainty": "± (FD)",
+           "fd_gradient_cosine": "grad V cos (FD)", "mc_return": "return (MC)",
+           "train_return": "train return", "train_time_s": "train s"}
 
 _STUDY_KEYS = ("description", "task", "task_params", "steps", "paper_steps", "seeds", "config",
                "set", "audit", "variants")
 _VARIANT_KEYS = ("algo", "preset", "config", "set", "task_params")
-_AUDIT_KEYS = ("states", "seed", "dt_grid", "slice_resolution", "thresholds")
+_AUDIT_KEYS = ("states", "seed", "dt_grid", "slice_resolution", "thresholds", "mc_states",
+               "mc_dt")
+# The analytic audit's keys; an environment task's Monte-Carlo audit takes seed and mc_*.
+_ANALYTIC_AUDIT_KEYS = ("states", "dt_grid", "slice_resolution", "thresholds")
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 BUDGETS = ("laptop", "paper")
 
@@ -196,9 +213,17 @@ def _audit_settings(value, what: str) -> dict:
     if "states" in d:
         out["states"] = _positive_int(d["states"], f"{what}.states")
     if "seed" in d:
-        if isinstance(d["seed"], bool) or not isinstance(d["seed"], int):
-            raise UserError(f"{what}.seed must be an integer, got {d['seed']!r}")
+        if isinstance(d["seed"], bool) or not isinstance(d["seed"], int) or d["seed"] < 0:
+            raise UserError(f"{what}.seed must be an integer >= 0, got {d['seed']!r}")
         out["seed"] = d["seed"]
+    if "mc_states" in d:
+        out["mc_states"] = _positive_int(d["mc_states"], f"{what}.mc_states")
+    if "mc_dt" in d:
+        dt = d["mc_dt"]
+        if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not (
+                math.isfinite(dt) and dt > 0):
+            raise UserError(f"{what}.mc_dt must be a positive number, got {dt!r}")
+        out["mc_dt"] = float(dt)
     if "dt_grid" in d:
         grid = d["dt_grid"]
         if not isinstance(grid, list) or not grid or not all(
@@ -349,9 +374,27 @@ def variant_sections(study: Study, variant: Variant) -> dict:
 
 
 def _resolved_audit(study: Study) -> dict:
+    """The jobs' audit settings: the analytic audit's, or for an environment task (no
+    analytic truth) the Monte-Carlo audit's, {"method": "monte_carlo", "states", "dt",
+    "seed"} with `hjbcheck audit`'s defaults; a key of the other kind is a UserError."""
+    from hjbcheck import tasks
     from hjbcheck.audit.core import DEFAULT_DT_GRID
 
     a = study.audit
+    what = _where(study.path, "audit")
+    if study.task in tasks.ENVIRONMENT_TASKS:
+        given = [k for k in _ANALYTIC_AUDIT_KEYS if k in a]
+        if given:
+            raise UserError(f"{what}.{given[0]}: task {study.task!r} has no analytic ground "
+                            "truth; its Monte-Carlo audit takes seed, mc_states and mc_dt")
+        defaults = _monte_carlo_args(["run.pt"])
+        return {"method": "monte_carlo", "states": a.get("mc_states", defaults.mc_states),
+                "dt": a.get("mc_dt", defaults.mc_dt), "seed": a.get("seed", defaults.seed)}
+    given = [k for k in ("mc_states", "mc_dt") if k in a]
+    if given:
+        raise UserError(f"{what}.{given[0]}: the Monte-Carlo audit is for environment tasks "
+                        f"({', '.join(tasks.ENVIRONMENT_TASKS)}); {study.task!r} gets the "
+                        "analytic audit (states, seed, dt_grid, slice_resolution, thresholds)")
     return {"states": a.get("states", 512), "seed": a.get("seed", 0),
             "dt_grid": list(a.get("dt_grid", DEFAULT_DT_GRID)),
             "slice_resolution": a.get("slice_resolution", 31),
@@ -439,28 +482,59 @@ def expand(study: Study, out, budget: str = "laptop", steps: int | None = None,
 # --------------------------------------------------------------------------------------------
 
 
-def read_metrics(audit: dict, curves: dict) -> dict:
+def read_metrics(audit: dict, curves: dict, policy_return: dict | None = None) -> dict:
     """The study's numbers of one run, from its audit.json dictionary and training curves.
 
-    The only place that knows the audit's key paths: value.rel_l2, gradient.rel_l2,
-    policy.rel_l2, policy.return_gap, verdict.pass and dt_sweep's return gap per dt (as
-    ``return_gap@dt=<dt>``); the training time is the curves' last time_s. A part the audit
-    skipped gives None.
+    The only place that knows the audit's key paths. The analytic audit (schema
+    hjbcheck.audit/1): value.rel_l2, gradient.rel_l2, policy.rel_l2, policy.return_gap,
+    verdict.pass and dt_sweep's return gap per dt (as ``return_gap@dt=<dt>``). The Monte-Carlo
+    audit of an environment task (`_monte_carlo_metrics`), with `policy_return` (the
+    policy-return.json beside it) for mc_return. From the curves: the training time (the last
+    time_s) and train_return, the last logged mean discounted return of the training's own
+    (exploring) episodes. A metric the run's kind of audit does not give, or a part it
+    skipped, is None.
     """
+    from hjbcheck.audit.command import MONTE_CARLO_SCHEMA
 
     def get(section: str, key: str):
         value = audit.get(section, {}).get(key)
         return None if value is None else float(value)
 
-    out = {"value_rel_l2": get("value", "rel_l2"), "gradient_rel_l2": get("gradient", "rel_l2"),
-           "policy_rel_l2": get("policy", "rel_l2"), "return_gap": get("policy", "return_gap"),
-           "pass": float(bool(audit["verdict"]["pass"])),
-           "train_time_s": float(curves["time_s"][-1]) if curves.get("time_s") else None}
+    out: dict = dict.fromkeys(METRICS)
+    returns = [float(v) for v in curves.get("return_discounted", []) if _finite(v)]
+    out.update(train_return=returns[-1] if returns else None,
+               train_time_s=float(curves["time_s"][-1]) if curves.get("time_s") else None)
+    if audit.get("schema") == MONTE_CARLO_SCHEMA:
+        out.update(_monte_carlo_metrics(audit))
+        mean = (policy_return or {}).get("mean")
+        out["mc_return"] = None if mean is None else float(mean)
+        return out
+    out.update(value_rel_l2=get("value", "rel_l2"), gradient_rel_l2=get("gradient", "rel_l2"),
+               policy_rel_l2=get("policy", "rel_l2"), return_gap=get("policy", "return_gap"),
+               **{"pass": float(bool(audit["verdict"]["pass"]))})
     sweep = audit.get("dt_sweep", {})
     if "skipped" not in sweep and "audited" in sweep.get("policies", {}):
         for dt, gap in zip(sweep["dt_grid"], sweep["policies"]["audited"]["return_gap"]):
             out[f"return_gap@dt={dt:g}"] = None if gap is None else float(gap)
     return out
+
+
+def _monte_carlo_metrics(audit: dict) -> dict:
+    """A Monte-Carlo audit.json's numbers (schema hjbcheck.audit.monte_carlo/1): value.rel_l2
+    and .uncertainty, gradient.all.rel_l2, .uncertainty and .cosine_mean. Only these keys are
+    read, so sections the audit adds do not matter; one it lacks gives None."""
+
+    def get(*path: str):
+        node: Any = audit
+        for key in path:
+            node = node.get(key) if isinstance(node, dict) else None
+        return None if node is None else float(node)
+
+    return {"mc_value_rel_err": get("value", "rel_l2"),
+            "mc_value_uncertainty": get("value", "uncertainty"),
+            "fd_gradient_rel_err": get("gradient", "all", "rel_l2"),
+            "fd_gradient_uncertainty": get("gradient", "all", "uncertainty"),
+            "fd_gradient_cosine": get("gradient", "all", "cosine_mean")}
 
 
 def _first_difference(now: dict, had: dict, prefix: str) -> str | None:
@@ -487,11 +561,20 @@ def _run_file_mismatch(job: Job, data: dict) -> str | None:
 
 
 def _audit_current(job: Job) -> bool:
-    """audit.json is there, readable, and of the job's audit settings."""
+    """audit.json is there, readable, and of the job's audit settings (for the Monte-Carlo
+    audit, its policy-return.json too)."""
+    from hjbcheck.audit.command import MONTE_CARLO_SCHEMA
+
     try:
         with open(Path(job.audit_dir) / "audit.json", encoding="utf-8") as fh:
             d = json.load(fh)
         s = d["settings"]
+        if job.audit.get("method") == "monte_carlo":
+            with open(Path(job.audit_dir) / POLICY_RETURN, encoding="utf-8") as fh:
+                r = json.load(fh)
+            mine = {k: job.audit[k] for k in ("states", "dt", "seed")}
+            return (d["schema"] == MONTE_CARLO_SCHEMA and r["schema"] == POLICY_RETURN_SCHEMA
+                    and {k: s[k] for k in mine} == mine == r["settings"])
         return (str(d["schema"]).startswith("hjbcheck.audit/")
                 and s["states"] == job.audit["states"] and s["seed"] == job.audit["seed"]
                 and list(s["dt_grid"]) == job.audit["dt_grid"]
@@ -529,7 +612,11 @@ def finished_metrics(job: Job) -> dict:
 
     with open(Path(job.audit_dir) / "audit.json", encoding="utf-8") as fh:
         audit = json.load(fh)
-    return read_metrics(audit, read_run_file(job.run)["curves"])
+    policy_return = None
+    if job.audit.get("method") == "monte_carlo":
+        with open(Path(job.audit_dir) / POLICY_RETURN, encoding="utf-8") as fh:
+            policy_return = json.load(fh)
+    return read_metrics(audit, read_run_file(job.run)["curves"], policy_return)
 
 
 def _one_line(exc: BaseException) -> str:
@@ -560,6 +647,9 @@ def _train_and_audit(job: Job, state: str) -> None:
         task = tasks.from_params(job.task_params)
         train(task, job.algo, config, seed=job.seed, steps=job.steps, out=job.run,
               resume=state == "resume", progress=False)
+    if job.audit.get("method") == "monte_carlo":
+        _monte_carlo_audit(job)
+        return
     run = load_run(job.run)
     result = audit_critic(
         run.critic, run.task, run.algo.policy, run.algo.models,
@@ -567,6 +657,46 @@ def _train_and_audit(job: Job, state: str) -> None:
         dt_grid=job.audit["dt_grid"], slice_resolution=job.audit["slice_resolution"],
         source=f"{job.run} ({run.algo_name}, seed {run.seed}, {run.steps} steps)")
     result.write(job.audit_dir)
+
+
+def _monte_carlo_args(argv: list[str]) -> argparse.Namespace:
+    """`hjbcheck audit`'s options parsed from `argv` (its own parser: its defaults and checks)."""
+    from hjbcheck.audit import command
+
+    parser = argparse.ArgumentParser(prog="hjbcheck audit")
+    command.add_arguments(parser)
+    return parser.parse_args(argv)
+
+
+def _monte_carlo_audit(job: Job) -> None:
+    """An environment task's audit: `hjbcheck audit RUN.pt` itself (the Monte-Carlo audit.json
+    and report.md), then policy-return.json, the mean over the same states of the Monte-Carlo
+    value of the run's deterministic policy (the return the audit compares V with; audit.json
+    keeps only the comparison)."""
+    import numpy as np
+
+    from hjbcheck import tasks
+    from hjbcheck.audit import command, monte_carlo
+    from hjbcheck.run import load_run
+
+    a = job.audit
+    args = _monte_carlo_args([job.run, "--out", job.audit_dir, "--mc-states", str(a["states"]),
+                              "--mc-dt", repr(a["dt"]), "--seed", str(a["seed"])])
+    with contextlib.redirect_stdout(io.StringIO()):  # its summary; the study has results.md
+        command.run(args)
+    run = load_run(job.run)
+    # The audit's states and rollouts (monte_carlo.audit_run): the same seed and dt.
+    env = tasks.environment(run.task, a["seed"])
+    policy = monte_carlo.policy_of(run.algo)
+    states = monte_carlo.sample_states(env, policy, a["states"], a["seed"])
+    value = monte_carlo.monte_carlo_value(env, policy, states, dt=a["dt"], seed=a["seed"])
+    hio.write_json(Path(job.audit_dir) / POLICY_RETURN, {
+        "schema": POLICY_RETURN_SCHEMA, "method": "monte_carlo",
+        "source": f"{job.run} ({run.algo_name}, seed {run.seed}, {run.steps} steps)",
+        "settings": {k: a[k] for k in ("states", "dt", "seed")},
+        "mean": float(np.mean(value.value)),
+        "std": float(np.std(value.value, ddof=1)) if len(value.value) > 1 else None,
+        "uncertainty_mean": float(np.mean(value.uncertainty))})
 
 
 def execute(job: Job) -> dict:
@@ -672,7 +802,9 @@ def _cell(s: dict) -> str:
 
 def _results_md(header: dict, records: list[dict], agg: dict) -> str:
     variants = list(agg["per_variant"])
-    head = list(METRICS)
+    # The columns some run has (an environment task's study has no analytic metrics).
+    head = [m for m in METRICS if any(s[m]["n"] for s in agg["per_variant"].values())] \
+        or list(METRICS)
     counts = {s: sum(r["status"] == s for r in records) for s in ("ok", "failed", "pending")}
     lines = [f"# Study {header['name']}", ""]
     if header["description"]:
@@ -685,7 +817,12 @@ def _results_md(header: dict, records: list[dict], agg: dict) -> str:
         "## Per variant", "",
         ("mean ± std [min, max] (n) over the seeds' successful runs; the audit's relative L2 "
          "errors and return gap (lower is better), the share of runs whose audit passed, and "
-         "the training time."), "",
+         "the training time." if "pass" in head else
+         "mean ± std [min, max] (n) over the seeds' successful runs; the Monte-Carlo audit's "
+         "relative L2 errors of V and grad V (lower is better) with their stated "
+         "uncertainty (±) and the mean cosine of grad V, the deterministic policy's "
+         "discounted return from the audit's states (return (MC)), the last logged return of "
+         "the training's exploring episodes, and the training time."), "",
         "| variant | algo | " + " | ".join(_LABELS[m] for m in head) + " |",
         "|---|---|" + "---|" * len(head)]
     algos = header["algos"]

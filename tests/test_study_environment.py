@@ -1,0 +1,228 @@
+"""`hjbcheck study` on an environment task (mpe-spread): the Monte-Carlo audit per run, its
+metrics in the results, resuming.
+
+A tiny study (vip and maddpg, one seed, 12 steps of 2 copies, tiny networks, a Monte-Carlo audit
+of 2 states at dt 0.25) runs through the local executor (worker processes).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("mpe2")
+
+from hjbcheck import study as hstudy
+from hjbcheck.audit.command import MONTE_CARLO_SCHEMA
+from hjbcheck.errors import UserError
+from hjbcheck.sweep import make_executor
+
+pytestmark = pytest.mark.marl
+
+STUDY = """
+description = "vip and maddpg on tiny networks"
+task = "mpe-spread"
+steps = 12
+seeds = [1]
+[task_params]
+episode_steps = 4
+[set]
+"algo.batch_size" = 8
+"algo.observation" = "local"
+"train.n_envs" = 2
+"train.log_every" = 3
+"train.checkpoint_every" = 4
+[audit]
+mc_states = 2
+mc_dt = 0.25
+seed = 3
+[variants.vip]
+algo = "vip"
+[variants.vip.set]
+"algo.critic_hidden" = [8]
+"algo.model_hidden" = [8]
+"algo.actor_hidden" = [8]
+"algo.actor_delay_steps" = 0
+[variants.maddpg]
+algo = "maddpg"
+set = { "algo.critic_hidden" = [8], "algo.actor_hidden" = [8] }
+"""
+
+ANALYTIC = ("value_rel_l2", "gradient_rel_l2", "policy_rel_l2", "return_gap", "pass")
+
+
+class Serial:
+    """Each job in this process; remembers what it ran (as tests/test_study.py)."""
+
+    workers = 1
+
+    def __init__(self):
+        self.ran = []
+
+    def map_unordered(self, fn, items):
+        for item in items:
+            self.ran.append((item.variant, item.seed))
+            yield item, fn(item)
+
+    def close(self):
+        pass
+
+
+def _run(path: Path, out: Path, executor, steps=None) -> list[dict]:
+    study = hstudy.load_study(path)
+    return hstudy.run_study(study, out, executor, hstudy.expand(study, out, steps=steps),
+                            progress=False)
+
+
+def _numbers(records) -> dict:
+    return {(r["variant"], r["seed"]): {k: v for k, v in r["metrics"].items()
+                                        if k != "train_time_s"} for r in records}
+
+
+def _policy_value(run_path: str, audit: dict) -> tuple[np.ndarray, np.ndarray]:
+    """The Monte-Carlo value of the run's policy and its critic's V at the audit's states,
+    computed here from hjbcheck.audit.monte_carlo's parts."""
+    import torch
+
+    from hjbcheck import tasks
+    from hjbcheck.audit import monte_carlo
+    from hjbcheck.run import load_run
+
+    s = audit["settings"]
+    run = load_run(run_path)
+    env = tasks.environment(run.task, s["seed"])
+    policy = monte_carlo.policy_of(run.algo)
+    states = monte_carlo.sample_states(env, policy, s["states"], s["seed"])
+    ref = monte_carlo.monte_carlo_value(env, policy, states, dt=s["dt"], seed=s["seed"]).value
+    with torch.no_grad():
+        v = run.algo.value(torch.as_tensor(states, dtype=torch.get_default_dtype()))
+    return ref, v.double().numpy().reshape(-1)
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory):
+    """The study run once through the local executor: (study file, out dir, records)."""
+    d = tmp_path_factory.mktemp("mpe-study")
+    path = d / "s.toml"
+    path.write_text(STUDY)
+    executor = make_executor("local", workers=1)
+    try:
+        records = _run(path, d / "out", executor)
+    finally:
+        executor.close()
+    assert [r["status"] for r in records] == ["ok", "ok"], records
+    return path, d / "out", records
+
+
+def test_each_run_gets_the_monte_carlo_audit_and_its_metrics(finished):
+    _, out, records = finished
+    for r in records:
+        audit_dir = Path(r["audit"])
+        audit = json.loads((audit_dir / "audit.json").read_text())
+        assert audit["schema"] == MONTE_CARLO_SCHEMA
+        assert audit["settings"] == {"states": 2, "dt": 0.25, "seed": 3}
+        assert "Monte-Carlo audit" in (audit_dir / "report.md").read_text()
+        m = r["metrics"]
+        assert m["mc_value_rel_err"] == audit["value"]["rel_l2"]
+        assert m["mc_value_uncertainty"] == audit["value"]["uncertainty"]
+        assert m["fd_gradient_rel_err"] == audit["gradient"]["all"]["rel_l2"]
+        assert m["fd_gradient_uncertainty"] == audit["gradient"]["all"]["uncertainty"]
+        assert m["fd_gradient_cosine"] == audit["gradient"]["all"]["cosine_mean"]
+        assert all(m[k] is None for k in ANALYTIC)
+        # mc_return is the mean over the audit's own states of the value V is compared with:
+        # that value and the critic's V give the audit's relative error back.
+        ref, v = _policy_value(r["run"], audit)
+        assert np.linalg.norm(v - ref) / np.linalg.norm(ref) == pytest.approx(
+            audit["value"]["rel_l2"], rel=1e-9)
+        assert m["mc_return"] == pytest.approx(float(np.mean(ref)), rel=1e-12)
+        # The training's own return: the last logged mean of its finished episodes.
+        from hjbcheck.run import read_run_file
+
+        curves = read_run_file(r["run"])["curves"]
+        logged = [x for x in curves["return_discounted"] if math.isfinite(x)]
+        assert logged and m["train_return"] == logged[-1]
+
+    data = json.loads((out / "results.json").read_text())
+    assert data["study"]["audit"] == {"method": "monte_carlo", "states": 2, "dt": 0.25,
+                                      "seed": 3}
+    vip, maddpg = records
+    assert data["per_variant"]["maddpg"]["mc_return"]["mean"] == maddpg["metrics"]["mc_return"]
+    assert data["paired"]["maddpg"]["fd_gradient_cosine"]["mean"] == pytest.approx(
+        maddpg["metrics"]["fd_gradient_cosine"] - vip["metrics"]["fd_gradient_cosine"])
+    assert data["per_variant"]["vip"]["value_rel_l2"]["n"] == 0
+    md = (out / "results.md").read_text()
+    header = next(line for line in md.splitlines() if line.startswith("| variant | algo |"))
+    for label in ("V rel L2 (MC)", "grad V rel L2 (FD)", "grad V cos (FD)", "return (MC)",
+                  "train return"):
+        assert f" {label} |" in header, header
+    assert "pass rate" not in header and "u rel L2" not in header
+    assert "the Monte-Carlo audit's relative L2 errors" in md
+    assert "| maddpg | 1 | ok |" in md
+
+
+def test_a_second_study_skips_every_run(finished):
+    path, out, records = finished
+    ex = Serial()
+    again = _run(path, out, ex)
+    assert ex.ran == [] and [r["state"] for r in again] == ["done", "done"]
+    assert _numbers(again) == _numbers(records)
+
+
+def test_a_partial_or_stale_audit_is_redone_without_training(finished, tmp_path):
+    import shutil
+
+    path, out, records = finished
+    out2 = tmp_path / "out"
+    shutil.copytree(out, out2)
+    # Killed between audit.json and policy-return.json: that run's audit is redone.
+    vip_audit = Path(str(records[0]["audit"]).replace(str(out), str(out2)))
+    (vip_audit / hstudy.POLICY_RETURN).unlink()
+    ex = Serial()
+    again = _run(path, out2, ex)
+    assert ex.ran == [("vip", 1)] and [r["state"] for r in again] == ["audit", "done"]
+    assert _numbers(again) == _numbers(records)
+    # Other Monte-Carlo settings: every audit again, no training.
+    for edit in (("mc_dt = 0.25", "mc_dt = 0.5"), ("mc_states = 2", "mc_states = 3"),
+                 ("seed = 3", "seed = 4")):
+        other = tmp_path / "t.toml"
+        other.write_text(STUDY.replace(*edit))
+        jobs = hstudy.expand(hstudy.load_study(other), out2)
+        assert [hstudy.job_state(j) for j in jobs] == ["audit", "audit"], edit
+
+
+@pytest.mark.slow
+def test_an_interrupted_training_resumes_to_the_same_numbers(finished, tmp_path):
+    _, _, records = finished
+    one = tmp_path / "s.toml"
+    one.write_text(STUDY.split("[variants.maddpg]")[0])
+    part = _run(one, tmp_path / "out", Serial(), steps=8)  # stopped at its checkpoint at 8
+    assert [r["status"] for r in part] == ["ok"]
+    resumed = _run(one, tmp_path / "out", Serial())
+    assert [r["state"] for r in resumed] == ["resume"]
+    assert _numbers(resumed)[("vip", 1)] == _numbers(records)[("vip", 1)]
+
+
+@pytest.mark.parametrize("edit, message", [
+    (("mc_states = 2", "states = 2"),
+     "audit.states: task 'mpe-spread' has no analytic ground truth"),
+    (("mc_states = 2", "mc_states = 2\nthresholds = { \"value.rel_l2\" = 0.1 }"),
+     "audit.thresholds: task 'mpe-spread' has no analytic ground truth"),
+    (("mc_dt = 0.25", "mc_dt = 0"), "audit.mc_dt must be a positive number"),
+    (("mc_dt = 0.25", "mc_dt = \"fast\""), "audit.mc_dt must be a positive number"),
+    (("mc_states = 2", "mc_states = 0"), "audit.mc_states must be a positive integer"),
+    (("seed = 3", "seed = -1"), "audit.seed must be an integer >= 0"),
+    (("mc_states = 2", "mc_state = 2"), "unknown key 'mc_state'"),
+    (("task = \"mpe-spread\"", "task = \"oscillator\""),
+     "audit.mc_states: the Monte-Carlo audit is for environment tasks"),
+])
+def test_bad_audit_settings_are_one_line(tmp_path, edit, message):
+    assert edit[0] in STUDY
+    path = tmp_path / "s.toml"
+    path.write_text(STUDY.replace(*edit))
+    with pytest.raises(UserError, match=message) as info:
+        hstudy.expand(hstudy.load_study(path), tmp_path)
+    assert "\n" not in str(info.value)
