@@ -816,8 +816,8 @@ def _results_md(header: dict, records: list[dict], agg: dict) -> str:
          f"{counts['pending']} not run yet."), "",
         "## Per variant", "",
         ("mean ± std [min, max] (n) over the seeds' successful runs; the audit's relative L2 "
-         "errors and return gap (lower is better), the share of runs whose audit passed, and "
-         "the training time." if "pass" in head else
+         "errors and return gap (lower is better), the share of runs whose audit passed, the "
+         "last logged return of the training's exploring episodes, and the training time." if (header["audit"] or {}).get("method") != "monte_carlo" else
          "mean ± std [min, max] (n) over the seeds' successful runs; the Monte-Carlo audit's "
          "relative L2 errors of V and grad V (lower is better) with their stated "
          "uncertainty (±) and the mean cosine of grad V, the deterministic policy's "
