@@ -85,29 +85,32 @@ __all__ = [
 ]
 
 SCHEMA = "hjbcheck.study/1"
-# Beside an environment task's Monte-Carlo audit.json: the mean return over its states.
+# Beside an environment task's Monte-Carlo audit.json: the policy's returns (mean over the
+# audit's states; over EPISODES episodes of the task, the same for every run).
 POLICY_RETURN = "policy-return.json"
 POLICY_RETURN_SCHEMA = "hjbcheck.study.policy_return/1"
+EPISODES = 100
 
 # The headline metrics, in the order of the tables (read_metrics adds one return gap per dt of
 # the audit's dt sweep after them): the analytic audit's, the Monte-Carlo audit's (environment
 # tasks), the training's own. A run has None for those its kind of audit does not give.
 METRICS = ("value_rel_l2", "gradient_rel_l2", "policy_rel_l2", "return_gap", "pass",
            "mc_value_rel_err", "mc_value_uncertainty", "fd_gradient_rel_err",
-           "fd_gradient_uncertainty", "fd_gradient_cosine", "mc_return", "train_return",
-           "train_time_s")
+           "fd_gradient_uncertainty", "fd_gradient_cosine", "mc_return", "eval_return",
+           "train_return", "train_time_s")
 _LABELS = {"value_rel_l2": "V rel L2", "gradient_rel_l2": "grad V rel L2",
            "policy_rel_l2": "u rel L2", "return_gap": "return gap", "pass": "pass rate",
            "mc_value_rel_err": "V rel L2 (MC)", "mc_value_uncertainty": "± (MC)",
            "fd_gradient_rel_err": "grad V rel L2 (FD)", "fd_gradient_uncertainty": "± (FD)",
            "fd_gradient_cosine": "grad V cos (FD)", "mc_return": "return (MC)",
-           "train_return": "train return", "train_time_s": "train s"}
+           "eval_return": "return (episodes)", "train_return": "train return",
+           "train_time_s": "train s"}
 
 _STUDY_KEYS = ("description", "task", "task_params", "steps", "paper_steps", "seeds", "config",
                "set", "audit", "variants")
 _VARIANT_KEYS = ("algo", "preset", "config", "set", "task_params")
 _AUDIT_KEYS = ("states", "seed", "dt_grid", "slice_resolution", "thresholds", "mc_states",
-               "mc_dt")
+               "mc_dt", "episodes")
 # The analytic audit's keys; an environment task's Monte-Carlo audit takes seed and mc_*.
 _ANALYTIC_AUDIT_KEYS = ("states", "dt_grid", "slice_resolution", "thresholds")
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
@@ -218,6 +221,8 @@ def _audit_settings(value, what: str) -> dict:
         out["seed"] = d["seed"]
     if "mc_states" in d:
         out["mc_states"] = _positive_int(d["mc_states"], f"{what}.mc_states")
+    if "episodes" in d:
+        out["episodes"] = _positive_int(d["episodes"], f"{what}.episodes")
     if "mc_dt" in d:
         dt = d["mc_dt"]
         if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not (
@@ -376,7 +381,8 @@ def variant_sections(study: Study, variant: Variant) -> dict:
 def _resolved_audit(study: Study) -> dict:
     """The jobs' audit settings: the analytic audit's, or for an environment task (no
     analytic truth) the Monte-Carlo audit's, {"method": "monte_carlo", "states", "dt",
-    "seed"} with `hjbcheck audit`'s defaults; a key of the other kind is a UserError."""
+    "seed", "episodes"} with `hjbcheck audit`'s defaults (and EPISODES); a key of the other
+    kind is a UserError."""
     from hjbcheck import tasks
     from hjbcheck.audit.core import DEFAULT_DT_GRID
 
@@ -386,11 +392,13 @@ def _resolved_audit(study: Study) -> dict:
         given = [k for k in _ANALYTIC_AUDIT_KEYS if k in a]
         if given:
             raise UserError(f"{what}.{given[0]}: task {study.task!r} has no analytic ground "
-                            "truth; its Monte-Carlo audit takes seed, mc_states and mc_dt")
+                            "truth; its Monte-Carlo audit takes seed, mc_states, mc_dt and "
+                            "episodes")
         defaults = _monte_carlo_args(["run.pt"])
         return {"method": "monte_carlo", "states": a.get("mc_states", defaults.mc_states),
-                "dt": a.get("mc_dt", defaults.mc_dt), "seed": a.get("seed", defaults.seed)}
-    given = [k for k in ("mc_states", "mc_dt") if k in a]
+                "dt": a.get("mc_dt", defaults.mc_dt), "seed": a.get("seed", defaults.seed),
+                "episodes": a.get("episodes", EPISODES)}
+    given = [k for k in ("mc_states", "mc_dt", "episodes") if k in a]
     if given:
         raise UserError(f"{what}.{given[0]}: the Monte-Carlo audit is for environment tasks "
                         f"({', '.join(tasks.ENVIRONMENT_TASKS)}); {study.task!r} gets the "
@@ -489,10 +497,10 @@ def read_metrics(audit: dict, curves: dict, policy_return: dict | None = None) -
     hjbcheck.audit/1): value.rel_l2, gradient.rel_l2, policy.rel_l2, policy.return_gap,
     verdict.pass and dt_sweep's return gap per dt (as ``return_gap@dt=<dt>``). The Monte-Carlo
     audit of an environment task (`_monte_carlo_metrics`), with `policy_return` (the
-    policy-return.json beside it) for mc_return. From the curves: the training time (the last
-    time_s) and train_return, the last logged mean discounted return of the training's own
-    (exploring) episodes. A metric the run's kind of audit does not give, or a part it
-    skipped, is None.
+    policy-return.json beside it) for mc_return and eval_return. From the curves: the training
+    time (the last time_s) and train_return, the last logged mean discounted return of the
+    training's own (exploring) episodes. A metric the run's kind of audit does not give, or a
+    part it skipped, is None.
     """
     from hjbcheck.audit.command import MONTE_CARLO_SCHEMA
 
@@ -506,8 +514,10 @@ def read_metrics(audit: dict, curves: dict, policy_return: dict | None = None) -
                train_time_s=float(curves["time_s"][-1]) if curves.get("time_s") else None)
     if audit.get("schema") == MONTE_CARLO_SCHEMA:
         out.update(_monte_carlo_metrics(audit))
-        mean = (policy_return or {}).get("mean")
-        out["mc_return"] = None if mean is None else float(mean)
+        r = policy_return or {}
+        for key, value in (("mc_return", r.get("mean")),
+                           ("eval_return", r.get("episodes", {}).get("mean"))):
+            out[key] = None if value is None else float(value)
         return out
     out.update(value_rel_l2=get("value", "rel_l2"), gradient_rel_l2=get("gradient", "rel_l2"),
                policy_rel_l2=get("policy", "rel_l2"), return_gap=get("policy", "return_gap"),
@@ -574,7 +584,8 @@ def _audit_current(job: Job) -> bool:
                 r = json.load(fh)
             mine = {k: job.audit[k] for k in ("states", "dt", "seed")}
             return (d["schema"] == MONTE_CARLO_SCHEMA and r["schema"] == POLICY_RETURN_SCHEMA
-                    and {k: s[k] for k in mine} == mine == r["settings"])
+                    and {k: s[k] for k in mine} == mine
+                    and r["settings"] == {**mine, "episodes": job.audit["episodes"]})
         return (str(d["schema"]).startswith("hjbcheck.audit/")
                 and s["states"] == job.audit["states"] and s["seed"] == job.audit["seed"]
                 and list(s["dt_grid"]) == job.audit["dt_grid"]
@@ -668,11 +679,29 @@ def _monte_carlo_args(argv: list[str]) -> argparse.Namespace:
     return parser.parse_args(argv)
 
 
+def _episode_returns(env, policy, count: int, seed: int):
+    """Discounted returns (count,) of `policy` over `count` episodes of the task from its
+    initial states at its own dt law, discounted from each episode's start as the trainer's
+    returns are; seeded, so every run meets the same episodes (and dt draws)."""
+    import numpy as np
+
+    env.seed(int(seed))
+    x = env.reset(count)
+    t, total = np.zeros(count), np.zeros(count)
+    for _ in range(env.episode_steps):
+        dt = env.draw_dt(count)
+        s = env.step(env.clip_action(np.asarray(policy(x, dt), dtype=float)), dt)
+        total += np.exp(-env.rho * t) * s.discounted_reward
+        t, x = t + dt, s.x_next
+    return total
+
+
 def _monte_carlo_audit(job: Job) -> None:
     """An environment task's audit: `hjbcheck audit RUN.pt` itself (the Monte-Carlo audit.json
-    and report.md), then policy-return.json, the mean over the same states of the Monte-Carlo
-    value of the run's deterministic policy (the return the audit compares V with; audit.json
-    keeps only the comparison)."""
+    and report.md), then policy-return.json with the run's deterministic policy's returns: the
+    mean over the audit's states of the Monte-Carlo value the audit compares V with (audit.json
+    keeps only the comparison), and the mean over the task's episodes (`_episode_returns`),
+    the one return every run of a study is measured on alike."""
     import numpy as np
 
     from hjbcheck import tasks
@@ -690,13 +719,18 @@ def _monte_carlo_audit(job: Job) -> None:
     policy = monte_carlo.policy_of(run.algo)
     states = monte_carlo.sample_states(env, policy, a["states"], a["seed"])
     value = monte_carlo.monte_carlo_value(env, policy, states, dt=a["dt"], seed=a["seed"])
+    episodes = _episode_returns(env, policy, a["episodes"], a["seed"])
     hio.write_json(Path(job.audit_dir) / POLICY_RETURN, {
         "schema": POLICY_RETURN_SCHEMA, "method": "monte_carlo",
         "source": f"{job.run} ({run.algo_name}, seed {run.seed}, {run.steps} steps)",
-        "settings": {k: a[k] for k in ("states", "dt", "seed")},
+        "settings": {k: a[k] for k in ("states", "dt", "seed", "episodes")},
         "mean": float(np.mean(value.value)),
         "std": float(np.std(value.value, ddof=1)) if len(value.value) > 1 else None,
-        "uncertainty_mean": float(np.mean(value.uncertainty))})
+        "uncertainty_mean": float(np.mean(value.uncertainty)),
+        "episodes": {"count": len(episodes), "steps": run.task.episode_steps,
+                     "mean": float(np.mean(episodes)),
+                     "standard_error": float(np.std(episodes, ddof=1) / math.sqrt(len(episodes)))
+                     if len(episodes) > 1 else None}})
 
 
 def execute(job: Job) -> dict:
@@ -817,12 +851,15 @@ def _results_md(header: dict, records: list[dict], agg: dict) -> str:
         "## Per variant", "",
         ("mean ± std [min, max] (n) over the seeds' successful runs; the audit's relative L2 "
          "errors and return gap (lower is better), the share of runs whose audit passed, the "
-         "last logged return of the training's exploring episodes, and the training time." if (header["audit"] or {}).get("method") != "monte_carlo" else
+         "last logged return of the training's exploring episodes, and the training time."
+         if (header["audit"] or {}).get("method") != "monte_carlo" else
          "mean ± std [min, max] (n) over the seeds' successful runs; the Monte-Carlo audit's "
          "relative L2 errors of V and grad V (lower is better) with their stated "
          "uncertainty (±) and the mean cosine of grad V, the deterministic policy's "
-         "discounted return from the audit's states (return (MC)), the last logged return of "
-         "the training's exploring episodes, and the training time."), "",
+         "discounted return from the audit's states (return (MC), each run's own states) and "
+         "over the task's episodes (return (episodes), the same episodes for every run), the "
+         "last logged return of the training's exploring episodes (at the training's dt: a "
+         "fixed-dt method's is not comparable), and the training time."), "",
         "| variant | algo | " + " | ".join(_LABELS[m] for m in head) + " |",
         "|---|---|" + "---|" * len(head)]
     algos = header["algos"]

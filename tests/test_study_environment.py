@@ -40,6 +40,7 @@ episode_steps = 4
 mc_states = 2
 mc_dt = 0.25
 seed = 3
+episodes = 6
 [variants.vip]
 algo = "vip"
 [variants.vip.set]
@@ -103,6 +104,26 @@ def _policy_value(run_path: str, audit: dict) -> tuple[np.ndarray, np.ndarray]:
     return ref, v.double().numpy().reshape(-1)
 
 
+def _episodes(run_path: str, count: int, seed: int) -> np.ndarray:
+    """The run's deterministic policy's discounted returns over `count` seeded episodes of its
+    task (as benchmarks/bench_marl_returns.py measures them)."""
+    from hjbcheck import tasks
+    from hjbcheck.audit.monte_carlo import policy_of
+    from hjbcheck.run import load_run
+
+    run = load_run(run_path)
+    env = tasks.environment(run.task, seed)
+    policy = policy_of(run.algo)
+    x = env.reset(count)
+    t, total = np.zeros(count), np.zeros(count)
+    for _ in range(run.task.episode_steps):
+        dt = env.draw_dt(count)
+        s = env.step(run.task.clip_action(policy(x, dt)), dt)
+        total += np.exp(-run.task.rho * t) * s.discounted_reward
+        t, x = t + dt, s.x_next
+    return total
+
+
 @pytest.fixture(scope="module")
 def finished(tmp_path_factory):
     """The study run once through the local executor: (study file, out dir, records)."""
@@ -139,6 +160,8 @@ def test_each_run_gets_the_monte_carlo_audit_and_its_metrics(finished):
         assert np.linalg.norm(v - ref) / np.linalg.norm(ref) == pytest.approx(
             audit["value"]["rel_l2"], rel=1e-9)
         assert m["mc_return"] == pytest.approx(float(np.mean(ref)), rel=1e-12)
+        assert m["eval_return"] == pytest.approx(float(np.mean(_episodes(r["run"], 6, 3))),
+                                                 rel=1e-12)
         # The training's own return: the last logged mean of its finished episodes.
         from hjbcheck.run import read_run_file
 
@@ -148,7 +171,7 @@ def test_each_run_gets_the_monte_carlo_audit_and_its_metrics(finished):
 
     data = json.loads((out / "results.json").read_text())
     assert data["study"]["audit"] == {"method": "monte_carlo", "states": 2, "dt": 0.25,
-                                      "seed": 3}
+                                      "seed": 3, "episodes": 6}
     vip, maddpg = records
     assert data["per_variant"]["maddpg"]["mc_return"]["mean"] == maddpg["metrics"]["mc_return"]
     assert data["paired"]["maddpg"]["fd_gradient_cosine"]["mean"] == pytest.approx(
@@ -157,7 +180,7 @@ def test_each_run_gets_the_monte_carlo_audit_and_its_metrics(finished):
     md = (out / "results.md").read_text()
     header = next(line for line in md.splitlines() if line.startswith("| variant | algo |"))
     for label in ("V rel L2 (MC)", "grad V rel L2 (FD)", "grad V cos (FD)", "return (MC)",
-                  "train return"):
+                  "return (episodes)", "train return"):
         assert f" {label} |" in header, header
     assert "pass rate" not in header and "u rel L2" not in header
     assert "the Monte-Carlo audit's relative L2 errors" in md
@@ -187,7 +210,7 @@ def test_a_partial_or_stale_audit_is_redone_without_training(finished, tmp_path)
     assert _numbers(again) == _numbers(records)
     # Other Monte-Carlo settings: every audit again, no training.
     for edit in (("mc_dt = 0.25", "mc_dt = 0.5"), ("mc_states = 2", "mc_states = 3"),
-                 ("seed = 3", "seed = 4")):
+                 ("seed = 3", "seed = 4"), ("episodes = 6", "episodes = 7")):
         other = tmp_path / "t.toml"
         other.write_text(STUDY.replace(*edit))
         jobs = hstudy.expand(hstudy.load_study(other), out2)
@@ -216,6 +239,7 @@ def test_an_interrupted_training_resumes_to_the_same_numbers(finished, tmp_path)
     (("mc_states = 2", "mc_states = 0"), "audit.mc_states must be a positive integer"),
     (("seed = 3", "seed = -1"), "audit.seed must be an integer >= 0"),
     (("mc_states = 2", "mc_state = 2"), "unknown key 'mc_state'"),
+    (("episodes = 6", "episodes = 0"), "audit.episodes must be a positive integer"),
     (("task = \"mpe-spread\"", "task = \"oscillator\""),
      "audit.mc_states: the Monte-Carlo audit is for environment tasks"),
 ])
