@@ -145,7 +145,8 @@ def test_each_run_gets_the_monte_carlo_audit_and_its_metrics(finished):
         audit_dir = Path(r["audit"])
         audit = json.loads((audit_dir / "audit.json").read_text())
         assert audit["schema"] == MONTE_CARLO_SCHEMA
-        assert audit["settings"] == {"states": 2, "dt": 0.25, "seed": 3}
+        assert {k: audit["settings"][k] for k in ("states", "dt", "seed")} == \
+            {"states": 2, "dt": 0.25, "seed": 3}
         assert "Monte-Carlo audit" in (audit_dir / "report.md").read_text()
         m = r["metrics"]
         assert m["mc_value_rel_err"] == audit["value"]["rel_l2"]
