@@ -495,7 +495,8 @@ def read_metrics(audit: dict, curves: dict, policy_return: dict | None = None) -
 
     The only place that knows the audit's key paths. The analytic audit (schema
     hjbcheck.audit/1): value.rel_l2, gradient.rel_l2, policy.rel_l2, policy.return_gap,
-    verdict.pass and dt_sweep's return gap per dt (as ``return_gap@dt=<dt>``). The Monte-Carlo
+    verdict.pass and dt_sweep's return gap per dt (as ``return_gap@dt=<dt>``, and beyond the
+    LQR law's at that dt as ``excess_gap@dt=<dt>``). The Monte-Carlo
     audit of an environment task (`_monte_carlo_metrics`), with `policy_return` (the
     policy-return.json beside it) for mc_return and eval_return. From the curves: the training
     time (the last time_s) and train_return, the last logged mean discounted return of the
@@ -526,6 +527,13 @@ def read_metrics(audit: dict, curves: dict, policy_return: dict | None = None) -
     if "skipped" not in sweep and "audited" in sweep.get("policies", {}):
         for dt, gap in zip(sweep["dt_grid"], sweep["policies"]["audited"]["return_gap"]):
             out[f"return_gap@dt={dt:g}"] = None if gap is None else float(gap)
+        # Any policy held over dt falls short of V*; the optimal (LQR) law held the same way
+        # is the reference that tells a method's own loss from the zero-order hold's.
+        lqr = sweep.get("lqr_law") or {}
+        for dt, gap, ref in zip(sweep["dt_grid"], sweep["policies"]["audited"]["return_gap"],
+                                lqr.get("return_gap") or []):
+            out[f"excess_gap@dt={dt:g}"] = (None if gap is None or ref is None
+                                            else float(gap) - float(ref))
     return out
 
 
@@ -878,11 +886,17 @@ def _results_md(header: dict, records: list[dict], agg: dict) -> str:
                   "|---|" + "---|" * len(head)]
         for v, stats in agg["paired"].items():
             lines.append(f"| {v} | " + " | ".join(_cell(stats[m]) for m in head) + " |")
-    by_dt = [m for m in agg["metrics"] if m.startswith("return_gap@dt=")]
-    if by_dt:
-        lines += ["", "## Return gap by decision interval", "",
-                  ("The audit's dt sweep: relative shortfall of the policy's mean return at a "
-                   "fixed dt from the optimum, mean ± std over seeds."), "",
+    for prefix, title, text in (
+            ("return_gap@dt=", "Return gap by decision interval",
+             ("The audit's dt sweep: relative shortfall of the policy's mean return at a fixed "
+              "dt from the optimum, mean ± std over seeds.")),
+            ("excess_gap@dt=", "Return gap beyond the optimal law's, by decision interval",
+             ("The same gap minus that of the optimal (LQR) law held over the same dt (the "
+              "zero-order hold's own loss), mean ± std over seeds: what the method loses."))):
+        by_dt = [m for m in agg["metrics"] if m.startswith(prefix)]
+        if not by_dt:
+            continue
+        lines += ["", f"## {title}", "", text, "",
                   "| variant | " + " | ".join(m.split("=", 1)[1] for m in by_dt) + " |",
                   "|---|" + "---|" * len(by_dt)]
         for v in variants:

@@ -256,6 +256,10 @@ def test_a_study_runs_then_skips_what_is_finished(tmp_path, cache):
         assert r["metrics"]["pass"] == float(audit["verdict"]["pass"])
         assert r["metrics"]["train_time_s"] > 0
         assert set(r["metrics"]) >= {"return_gap@dt=0.05", "return_gap@dt=0.2"}
+        sweep = audit["dt_sweep"]
+        k = sweep["dt_grid"].index(0.2)
+        assert r["metrics"]["excess_gap@dt=0.2"] == pytest.approx(
+            sweep["policies"]["audited"]["return_gap"][k] - sweep["lqr_law"]["return_gap"][k])
     data = json.loads((out / "results.json").read_text())
     assert data["schema"] == hstudy.SCHEMA and [r["status"] for r in data["runs"]] == ["ok", "ok"]
     assert data["per_variant"]["vip"]["gradient_rel_l2"]["mean"] == \
@@ -264,6 +268,7 @@ def test_a_study_runs_then_skips_what_is_finished(tmp_path, cache):
         records[1]["metrics"]["value_rel_l2"] - records[0]["metrics"]["value_rel_l2"])
     md = (out / "results.md").read_text()
     assert "## Paired differences against vip" in md and "| relu | 1 | ok |" in md
+    assert "## Return gap beyond the optimal law's, by decision interval" in md
     csv_rows = (out / "results.csv").read_text().splitlines()
     assert csv_rows[0].startswith("variant,metric,n,mean,std,min,max,diff_n")
     assert any(row.startswith("relu,gradient_rel_l2,1,") for row in csv_rows)
