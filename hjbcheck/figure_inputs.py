@@ -113,7 +113,8 @@ class StudyInput:
     algos : dict
         {variant: algorithm}, in the study's order (the first is the baseline).
     audits : dict
-        {(variant, seed): Audit} of the runs that finished, read from their audit.json.
+        {(variant, seed): Audit} of the runs that finished, read from their audit.json (of an
+        environment task: the Monte-Carlo audit.json's dict).
     """
 
     path: Path
@@ -203,13 +204,17 @@ def _study(path: Path) -> StudyInput:
             raise UserError(f"{audit_path}: missing, though results.json lists the run as "
                             "finished; run the study again to audit it")
         audit = _audit(audit_path)
-        if not isinstance(audit, Audit):
-            raise UserError(f"{audit_path}: a Monte-Carlo audit; the study figures read the "
-                            "analytic audit's dt sweep")
-        if audit.task.name != study.task:
-            raise UserError(f"{audit_path}: an audit of task {audit.task.name!r}, but the "
+        task: str | None
+        if isinstance(audit, Audit):
+            task, named = audit.task.name, audit_algorithm(audit)
+        else:  # an environment task's Monte-Carlo audit: its dict as written
+            audit = _read_json(audit_path)
+            params, source = audit.get("task"), AUDIT_SOURCE.search(str(audit.get("source")))
+            task = params.get("kind") if isinstance(params, dict) else None
+            named = source["algo"] if source else None
+        if task != study.task:
+            raise UserError(f"{audit_path}: an audit of task {task!r}, but the "
                             f"study is of {study.task!r}")
-        named = audit_algorithm(audit)
         if named is not None and named != algos[variant]:
             raise UserError(f"{audit_path}: audits a {named} run, but variant {variant!r} of "
                             f"the study is {algos[variant]}")

@@ -4,7 +4,8 @@ The runs given (run files and audit directories, hjbcheck.figure_inputs) are dra
 side, ground truth first (hjbcheck.paper_figures): value and |grad V| contours on a slice,
 their differences to the ground truth, grad V along an optimal trajectory, the dt sweep and
 each run's training curves. Each study directory gets its own figures (hjbcheck.study_figures):
-metrics per variant over seeds, paired differences against a baseline, the dt sweep per variant.
+metrics per variant over seeds, paired differences against a baseline, the dt sweep per variant,
+the learning curves.
 Every figure is written as PNG and PDF; DIR/figures.json lists them with their inputs and the
 numbers they show, and the figures that do not apply to the inputs with the reason.
 
@@ -158,27 +159,34 @@ def _run_figures(runs: list, args, drawn: list, skipped: list) -> None:
                             "optimal": sweep.optimal, "source": source}))
 
 
-def _study_figures(study, args, drawn: list) -> None:
+def _study_figures(study, args, drawn: list, skipped: list) -> None:
     from hjbcheck import figures, study_figures
 
     data = study_figures.study_data(study, args.baseline)
     colours = figures.method_colours(study.algos)
     inputs = [str(study.path / "results.json")]
     prefix = f"study-{_slug(study.name)}"
-    headline = {v: {m: data.per_variant[v][m] for m in study_figures.HEADLINE}
-                for v in data.variants}
+    headline = {v: {m: data.per_variant[v][m] for m in data.metrics} for v in data.variants}
     drawn.append(Drawn(f"{prefix}_metrics", figures.render(
         study_figures.metrics_figure(data, colours)), inputs, {"per_variant": headline}))
     if len(data.variants) > 1:
-        paired = {v: {m: data.paired[v][m] for m in study_figures.HEADLINE}
-                  for v in data.paired}
+        paired = {v: {m: data.paired[v][m] for m in data.metrics} for v in data.paired}
         drawn.append(Drawn(f"{prefix}_paired", figures.render(
             study_figures.paired_figure(data, colours)), inputs,
             {"baseline": data.baseline, "paired": paired}))
     audits = [str(study.audit_path(v, s)) for v, s in study.audits]
-    drawn.append(Drawn(f"{prefix}_dt_sweep", figures.render(
-        study_figures.dt_sweep_figure(data, colours)), inputs + audits,
-        {"variants": [v for v in data.variants if data.sweeps[v]]}))
+    if any(data.sweeps.values()):
+        drawn.append(Drawn(f"{prefix}_dt_sweep", figures.render(
+            study_figures.dt_sweep_figure(data, colours)), inputs + audits,
+            {"variants": [v for v in data.variants if data.sweeps[v]]}))
+    else:
+        skipped.append({"name": f"{prefix}_dt_sweep",
+                        "reason": f"study {study.name}: no audit with a dt sweep"})
+    curves = study_figures.learning_curves(data)
+    runs = [str(study_figures.run_file(study, v, s)) for v, s in study.audits]
+    drawn.append(Drawn(f"{prefix}_learning_curves", figures.render(
+        study_figures.learning_curves_figure(data, colours, curves)), inputs + runs,
+        {"x": study_figures.STEPS, "y": study_figures.RETURN, "curves": curves}))
 
 
 def run(args) -> int:
@@ -209,7 +217,7 @@ def run(args) -> int:
     if runs:
         _run_figures(runs, args, drawn, skipped)
     for study in studies:
-        _study_figures(study, args, drawn)
+        _study_figures(study, args, drawn, skipped)
     listing = []
     for d in drawn:
         files = []

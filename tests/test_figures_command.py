@@ -247,11 +247,15 @@ def test_study_figures(study_dir, tmp_path, capsys):
     assert figures_main(study_dir, "--out", out) == 0
     results = json.loads((study_dir / "results.json").read_text())
     listed = listing(out)
-    names = ["study-tiny_metrics", "study-tiny_paired", "study-tiny_dt_sweep"]
+    names = ["study-tiny_metrics", "study-tiny_paired", "study-tiny_dt_sweep",
+             "study-tiny_learning_curves"]
     assert set(listed) == {*names, "_skipped"}
     for name in names:
         assert_written(out, name)
     shown = listed["study-tiny_metrics"]["numbers"]["per_variant"]
+    # An analytic study: the analytic audit's metrics, none of the Monte-Carlo audit's.
+    assert all(set(shown[v]) == {"value_rel_l2", "gradient_rel_l2", "policy_rel_l2",
+                                 "return_gap"} for v in shown)
     for v in ("vip", "novgi"):
         for m in ("value_rel_l2", "gradient_rel_l2", "policy_rel_l2", "return_gap"):
             assert shown[v][m] == results["per_variant"][v][m]
@@ -315,3 +319,54 @@ def test_one_colour_per_method_in_every_figure():
     assert not {colours[k] for k in ("tanh", "relu", "tanh_everywhere")} & set(
         figures.ALGORITHM_COLOURS.values())
     assert figures.method_colours(dict(reversed(variants.items()))) == colours
+
+
+def test_study_learning_curves_are_the_mean_of_the_runs_curves(study_dir, tmp_path):
+    from hjbcheck.run import read_run_file
+
+    out = tmp_path / "figs"
+    assert figures_main(study_dir, "--out", out) == 0
+    assert_written(out, "study-tiny_learning_curves")
+    shown = listing(out)["study-tiny_learning_curves"]
+    assert shown["numbers"]["x"] == "transitions"
+    for v in ("vip", "novgi"):
+        runs = [read_run_file(study_dir / "runs" / v / f"seed-{s}" / "run.pt")["curves"]
+                for s in (1, 2)]
+        assert str(study_dir / "runs" / v / "seed-1" / "run.pt") in shown["inputs"]
+        curve = shown["numbers"]["curves"][v]
+        # Both seeds logged the same steps: those, no interpolation.
+        assert curve["steps"] == runs[0]["transitions"] == runs[1]["transitions"]
+        assert curve["grid"] == "the steps every seed logged" and curve["seeds"] == [1, 2]
+        returns = np.array([r["return_discounted"] for r in runs])
+        finite = np.isfinite(returns).all(axis=0)
+        assert finite.sum() >= 2  # the episodes of 10 steps end within the 30
+        np.testing.assert_allclose(np.array(curve["mean"], dtype=float)[finite],
+                                   returns.mean(axis=0)[finite], rtol=1e-12)
+        np.testing.assert_allclose(np.array(curve["std"], dtype=float)[finite],
+                                   returns.std(axis=0, ddof=1)[finite], rtol=1e-12)
+        assert all(m is None for m, ok in zip(curve["mean"], finite) if not ok)
+        assert curve["training_dt"] is None
+    # The figure draws those numbers, each variant in its colour.
+    data = study_figures.study_data(figure_inputs.read(str(study_dir)))
+    colours = figures.method_colours({"vip": "vip", "novgi": "vip-novgi"})
+    fig = study_figures.learning_curves_figure(data, colours)
+    line = next(ln for ln in fig.axes[0].get_lines() if ln.get_label().startswith("vip ("))
+    assert line.get_color() == figures.ALGORITHM_COLOURS["vip"]
+    mean = [np.nan if m is None else m for m in shown["numbers"]["curves"]["vip"]["mean"]]
+    np.testing.assert_allclose(line.get_ydata(), mean, rtol=1e-12)
+
+
+def test_learning_curves_of_seeds_logged_at_other_steps_are_interpolated():
+    data = study_figures.StudyData(
+        name="s", task="t", variants=["a"], baseline="a", metrics=[], per_seed={"a": {}},
+        per_variant={}, paired={}, sweeps={"a": {}}, training_dt={"a": 0.05},
+        curves={"a": {1: (np.array([0.0, 10, 20, 30]), np.array([np.nan, 1.0, 2.0, 4.0])),
+                      2: (np.array([0.0, 15, 30, 45]), np.array([np.nan, 3.0, 5.0, 9.0]))}})
+    curve = study_figures.learning_curves(data)["a"]
+    assert "interpolation" in curve["grid"] and curve["training_dt"] == 0.05
+    assert curve["steps"] == [0, 10, 15, 20, 30]  # within the range both seeds logged
+    # seed 1 at 15: 1.5; seed 2 at 20: 3 + 5 / 15 * 2; at 10 seed 2 has no return yet
+    want = {15: (1.5 + 3.0) / 2, 20: (2.0 + 3.0 + 2.0 * 5 / 15) / 2, 30: (4.0 + 5.0) / 2}
+    for step, mean in want.items():
+        assert curve["mean"][curve["steps"].index(step)] == pytest.approx(mean, rel=1e-12)
+    assert np.isnan(curve["mean"][1])
