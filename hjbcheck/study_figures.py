@@ -38,21 +38,22 @@ __all__ = ["PANELS", "StudyData", "Sweep", "dt_sweep_figure", "learning_curves",
            "learning_curves_figure", "metrics_figure", "paired_figure", "run_file",
            "study_data"]
 
-# metric -> (axis label, the metric of its uncertainty or None): the metrics the figures can
-# show, in this order; a study's figures show those some run of it has.
+# metric -> (axis label, how it is measured or None, the metric of its uncertainty or None):
+# the metrics the figures can show, in this order; a study's figures show those some run of it
+# has.
 PANELS = {
-    "value_rel_l2": ("value error ‖V − V*‖ / ‖V*‖", None),
-    "gradient_rel_l2": ("gradient error ‖∇V − ∇V*‖ / ‖∇V*‖", None),
-    "policy_rel_l2": ("policy error ‖u − u*‖ / ‖u*‖", None),
-    "return_gap": ("return gap (V*(x0) − J) / |V*(x0)|", None),
-    "mc_value_rel_err": ("value error ‖V − V_MC‖ / ‖V_MC‖\n(Monte Carlo; bars: its uncertainty)",
+    "value_rel_l2": ("value error ‖V − V*‖ / ‖V*‖", None, None),
+    "gradient_rel_l2": ("gradient error ‖∇V − ∇V*‖ / ‖∇V*‖", None, None),
+    "policy_rel_l2": ("policy error ‖u − u*‖ / ‖u*‖", None, None),
+    "return_gap": ("return gap (V*(x0) − J) / |V*(x0)|", None, None),
+    "mc_value_rel_err": ("value error ‖V − V_MC‖ / ‖V_MC‖", "Monte Carlo",
                          "mc_value_uncertainty"),
-    "fd_gradient_rel_err": ("gradient error ‖∇V − ∇V_FD‖ / ‖∇V_FD‖\n(finite differences; "
-                            + "bars: its uncertainty)", "fd_gradient_uncertainty"),
-    "fd_gradient_cosine": ("gradient cosine cos(∇V, ∇V_FD)\n(mean over the audit's states)",
+    "fd_gradient_rel_err": ("gradient error ‖∇V − ∇V_FD‖ / ‖∇V_FD‖", "finite differences",
+                            "fd_gradient_uncertainty"),
+    "fd_gradient_cosine": ("gradient cosine cos(∇V, ∇V_FD)", "mean over the audit's states",
                            None),
-    "eval_return": ("evaluation return (deterministic policy,\ndiscounted, the task's episodes)",
-                    None),
+    "eval_return": ("evaluation return (discounted)",
+                    "deterministic policy, the task's episodes", None),
 }
 # Signed or not an error: linear axes, whatever the values.
 _LINEAR = ("fd_gradient_cosine", "eval_return")
@@ -180,7 +181,7 @@ def study_data(study, baseline: str | None = None) -> StudyData:
         raise UserError(f"--baseline {baseline!r}: not a variant of study {study.name} "
                         f"({', '.join(variants)})")
     records = study.results["runs"]
-    wanted = list(PANELS) + [u for _, u in PANELS.values() if u]
+    wanted = list(PANELS) + [u for _, _, u in PANELS.values() if u]
     per_seed: dict = {v: {} for v in variants}
     try:
         for r in records:
@@ -252,6 +253,18 @@ def _panel_width(labels: int) -> float:
     return max(3.3, 1.4 + 0.5 * labels)
 
 
+def _label(metric: str, bars: bool = False) -> str:
+    """The axis label of a metric; `bars`: with what a seed's error bar is."""
+    label, how, uncertainty = PANELS[metric]
+    notes = [n for n in (how, "a seed's bar: its uncertainty" if bars and uncertainty else None)
+             if n]
+    return f"{label}\n({'; '.join(notes)})" if notes else label
+
+
+def _seeds(n: int) -> str:
+    return f"{n} seed" if n == 1 else f"{n} seeds"
+
+
 def _panels(data: StudyData, labels: int):
     if not data.metrics:
         raise UserError(f"study {data.name}: no finished run has a metric to draw")
@@ -263,14 +276,17 @@ def metrics_figure(data: StudyData, colours: dict):
     """One panel per metric of the study: each variant's mean ± std and its seeds."""
     fig, axes = _panels(data, len(data.variants))
     for ax, metric in zip(axes, data.metrics):
-        ylabel, uncertainty = PANELS[metric]
+        uncertainty = PANELS[metric][2]
         stats = {v: data.per_variant[v][metric] for v in data.variants}
         runs = {v: [m for _, m in sorted(data.per_seed[v].items())] for v in data.variants}
         points = {v: [m.get(metric) for m in runs[v]] for v in data.variants}
         errors = None if uncertainty is None else \
             {v: [m.get(uncertainty) for m in runs[v]] for v in data.variants}
-        _spread_panel(ax, data.variants, stats, points, colours, ylabel, errors)
-        if metric not in _LINEAR and all(s["min"] > 0 for s in stats.values() if s["n"]):
+        _spread_panel(ax, data.variants, stats, points, colours, _label(metric, True), errors)
+        # log where the errors span decades; within a factor 3 a linear axis reads better
+        ran = [s for s in stats.values() if s["n"]]
+        if metric not in _LINEAR and ran and min(s["min"] for s in ran) > 0 and \
+                max(s["max"] for s in ran) > 3 * min(s["min"] for s in ran):
             ax.set_yscale("log")
     fig.suptitle(f"study {data.name} (task {data.task}): per variant over seeds", fontsize=10)
     _legend(fig, "one seed; (n): seeds of the mean")
@@ -294,7 +310,7 @@ def paired_figure(data: StudyData, colours: dict):
                 if a is not None and b is not None:
                     diffs.append(a - b)
             points[v] = diffs
-        _spread_panel(ax, others, stats, points, colours, f"Δ {PANELS[metric][0]}")
+        _spread_panel(ax, others, stats, points, colours, f"Δ {_label(metric)}")
         ax.axhline(0.0, color=colours[data.baseline], lw=1.0, ls="--")
     fig.suptitle(f"study {data.name}: variant − {data.baseline} on the same seed (dashed: "
                  f"{data.baseline})", fontsize=10)
@@ -330,7 +346,7 @@ def dt_sweep_figure(data: StudyData, colours: dict):
             series.append((rest[0], np.array([_values(s.return_gap) for s in sweeps])))
         for ax, y in series:
             mean, std = _mean_std(y)
-            ax.plot(dt, mean, "-o", color=colours[v], ms=4, label=f"{v} ({len(y)} seeds)")
+            ax.plot(dt, mean, "-o", color=colours[v], ms=4, label=f"{v} ({_seeds(len(y))})")
             ax.fill_between(dt, mean - std, mean + std, color=colours[v], alpha=0.15, lw=0)
         for s in sweeps:
             if s.optimal is not None:
@@ -417,7 +433,7 @@ def learning_curves_figure(data: StudyData, colours: dict, curves: dict | None =
         dt = c["training_dt"]
         at = "the task's dt law" if dt is None else f"fixed dt {dt:g}"
         ax.plot(x, mean, color=colour, lw=2.0, marker="." if len(x) < 30 else None,
-                label=f"{v} ({len(c['seeds'])} seeds; trained at {at})")
+                label=f"{v} ({_seeds(len(c['seeds']))}; trained at {at})")
         ax.fill_between(x, mean - std, mean + std, color=colour, alpha=0.18, lw=0)
         final = [m.get("eval_return") for _, m in sorted(data.per_seed[v].items())]
         final = [f for f in final if f is not None]

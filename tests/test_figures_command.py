@@ -370,3 +370,87 @@ def test_learning_curves_of_seeds_logged_at_other_steps_are_interpolated():
     for step, mean in want.items():
         assert curve["mean"][curve["steps"].index(step)] == pytest.approx(mean, rel=1e-12)
     assert np.isnan(curve["mean"][1])
+
+
+MPE_STUDY = """
+description = "vip and maddpg on tiny networks (as tests/test_study_environment.py)"
+task = "mpe-spread"
+steps = 12
+seeds = [1]
+[task_params]
+episode_steps = 4
+[set]
+"algo.batch_size" = 8
+"algo.observation" = "local"
+"train.n_envs" = 2
+"train.log_every" = 3
+"train.checkpoint_every" = 12
+[audit]
+mc_states = 2
+mc_dt = 0.25
+seed = 3
+episodes = 6
+[variants.vip]
+algo = "vip"
+[variants.vip.set]
+"algo.critic_hidden" = [8]
+"algo.model_hidden" = [8]
+"algo.actor_hidden" = [8]
+"algo.actor_delay_steps" = 0
+[variants.maddpg]
+algo = "maddpg"
+set = { "algo.critic_hidden" = [8], "algo.actor_hidden" = [8] }
+"""
+# The metrics an environment task's study has (hjbcheck.study.read_metrics).
+MONTE_CARLO = ["mc_value_rel_err", "fd_gradient_rel_err", "fd_gradient_cosine", "eval_return"]
+
+
+@pytest.fixture(scope="module")
+def mpe_study(tmp_path_factory, cache):
+    pytest.importorskip("mpe2")
+    root = tmp_path_factory.mktemp("mpe-study")
+    (root / "mpe.toml").write_text(MPE_STUDY)
+    study = hstudy.load_study(root / "mpe.toml")
+    out = root / "out"
+    records = hstudy.run_study(study, out, Serial(), hstudy.expand(study, out), progress=False)
+    assert all(r["status"] == "ok" for r in records), records
+    return out
+
+
+@pytest.mark.marl
+def test_an_environment_study_draws_its_own_metrics(mpe_study, tmp_path):
+    out = tmp_path / "figs"
+    assert figures_main(mpe_study, "--out", out) == 0
+    results = json.loads((mpe_study / "results.json").read_text())
+    listed = listing(out)
+    names = [f"study-mpe_{k}" for k in ("metrics", "paired", "dt_sweep", "learning_curves")]
+    assert set(listed) == {*names, "_skipped"} and listed["_skipped"] == []
+    for name in names:
+        assert_written(out, name)
+    shown = listed["study-mpe_metrics"]["numbers"]["per_variant"]
+    for v in ("vip", "maddpg"):
+        assert list(shown[v]) == MONTE_CARLO
+        assert all(shown[v][m] == results["per_variant"][v][m] for m in MONTE_CARLO)
+    assert list(listed["study-mpe_paired"]["numbers"]["paired"]["maddpg"]) == MONTE_CARLO
+    # Every panel shows each variant's seed: none is empty.
+    data = study_figures.study_data(figure_inputs.read(str(mpe_study)))
+    colours = figures.method_colours({"vip": "vip", "maddpg": "maddpg"})
+    for fig in (study_figures.metrics_figure(data, colours),
+                study_figures.paired_figure(data, colours)):
+        assert len(fig.axes) == len(MONTE_CARLO)
+        for ax in fig.axes:
+            ys = np.concatenate([ln.get_ydata() for ln in ax.get_lines()])
+            assert np.isfinite(ys.astype(float)).any(), ax.get_ylabel()
+    # The value error's bars are each seed's Monte-Carlo uncertainty.
+    fig = study_figures.metrics_figure(data, colours)
+    audit = json.loads((mpe_study / "runs" / "vip" / "seed-1" / "run-audit" / "audit.json")
+                       .read_text())
+    bars = fig.axes[0].collections[0].get_segments()[0][:, 1]
+    assert bars == pytest.approx([audit["value"]["rel_l2"] - audit["value"]["uncertainty"],
+                                  audit["value"]["rel_l2"] + audit["value"]["uncertainty"]])
+    # The dt sweep is the Monte-Carlo audit's; maddpg trains at its fixed dt.
+    fig = study_figures.dt_sweep_figure(data, colours)
+    line = next(ln for ln in fig.axes[0].get_lines() if ln.get_label().startswith("vip ("))
+    np.testing.assert_allclose(line.get_ydata(), audit["dt_sweep"]["mean_return"], rtol=1e-12)
+    curves = listed["study-mpe_learning_curves"]["numbers"]["curves"]
+    assert curves["maddpg"]["training_dt"] == 0.05 and curves["vip"]["training_dt"] is None
