@@ -183,10 +183,14 @@ def _study_figures(study, args, drawn: list, skipped: list) -> None:
         skipped.append({"name": f"{prefix}_dt_sweep",
                         "reason": f"study {study.name}: no audit with a dt sweep"})
     curves = study_figures.learning_curves(data)
-    runs = [str(study_figures.run_file(study, v, s)) for v, s in study.audits]
-    drawn.append(Drawn(f"{prefix}_learning_curves", figures.render(
-        study_figures.learning_curves_figure(data, colours, curves)), inputs + runs,
-        {"x": study_figures.STEPS, "y": study_figures.RETURN, "curves": curves}))
+    runs = [str(study_figures.run_file(study, v, s)) for v in curves for s in curves[v]["seeds"]]
+    if curves:
+        drawn.append(Drawn(f"{prefix}_learning_curves", figures.render(
+            study_figures.learning_curves_figure(data, colours, curves)), inputs + runs,
+            {"x": study_figures.STEPS, "y": study_figures.RETURN, "curves": curves}))
+    else:
+        skipped.append({"name": f"{prefix}_learning_curves",
+                        "reason": f"study {study.name}: no run file or run.csv of a finished run"})
 
 
 def run(args) -> int:

@@ -95,9 +95,11 @@ class StudyData:
     sweeps : dict
         {variant: {seed: Sweep}} of the finished runs whose audit swept dt.
     curves : dict
-        {variant: {seed: (environment steps, training return)}} of the finished runs.
+        {variant: {seed: (environment steps, training return)}} of the finished runs with a
+        run file or run.csv.
     training_dt : dict
-        {variant: the fixed dt it trains at, or None (the task's dt law)}.
+        {variant: the fixed dt it trains at, None (the task's dt law) or "unknown" (read from
+        run.csv)}.
     episodes : int or None
         Episodes of the evaluation return (the study's Monte-Carlo audit setting).
     """
@@ -147,23 +149,37 @@ def _sweep(audit, where) -> Sweep | None:
     return sweep
 
 
-def _run_curves(path) -> tuple[tuple[np.ndarray, np.ndarray], float | None]:
-    """((environment steps, training return), the fixed training dt or None) of a run file."""
-    from hjbcheck.run import read_run_file
+def _run_curves(path) -> tuple[tuple[np.ndarray, np.ndarray], float | str | None] | None:
+    """((environment steps, training return), the fixed training dt, None for the task's dt
+    law) of a run file; from the run.csv beside it where the run file is gone (the dt then
+    "unknown"); None where neither is there."""
+    import csv
 
-    data = read_run_file(path)
+    from hjbcheck.run import read_run_file
+    from hjbcheck.train import curves_path
+
+    dt: float | str | None = "unknown"
     try:
-        curves = data["curves"]
+        if path.is_file():
+            data = read_run_file(path)
+            curves = data["curves"]
+            algo = data["config"].get("algo") or {}
+            dt = None if algo.get("train_dt") is None else float(algo["train_dt"])
+        elif curves_path(path).is_file():
+            path = curves_path(path)
+            with open(path, encoding="utf-8", newline="") as fh:
+                rows = list(csv.DictReader(fh))
+            curves = {k: [float(r[k]) for r in rows] for k in (STEPS, RETURN)}
+        else:
+            return None
         x = np.asarray(curves[STEPS], dtype=float)
-        y = np.asarray(curves.get(RETURN, [np.nan] * len(x)), dtype=float)
-        algo = data["config"].get("algo") or {}
-        dt = algo.get("train_dt")
-    except (AttributeError, KeyError, TypeError, ValueError) as exc:
+        y = np.asarray(curves[RETURN], dtype=float)
+    except (AttributeError, KeyError, OSError, TypeError, ValueError) as exc:
         raise UserError(f"{path}: malformed curves ({type(exc).__name__}: {exc})") from None
-    if x.shape != y.shape or x.ndim != 1 or not np.all(np.isfinite(x)):
+    if x.shape != y.shape or x.ndim != 1 or not len(x) or not np.all(np.isfinite(x)):
         raise UserError(f"{path}: malformed curves (steps and return of different lengths or "
                         "steps not finite)")
-    return (x, y), None if dt is None else float(dt)
+    return (x, y), dt
 
 
 def run_file(study, variant: str, seed: int):
@@ -198,13 +214,21 @@ def study_data(study, baseline: str | None = None) -> StudyData:
              if any(s.get(m) is not None for runs in per_seed.values() for s in runs.values())]
     sweeps: dict = {v: {} for v in variants}
     curves: dict = {v: {} for v in variants}
-    training_dt: dict = {v: None for v in variants}
+    dts: dict = {v: {} for v in variants}
+    training_dt: dict = {}
     for (variant, seed), audit in study.audits.items():
         sweep = _sweep(audit, study.audit_path(variant, seed))
         if sweep is not None:
             sweeps[variant][seed] = sweep
-        curves[variant][seed], training_dt[variant] = _run_curves(
-            run_file(study, variant, seed))
+        logged = _run_curves(run_file(study, variant, seed))
+        if logged is not None:
+            curves[variant][seed], dts[variant][seed] = logged
+    for v in variants:
+        known = {dt for dt in dts[v].values() if dt != "unknown"}
+        if len(known) > 1:
+            raise UserError(f"study {study.name}, variant {v}: its runs trained at different "
+                            f"fixed dt ({', '.join(map(str, known))})")
+        training_dt[v] = known.pop() if known else "unknown" if dts[v] else None
     return StudyData(name=study.name, task=study.task, variants=variants, baseline=baseline,
                      metrics=shown, per_seed=per_seed, per_variant=agg["per_variant"],
                      paired=agg["paired"], sweeps=sweeps, curves=curves,
@@ -431,7 +455,8 @@ def learning_curves_figure(data: StudyData, colours: dict, curves: dict | None =
         for y in c["per_seed"]:
             ax.plot(x, y, color=colour, lw=0.6, alpha=0.45)
         dt = c["training_dt"]
-        at = "the task's dt law" if dt is None else f"fixed dt {dt:g}"
+        at = ("the task's dt law" if dt is None else "a dt run.csv does not say"
+              if dt == "unknown" else f"fixed dt {dt:g}")
         ax.plot(x, mean, color=colour, lw=2.0, marker="." if len(x) < 30 else None,
                 label=f"{v} ({_seeds(len(c['seeds']))}; trained at {at})")
         ax.fill_between(x, mean - std, mean + std, color=colour, alpha=0.18, lw=0)

@@ -354,6 +354,22 @@ def test_study_learning_curves_are_the_mean_of_the_runs_curves(study_dir, tmp_pa
     assert line.get_color() == figures.ALGORITHM_COLOURS["vip"]
     mean = [np.nan if m is None else m for m in shown["numbers"]["curves"]["vip"]["mean"]]
     np.testing.assert_allclose(line.get_ydata(), mean, rtol=1e-12)
+    # The run files gone: their run.csv give the same curve (its dt unknown); no curves at all:
+    # the figure is skipped with the reason.
+    copy = tmp_path / "study"
+    shutil.copytree(study_dir, copy)
+    for seed in (1, 2):
+        (copy / "runs" / "vip" / f"seed-{seed}" / "run.pt").unlink()
+    assert figures_main(copy, "--out", tmp_path / "figs2") == 0
+    again = listing(tmp_path / "figs2")["study-tiny_learning_curves"]["numbers"]["curves"]
+    assert again["vip"]["mean"] == shown["numbers"]["curves"]["vip"]["mean"]
+    assert again["vip"]["training_dt"] == "unknown"
+    for f in (*copy.glob("runs/*/seed-*/run.pt"), *copy.glob("runs/*/seed-*/run.csv")):
+        f.unlink()
+    assert figures_main(copy, "--out", tmp_path / "figs3") == 0
+    skipped = listing(tmp_path / "figs3")["_skipped"]
+    assert skipped == [{"name": "study-tiny_learning_curves",
+                        "reason": "study tiny: no run file or run.csv of a finished run"}]
 
 
 def test_learning_curves_of_seeds_logged_at_other_steps_are_interpolated():
