@@ -462,7 +462,7 @@ def learning_curves_figure(data: StudyData, colours: dict, curves: dict | None =
         ax.fill_between(x, mean - std, mean + std, color=colour, alpha=0.18, lw=0)
         final = [m.get("eval_return") for _, m in sorted(data.per_seed[v].items())]
         final = [f for f in final if f is not None]
-        if final:
+        if final and len(x):
             evaluated = True
             # beside the curves' end, the variants side by side
             at_x = x[-1] * (1.0 + 0.015 * (k + 1))
