@@ -446,7 +446,7 @@ def learning_curves_figure(data: StudyData, colours: dict, curves: dict | None =
     curves = learning_curves(data) if curves is None else curves
     if not curves:
         raise UserError(f"study {data.name}: no finished run with training curves")
-    fig = figures.new_figure(7.6, 4.8)
+    fig = figures.new_figure(7.6, 5.4)
     ax = fig.subplots()
     evaluated = False
     for k, (v, c) in enumerate(curves.items()):
@@ -481,7 +481,8 @@ def learning_curves_figure(data: StudyData, colours: dict, curves: dict | None =
         handles.append(Line2D([], [], marker="D", ls="", color="0.5", mec="k", mew=0.6,
                               label=f"evaluation: deterministic policy, {episodes}episodes at "
                                     "the task's dt, mean ± std over seeds"))
-    ax.legend(handles=handles, fontsize=7, loc="best")
+    # below the axes: inside, it hides the curves it names
+    fig.legend(handles=handles, fontsize=7, loc="outside lower center", ncol=2)
     fig.suptitle(f"study {data.name} (task {data.task}): training return, mean ± std over "
                  "seeds", fontsize=10)
     ax.set_title("the exploring policy's episodes that ended in each log interval, at the "
