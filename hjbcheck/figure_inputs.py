@@ -130,7 +130,8 @@ class StudyInput:
 
 def audit_algorithm(audit) -> str | None:
     """The algorithm named in an audit's critic source, or None."""
-    match = AUDIT_SOURCE.search(audit.critic.source)
+    source = audit.critic.source
+    match = AUDIT_SOURCE.search(source) if isinstance(source, str) else None
     return match["algo"] if match else None
 
 
@@ -149,7 +150,11 @@ def _audit(path: Path):
     d = _read_json(path)
     if isinstance(d, dict) and d.get("schema") == MONTE_CARLO_SCHEMA:
         return None
-    return read_audit(path)
+    try:
+        return read_audit(path)
+    except OverflowError:  # the reader's float() of a JSON integer beyond a float's range
+        raise UserError(f"{path}: not a readable audit.json (a number beyond a float's "
+                        "range)") from None
 
 
 def _run_input(where: str, run_path: Path | None, audit_path: Path | None, device) -> RunInput:
@@ -189,7 +194,10 @@ def _study(path: Path) -> StudyInput:
         algos = dict(header["algos"])
         study = StudyInput(path=path, results=results, name=str(header["name"]),
                            task=str(header["task"]), algos=algos)
-        finished = [(r["variant"], int(r["seed"])) for r in records if r["status"] == "ok"]
+        finished = [(r["variant"], r["seed"]) for r in records if r["status"] == "ok"]
+        # a seed names a directory (seed-<seed>): an integer, as `hjbcheck study` writes it
+        if not all(isinstance(v, str) and type(s) is int and 0 <= s < 2**63 for v, s in finished):
+            raise ValueError("a finished run's variant is not a name or its seed not a seed")
     except (KeyError, TypeError, ValueError) as exc:
         raise UserError(f"{path / 'results.json'}: malformed ({type(exc).__name__}: {exc})") \
             from None

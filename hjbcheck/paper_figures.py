@@ -516,12 +516,21 @@ def dt_sweep_from_audits(audits: dict, where: dict) -> DtSweep:
 def check_numbers(values, where, what: str, none: bool = True) -> list:
     """`values` if it is a list of numbers (None allowed where `none`: a diverged rollout in
     JSON), else a UserError naming the file and the entry."""
-    ok = isinstance(values, list) and all(
-        (v is None and none) or (isinstance(v, int | float) and not isinstance(v, bool))
-        for v in values)
+    ok = isinstance(values, list) and all((v is None and none) or _number(v) for v in values)
     if not ok:
         raise UserError(f"{where}: malformed dt_sweep ({what} is not a list of numbers)")
     return values
+
+
+def _number(v) -> bool:
+    """A JSON number that a float can hold (JSON's integers have no bound)."""
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        return False
+    try:
+        float(v)
+    except OverflowError:
+        return False
+    return True
 
 
 def dt_sweep_figure(sweep: DtSweep, colours: dict | None = None, title: str | None = None):

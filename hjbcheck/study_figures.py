@@ -81,7 +81,7 @@ def study_data(study, baseline: str | None = None) -> StudyData:
                 check_numbers(list(metrics.values()), study.path / "results.json", "a metric")
                 per_seed[r["variant"]][int(r["seed"])] = metrics
         agg = aggregate(records, [baseline] + [v for v in variants if v != baseline])
-    except (AttributeError, KeyError, TypeError, ValueError) as exc:
+    except (AttributeError, KeyError, TypeError, ValueError, OverflowError) as exc:
         raise UserError(f"{study.path / 'results.json'}: malformed runs "
                         f"({type(exc).__name__}: {exc})") from None
     sweeps: dict = {v: {} for v in variants}

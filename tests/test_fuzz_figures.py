@@ -218,6 +218,12 @@ def test_figures_of_a_damaged_run_file_long(real_run, data, tmp_path_factory):
 # --------------------------------------------------------------------------------------------
 
 
+# JSON values beyond those of test_fuzz_runfile: what Python's json reads (Infinity, NaN, integers
+# no float holds) and names and seeds of the wrong kind.
+FIGURE_JSON_VALUES = st.one_of(JSON_VALUES, st.sampled_from(
+    [10**400, -10**400, float("inf"), float("-inf"), float("nan"), 1e300, -1, 1.5, "../x", [1]]))
+
+
 def _broken_json(real: bytes, data, read: tuple = ()) -> bytes:
     """`real` (JSON) with an entry replaced by a JSON value (half of them under one of the
     top-level keys `read`, where given) or 1-4 bytes changed."""
@@ -227,7 +233,8 @@ def _broken_json(real: bytes, data, read: tuple = ()) -> bytes:
         aimed = [p for p in paths if p[:1] and p[0] in read]
         target = data.draw(st.sampled_from(aimed if aimed and data.draw(st.booleans())
                                            else paths), label="entry")
-        return json.dumps(_with(doc, target, data.draw(JSON_VALUES, label="value"))).encode()
+        value = data.draw(FIGURE_JSON_VALUES, label="value")
+        return json.dumps(_with(doc, target, value)).encode()
     content = bytearray(real)
     for _ in range(data.draw(st.integers(1, 4))):
         content[data.draw(st.integers(0, len(content) - 1))] = data.draw(st.integers(0, 255))
@@ -311,6 +318,43 @@ def test_figures_of_a_broken_study_directory(study_dir, data, tmp_path_factory):
 @given(data=st.data())
 def test_figures_of_a_broken_study_directory_long(study_dir, data, tmp_path_factory):
     _study_case(study_dir, data, tmp_path_factory.mktemp("study"))
+
+
+AUDIT = "runs/vip/seed-1/run-audit/audit.json"
+# (file of the study directory, entry, value, refused): each raised a traceback before its fix
+# (hjbcheck/figure_inputs.py, study_figures.py, paper_figures.py), the others are neighbours.
+STUDY_ENTRIES = [
+    ("results.json", ("runs", 0, "seed"), float("inf"), True),  # OverflowError
+    ("results.json", ("runs", 0, "seed"), 1e300, True),  # OSError: file name too long
+    ("results.json", ("runs", 0, "seed"), 10**400, True),
+    ("results.json", ("runs", 0, "seed"), float("nan"), True),
+    ("results.json", ("runs", 0, "seed"), 1.5, True),
+    ("results.json", ("runs", 0, "seed"), -1, True),
+    ("results.json", ("runs", 0, "variant"), [1], True),  # TypeError: unhashable
+    ("results.json", ("runs", 0, "variant"), "../x", True),
+    ("results.json", ("runs", 0, "metrics", "value_rel_l2"), 10**400, True),  # OverflowError
+    ("results.json", ("runs", 0, "metrics", "return_gap@dt=0.05"), 10**400, True),
+    ("results.json", ("runs", 0, "metrics", "value_rel_l2"), float("inf"), False),
+    ("results.json", ("runs", 0, "metrics"), None, True),
+    ("results.json", ("study", "algos"), [["vip", "vip"]], True),
+    (AUDIT, ("dt_sweep", "mean_optimal_return"), 10**400, True),  # OverflowError
+    (AUDIT, ("dt_sweep", "policies", "audited", "return_gap"), [10**400, 1], True),
+    (AUDIT, ("dt_sweep", "policies", "audited", "mean_return"), [float("inf"), None], False),
+    (AUDIT, ("critic", "source"), 3, False),  # TypeError: expected string
+]
+
+
+@pytest.mark.parametrize("target, entry, value, refused", STUDY_ENTRIES,
+                         ids=[f"{t.split('/')[-1]}:{'.'.join(map(str, e))}={str(v)[:12]}"
+                              for t, e, v, _ in STUDY_ENTRIES])
+def test_figures_of_a_study_with_a_hostile_entry(study_dir, tmp_path, target, entry, value,
+                                                 refused):
+    copy = tmp_path / "study"
+    shutil.copytree(study_dir, copy, ignore=shutil.ignore_patterns("*.pt", "*.png", "*.csv"))
+    doc = json.loads((copy / target).read_text())
+    (copy / target).write_text(json.dumps(_with(doc, entry, value)))
+    outcome = check_figures([copy], tmp_path / "figs")
+    assert (outcome != "drawn") == refused, outcome
 
 
 def test_the_intact_inputs_are_drawn(real_run, real_audit, monte_carlo, study_dir, tmp_path):
