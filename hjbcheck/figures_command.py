@@ -25,6 +25,11 @@ from hjbcheck.errors import UserError
 __all__ = ["SCHEMA", "add_arguments", "run"]
 
 SCHEMA = "hjbcheck.figures/1"
+# Bounds that keep a typo from taking the machine's memory or hours: a 1000 x 1000 slice, 10^5
+# initial states of a sweep, 10^5 decision steps of the optimal trajectory.
+MAX_RESOLUTION = 1000
+MAX_DT_STATES = 100_000
+MAX_STEPS = 100_000
 
 
 @dataclass
@@ -190,10 +195,13 @@ def run(args) -> int:
     out = check_writable(args.out, kind="dir")
     if args.resolution < 2 or args.processes < 1 or args.dt_states < 1:
         raise UserError("--resolution must be >= 2, --processes and --dt-states >= 1")
-    if args.steps is not None and args.steps < 2:
-        raise UserError(f"--steps must be >= 2, got {args.steps}")
-    if args.seed < 0 or any(not (dt > 0) for dt in args.dt or ()):
-        raise UserError("--seed must be >= 0 and every --dt positive")
+    if args.resolution > MAX_RESOLUTION or args.dt_states > MAX_DT_STATES:
+        raise UserError(f"--resolution must be <= {MAX_RESOLUTION} and --dt-states <= "
+                        f"{MAX_DT_STATES}, got {args.resolution} and {args.dt_states}")
+    if args.steps is not None and not 2 <= args.steps <= MAX_STEPS:
+        raise UserError(f"--steps must be in 2..{MAX_STEPS}, got {args.steps}")
+    if args.seed < 0 or any(not (math.isfinite(dt) and dt > 0) for dt in args.dt or ()):
+        raise UserError("--seed must be >= 0 and every --dt positive and finite")
     device = parse_device(args.device)
     inputs = [figure_inputs.read(where, device) for where in args.inputs]
     runs = [i for i in inputs if isinstance(i, figure_inputs.RunInput)]

@@ -438,6 +438,7 @@ def dt_sweep_from_runs(runs: dict, dt_grid, states: int, seed: int) -> DtSweep:
     """The sweep from the runs' policies ({label: Run}, one linear-quadratic task), rolled out
     from `states` initial states over the audit's horizon (hjbcheck.audit.dt_sweep)."""
     from hjbcheck.audit import dt_sweep
+    from hjbcheck.audit.environment_audit import MAX_SWEEP_STEPS
     from hjbcheck.audit.reference import episode_time
     from hjbcheck.audit.trajectories import tail_time
 
@@ -455,6 +456,10 @@ def dt_sweep_from_runs(runs: dict, dt_grid, states: int, seed: int) -> DtSweep:
     # The audit's horizon: the episode plus the time after which the optimal tail is negligible.
     horizon = episode_time(task) + tail_time(task)
     dt_grid = sorted(float(dt) for dt in dt_grid)
+    if dt_grid[-1] > horizon or horizon / dt_grid[0] > MAX_SWEEP_STEPS:
+        raise UserError(f"the dt sweep's dt values must lie in [{horizon / MAX_SWEEP_STEPS:.2g}, "
+                        f"{horizon:.3g}] s (at most {MAX_SWEEP_STEPS} steps over the "
+                        f"{horizon:.3g} s horizon), got {dt_grid[0]:g}..{dt_grid[-1]:g}")
     returns, random_dt = {}, {}
     for label, run in runs.items():
         act = policy_on(run)

@@ -26,6 +26,7 @@ COMMANDS = {
     "groundtruth": (lambda out: ["groundtruth", "oscillator", "--states", "3", "--out", out],
                     "file"),
     "audit": (lambda out: ["audit", "missing-run.pt", "--out", out], "dir"),
+    "figures": (lambda out: ["figures", "missing-run.pt", "--out", out], "dir"),
     "fig_value_contours": (lambda out: ["--vip", "a.pt", "--novgi", "b.pt", "--out", out], "file"),
     "fig_gradient_surface": (lambda out: ["--vip", "a.pt", "--novgi", "b.pt", "--out", out],
                              "file"),

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import shutil
 import signal
 from pathlib import Path
 
@@ -24,6 +25,9 @@ TRAIN = ["train", "oscillator", "--algo", "vip", "--steps", "3", "--out", "new/r
          "--quiet"]
 GT = ["groundtruth", "oscillator", "--states", "3", "--out", "new/gt.npz"]
 AUDIT = ["audit", "run.pt", "--out", "new/audit", "--no-cache"]
+ENV = ["audit", "env.pt", "--out", "new/audit"]  # a tiny mpe-spread run: the Monte-Carlo audit
+FIG = ["figures", "run.pt", "--out", "new/figs"]
+STUDY = ["study", "s.toml", "--out", "new/study"]
 
 # (case, argv, words in the message)
 CASES = [
@@ -102,7 +106,142 @@ CASES = [
     ("audit: --threads 0", [*AUDIT, "--threads", "0"], "--threads"),
     ("audit: --seed negative", [*AUDIT, "--seed", "-1"], "seed"),
     ("audit: missing --compare", [*AUDIT, "--compare", "missing.pt"], "missing.pt"),
+    ("audit: --model-dts of an analytic run", [*AUDIT, "--model-dts", "0.1"],
+     "apply to environment tasks"),
+    # audit of an environment task (the Monte-Carlo audit and the model-based sections)
+    ("audit env: empty --model-dts", [*ENV, "--model-dts", ""], "--model-dts"),
+    ("audit env: negative --model-dts", [*ENV, "--model-dts", "0.05,-0.1"], "--model-dts"),
+    ("audit env: zero --model-dts", [*ENV, "--model-dts", "0"], "--model-dts"),
+    ("audit env: --model-dts of text", [*ENV, "--model-dts", "a,b"], "--model-dts"),
+    ("audit env: NaN --model-dts", [*ENV, "--model-dts", "nan"], "--model-dts"),
+    ("audit env: --model-dts past the horizon", [*ENV, "--model-dts", "1e9"], "--model-dts"),
+    ("audit env: empty --sweep-dt", [*ENV, "--sweep-dt", ""], "--sweep-dt"),
+    ("audit env: negative --sweep-dt", [*ENV, "--sweep-dt", "-0.1"], "--sweep-dt"),
+    ("audit env: zero --sweep-dt", [*ENV, "--sweep-dt", "0,0.1"], "--sweep-dt"),
+    ("audit env: --sweep-dt of text", [*ENV, "--sweep-dt", "fast"], "--sweep-dt"),
+    ("audit env: infinite --sweep-dt", [*ENV, "--sweep-dt", "inf"], "--sweep-dt"),
+    ("audit env: --sweep-dt of 10^10 steps", [*ENV, "--sweep-dt", "1e-9"], "--sweep-dt"),
+    ("audit env: --sweep-dt past the horizon", [*ENV, "--sweep-dt", "1e9"], "--sweep-dt"),
+    ("audit env: zero --mc-states", [*ENV, "--mc-states", "0"], "--mc-states"),
+    ("audit env: negative --mc-states", [*ENV, "--mc-states", "-1"], "--mc-states"),
+    ("audit env: --mc-states not a number", [*ENV, "--mc-states", "x"], "--mc-states"),
+    ("audit env: zero --mc-dt", [*ENV, "--mc-dt", "0"], "--mc-dt"),
+    ("audit env: negative --mc-dt", [*ENV, "--mc-dt", "-0.01"], "--mc-dt"),
+    ("audit env: --mc-dt not a number", [*ENV, "--mc-dt", "x"], "--mc-dt"),
+    ("audit env: NaN --mc-dt", [*ENV, "--mc-dt", "nan"], "--mc-dt"),
+    ("audit env: infinite --mc-dt", [*ENV, "--mc-dt", "inf"], "--mc-dt"),
+    ("audit env: --mc-dt of 10^10 steps", [*ENV, "--mc-dt", "1e-9"], "--mc-dt"),
+    ("audit env: --mc-dt past the horizon", [*ENV, "--mc-dt", "1e9"], "--mc-dt"),
+    ("audit env: --compare", [*ENV, "--compare", "env.pt"], "no analytic ground truth"),
+    ("audit env: --strict", [*ENV, "--strict"], "no analytic ground truth"),
+    # figures (of the tiny run; the --baseline cases of a tiny study in ./study)
+    ("figures: no inputs", FIG[:1] + FIG[2:], "required"),
+    ("figures: a missing input", ["figures", "missing.pt", *FIG[2:]], "missing.pt"),
+    ("figures: unknown --baseline", ["figures", "study", *FIG[2:], "--baseline", "nope"],
+     "not a variant"),
+    ("figures: --baseline without a study", [*FIG, "--baseline", "vip"], "--baseline"),
+    ("figures: unknown --ground-truth", [*FIG, "--ground-truth", "magic"], "invalid choice"),
+    ("figures: more labels than runs", [*FIG, "--label", "a", "--label", "b"], "--label"),
+    ("figures: a label of another algorithm", [*FIG, "--label", "maddpg"], "says maddpg"),
+    ("figures: --resolution 1", [*FIG, "--resolution", "1"], "--resolution"),
+    ("figures: --resolution not a number", [*FIG, "--resolution", "x"], "--resolution"),
+    ("figures: --resolution 10^5", [*FIG, "--resolution", "100000"], "--resolution"),
+    ("figures: --processes 0", [*FIG, "--processes", "0"], "--processes"),
+    ("figures: --dt-states 0", [*FIG, "--dt-states", "0"], "--dt-states"),
+    ("figures: --dt-states 10^9", [*FIG, "--dt-states", "1000000000"], "--dt-states"),
+    ("figures: --steps 1", [*FIG, "--steps", "1"], "--steps"),
+    ("figures: --steps 10^9", [*FIG, "--steps", "1000000000"], "--steps"),
+    ("figures: --seed negative", [*FIG, "--seed", "-1"], "--seed"),
+    ("figures: --seed not a number", [*FIG, "--seed", "x"], "--seed"),
+    ("figures: zero --dt", [*FIG, "--dt", "0", "0.1"], "--dt"),
+    ("figures: negative --dt", [*FIG, "--dt", "-0.1"], "--dt"),
+    ("figures: NaN --dt", [*FIG, "--dt", "nan"], "--dt"),
+    ("figures: infinite --dt", [*FIG, "--dt", "inf"], "--dt"),
+    ("figures: --dt not a number", [*FIG, "--dt", "fast"], "--dt"),
+    ("figures: --dims twice one axis", [*FIG, "--dims", "1", "1"], "slice dims"),
+    ("figures: --dims out of range", [*FIG, "--dims", "0", "9"], "slice dims"),
+    ("figures: --dims of one", [*FIG, "--dims", "0"], "--dims"),
+    ("figures: --device", [*FIG, "--device", "tpu9"], "device"),
+    ("figures: --threads 0", [*FIG, "--threads", "0"], "--threads"),
+    # study (the executor options; the study file's values: tests/test_study.py and the fuzz)
+    ("study: missing study file", ["study", "missing.toml", *STUDY[2:]], "missing.toml"),
+    ("study: unknown executor", [*STUDY, "--executor", "slurm"], "invalid choice"),
+    ("study: --workers 0", [*STUDY, "--workers", "0"], "--workers"),
+    ("study: --workers negative", [*STUDY, "--workers", "-2"], "--workers"),
+    ("study: --workers not a number", [*STUDY, "--workers", "x"], "--workers"),
+    ("study: --scheduler without dask", [*STUDY, "--scheduler", "tcp://127.0.0.1:1"],
+     "--scheduler"),
+    ("study: unknown budget", [*STUDY, "--budget", "huge"], "invalid choice"),
+    ("study: paper budget without paper_steps", [*STUDY, "--budget", "paper"], "paper_steps"),
+    ("study: --steps 0", [*STUDY, "--steps", "0"], "--steps"),
+    ("study: --steps not a number", [*STUDY, "--steps", "x"], "--steps"),
+    ("study: reversed --seeds range", [*STUDY, "--seeds", "3-1"], "3-1"),
+    ("study: --seeds of text", [*STUDY, "--seeds", "x"], "integers"),
 ]
+
+TINY_STUDY = """
+task = "oscillator"
+steps = 4
+seeds = [1]
+[task_params]
+episode_steps = 5
+u_max = 1000.0
+[set]
+"algo.critic_hidden" = [8]
+"algo.batch_size" = 8
+"train.probe_states" = 4
+[audit]
+states = 16
+dt_grid = [0.05]
+slice_resolution = 3
+[variants.vip]
+algo = "vip"
+"""
+
+
+class Serial:
+    """Runs each study job in this process."""
+
+    workers = 1
+
+    def map_unordered(self, fn, items):
+        for item in items:
+            yield item, fn(item)
+
+    def close(self):
+        pass
+
+
+@pytest.fixture(scope="module")
+def env_run_file(tmp_path_factory) -> bytes:
+    """A tiny mpe-spread run (4 steps): what the environment audit cases audit."""
+    pytest.importorskip("mpe2")
+    from hjbcheck.vip import VIPConfig
+
+    out = tmp_path_factory.mktemp("env") / "env.pt"
+    config = RunConfig(train=TrainConfig(n_envs=2, log_every=2, checkpoint_every=4,
+                                         probe_states=4),
+                       algo=VIPConfig(critic_hidden=(8,), model_hidden=(8,), actor_hidden=(8,),
+                                      batch_size=8, replay_size=64, observation="local"))
+    train(tasks.make("mpe-spread", episode_steps=4), "vip", config, seed=0, steps=4, out=out,
+          progress=False)
+    return out.read_bytes()
+
+
+@pytest.fixture(scope="module")
+def study_dir(tmp_path_factory) -> Path:
+    """A finished study of one tiny run: what the figures --baseline cases draw."""
+    from hjbcheck import study as hstudy
+
+    root = tmp_path_factory.mktemp("study")
+    (root / "tiny.toml").write_text(TINY_STUDY)
+    study = hstudy.load_study(root / "tiny.toml")
+    with pytest.MonkeyPatch.context() as mp, contextlib.redirect_stdout(io.StringIO()):
+        mp.setenv("HJBCHECK_CACHE", str(root / "cache"))
+        records = hstudy.run_study(study, root / "out", Serial(),
+                                   hstudy.expand(study, root / "out"), progress=False)
+    assert [r["status"] for r in records] == ["ok"], records
+    return root / "out"
 
 
 @pytest.fixture(scope="module")
@@ -127,10 +266,15 @@ def _alarm(signum, frame):
 
 @pytest.mark.parametrize("case, argv, words", CASES, ids=[c[0] for c in CASES])
 def test_bad_value_is_one_line_exit_2_nothing_written(case, argv, words, run_file, tmp_path,
-                                                      monkeypatch):
+                                                      monkeypatch, request):
     monkeypatch.chdir(tmp_path)
     (tmp_path / "run.pt").write_bytes(run_file)
     (tmp_path / "bad.toml").write_text("[algo\nlr = \n")
+    (tmp_path / "s.toml").write_text(TINY_STUDY)
+    if "env.pt" in argv:
+        (tmp_path / "env.pt").write_bytes(request.getfixturevalue("env_run_file"))
+    if "study" in argv[1:2]:
+        shutil.copytree(request.getfixturevalue("study_dir"), tmp_path / "study")
     before = _snapshot(tmp_path)
     err = io.StringIO()
     previous = signal.signal(signal.SIGALRM, _alarm)

@@ -154,6 +154,25 @@ def _num(x) -> str:
     return "-" if x is None else f"{x:.4g}"
 
 
+def _check_environment_dts(task, mc_dt: float, model_dts, sweep_dts) -> None:
+    """UserError for a dt the environment audit would step for hours: longer than its horizon
+    (a simulator steps a dt in frames; the return sees nothing past the horizon), or a
+    Monte-Carlo dt whose rollouts over the gradient's horizon exceed the sweep's step limit."""
+    from hjbcheck.audit.environment_audit import MAX_SWEEP_STEPS
+
+    horizon = math.log(1e3) / task.rho  # audit_environment's (tail_tolerance 1e-3)
+    for option, dts in (("--mc-dt", [mc_dt]), ("--model-dts", model_dts or []),
+                        ("--sweep-dt", sweep_dts or [])):
+        if max(dts, default=0.0) > horizon:
+            raise UserError(f"{option} {max(dts):g} is longer than the audit's horizon "
+                            f"({horizon:.3g} s = ln(1000) / rho); give dt values below it")
+    steps = 2 * horizon / mc_dt  # the gradient's rollouts: tail_tolerance 1e-6, twice as long
+    if steps > MAX_SWEEP_STEPS:
+        raise UserError(f"--mc-dt {mc_dt:g} takes {steps:.3g} steps per rollout over the "
+                        f"gradient's {2 * horizon:.3g} s horizon; the audit allows "
+                        f"{MAX_SWEEP_STEPS:g} (--mc-dt >= {2 * horizon / MAX_SWEEP_STEPS:.2g})")
+
+
 def _monte_carlo(args, run, out_dir: Path, model_dts, sweep_dts) -> int:
     """An environment task: the Monte-Carlo audit of the run's own deterministic policy
     (hjbcheck.audit.monte_carlo: value by rollouts with its uncertainty, gradient by checked
@@ -163,6 +182,7 @@ def _monte_carlo(args, run, out_dir: Path, model_dts, sweep_dts) -> int:
     from hjbcheck.audit import environment_audit, environment_report
     from hjbcheck.figures import save_png
 
+    _check_environment_dts(run.task, args.mc_dt, model_dts, sweep_dts)
     report = environment_audit.audit_environment(run, count=args.mc_states, dt=args.mc_dt,
                                                  seed=args.seed, model_dts=model_dts,
                                                  sweep_dts=sweep_dts)
