@@ -368,3 +368,15 @@ def test_the_intact_inputs_are_drawn(real_run, real_audit, monte_carlo, study_di
     for k, inputs in enumerate([[tmp_path / "run.pt"], [tmp_path / "run-audit"],
                                 [tmp_path / "mc" / "run-audit"], [study_dir]]):
         assert check_figures(inputs, tmp_path / f"figs{k}") == "drawn", inputs
+
+
+def test_a_sweep_dt_beyond_its_limits_skips_the_sweep(real_run, tmp_path):
+    """A --dt of 10^10 steps over the horizon (hours of rollouts before) or past the horizon:
+    the run's other figures are drawn, the dt sweep is skipped with the reason."""
+    (tmp_path / "run.pt").write_bytes(real_run)
+    for k, dt in enumerate(("1e-9", "1e9")):
+        out = tmp_path / f"figs{k}"
+        assert check_figures([tmp_path / "run.pt"], out, "--dt", dt) == "drawn"
+        skipped = json.loads((out / "figures.json").read_text())["skipped"]
+        assert [s["name"] for s in skipped] == ["dt_sweep"], skipped
+        assert "the dt sweep's dt values must lie in" in skipped[0]["reason"]
