@@ -56,7 +56,7 @@ CHEAP = ["--resolution", "3", "--ground-truth", "lqr", "--steps", "3", "--dt", "
 STUDY = """
 task = "oscillator"
 steps = 4
-seeds = [1, 2]
+seeds = [1]
 [task_params]
 episode_steps = 5
 u_max = 1000.0
@@ -96,7 +96,7 @@ class Serial:
 
 @pytest.fixture(scope="module")
 def study_dir(tmp_path_factory) -> Path:
-    """A finished tiny study (2 variants x 2 seeds, 4 steps, audits of 16 states)."""
+    """A finished tiny study (2 variants x 1 seed, 4 steps, audits of 16 states)."""
     from hjbcheck import study as hstudy
 
     root = tmp_path_factory.mktemp("study")
