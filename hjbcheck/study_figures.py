@@ -207,7 +207,7 @@ def study_data(study, baseline: str | None = None) -> StudyData:
                 per_seed[r["variant"]][int(r["seed"])] = metrics
         agg = aggregate(records, [baseline] + [v for v in variants if v != baseline])
         episodes = study.results["study"].get("audit", {}).get("episodes")
-    except (AttributeError, KeyError, TypeError, ValueError) as exc:
+    except (AttributeError, KeyError, TypeError, ValueError, OverflowError) as exc:
         raise UserError(f"{study.path / 'results.json'}: malformed runs "
                         f"({type(exc).__name__}: {exc})") from None
     shown = [m for m in PANELS
