@@ -59,6 +59,14 @@ def test_a_v1_file_reads_back_to_the_same_dictionary(name):
     assert audit.to_json() == d
 
 
+def test_an_integer_beyond_any_float_is_a_one_line_error():
+    d = _load("full")
+    distribution = next(iter(d["value"]["by_distribution"]))
+    d["value"]["by_distribution"][distribution]["rel_l2"] = 10**400
+    with pytest.raises(UserError, match=r"rel_l2 is out of range"):
+        Audit.from_json(d)
+
+
 def test_the_sections_are_typed_with_an_explicit_primary_distribution():
     d = _load("full")
     a = read_audit(V1["full"])

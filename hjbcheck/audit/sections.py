@@ -131,7 +131,11 @@ def _from(tp, value, where: str):
             raise UserError(f"audit.json: {where} should be a mapping")
         return tp.from_json(value, where)
     if tp is float and isinstance(value, (int, float)) and not isinstance(value, bool):
-        return float(value)
+        try:
+            return float(value)
+        except OverflowError:  # a JSON integer beyond any float
+            raise UserError(f"audit.json: {where} is out of range ({str(value)[:20]}...)") \
+                from None
     return value
 
 
