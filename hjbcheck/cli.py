@@ -75,6 +75,11 @@ def main(argv=None) -> int:
     except ProblemError as exc:
         sys.stderr.write(f"hjbcheck {args.command}: error: {exc}\n")
         return 2
+    except MemoryError:  # sizes a machine cannot hold; files are written atomically, at the end
+        sys.stderr.write(f"hjbcheck {args.command}: error: out of memory: the sizes asked for "
+                         "(states, grid resolution, steps per dt) exceed this machine; ask for "
+                         "fewer\n")
+        return 2
     except KeyboardInterrupt:
         sys.stderr.write(f"hjbcheck {args.command}: interrupted\n")
         return 130

@@ -87,6 +87,7 @@ CASES = [
     # audit (of a real run file, run.pt in the case's directory)
     ("audit: zero states", [*AUDIT, "--states", "0"], "states"),
     ("audit: negative states", [*AUDIT, "--states", "-16"], "states"),
+    ("audit: more states than memory", [*AUDIT, "--states", str(10**12)], "out of memory"),
     ("audit: states not a number", [*AUDIT, "--states", "x"], "--states"),
     ("audit: empty dt grid", [*AUDIT, "--dt-grid", ""], "--dt-grid"),
     ("audit: dt grid of text", [*AUDIT, "--dt-grid", "a,b"], "--dt-grid"),
