@@ -179,3 +179,26 @@ def test_trajectory_optimisation_in_chunks_gives_the_same_ground_truth(monkeypat
         np.testing.assert_allclose(getattr(chunked, name), getattr(whole, name), rtol=1e-6,
                                    atol=1e-8, err_msg=name)
     assert chunked.info["trajopt"]["horizon_factors"] == whole.info["trajopt"]["horizon_factors"]
+
+
+def test_optimal_trajectories_by_trajectory_optimisation_in_chunks(monkeypatch):
+    """The audit's trajopt trajectories solved 2 initial states at a time against all at once:
+    the same kept states and the states along them to IPOPT's tolerance."""
+    task = Oscillator()  # u_max = 1: the bound is active, so the trajectories are trajopt's
+    X0 = task.sample_box(np.random.default_rng(5), 5)
+    whole = optimal_trajectories(task, X0, 3.0)
+    monkeypatch.setattr(groundtruth, "TRAJOPT_CHUNK", 2)
+    solve, sizes = trajectories.trajopt.solve, []
+
+    def counted(problem, x0, **kwargs):
+        sizes.append(len(x0))
+        return solve(problem, x0, **kwargs)
+
+    monkeypatch.setattr(trajectories.trajopt, "solve", counted)
+    chunked = optimal_trajectories(task, X0, 3.0)
+    assert (whole.method == "trajopt").any()
+    assert max(sizes) <= 2 and sum(sizes) == (whole.method == "trajopt").sum() + whole.dropped
+    np.testing.assert_array_equal(whole.x0, chunked.x0)
+    times = np.random.default_rng(6).uniform(0.0, 3.0, size=(len(whole.x0), 4))
+    for one, other in zip(whole.at(times), chunked.at(times)):
+        np.testing.assert_allclose(one, other, rtol=1e-5, atol=1e-6)

@@ -173,10 +173,18 @@ def optimal_trajectories(problem: Problem, X0: np.ndarray, horizon: float,
         options = groundtruth.check_options(trajopt_options)
         options["horizon"] = horizon
         groundtruth.check_problem(problem, casadi=True)
-        res = trajopt.solve(problem, X0[rest], processes=processes, **options)
-        grid = (res.t, res.x, res.u)
+        # groundtruth.TRAJOPT_CHUNK initial states per solve: a solve holds its states' whole
+        # solutions (and orders them by nearest neighbours, quadratic in its batch) until it
+        # returns; the trajectories on the shared grid t are all that is kept of each chunk.
+        xs, us = [], []
+        for lo in range(0, rest.size, groundtruth.TRAJOPT_CHUNK):
+            part = rest[lo:lo + groundtruth.TRAJOPT_CHUNK]
+            res = trajopt.solve(problem, X0[part], processes=processes, **options)
+            xs.append(res.x)
+            us.append(res.u)
+            keep[part[~res.ok]] = False
+        grid = (res.t, np.concatenate(xs), np.concatenate(us))
         grid_rows[rest] = np.arange(rest.size)
-        keep[rest[~res.ok]] = False
     kept = np.flatnonzero(keep)
     return OptimalTrajectories(
         x0=X0[kept], method=method[kept], horizon=float(horizon), dropped=int(J - kept.size),
