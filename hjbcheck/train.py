@@ -19,7 +19,8 @@ Each copy's episode lasts task.episode_steps steps, a time limit and not a termi
 (terminal 0 in the replay), or ends earlier where the copy reaches a terminal state (tasks with
 capabilities.terminations; terminal 1, the algorithm masks its bootstrap there). A copy whose
 episode ended restarts alone (env.reset_copies); where all end together (every task without
-terminations) all restart by one env.reset. Updates start once the buffer holds one minibatch. `steps` (``--steps``) counts environment steps: a run of N steps collects
+terminations) all restart by one env.reset. Updates start once the buffer holds one
+minibatch. `steps` (``--steps``) counts environment steps: a run of N steps collects
 N * n_envs transitions and makes N * updates_per_step updates.
 
 Every `checkpoint_every` steps the run file is rewritten atomically with everything a resume
@@ -589,8 +590,8 @@ class _Trainer:
         self.x = r["x"].cpu().numpy()
         self.env.set_state(self.x)
         # One step for all copies in run files from before per-copy episodes.
-        self.episode_step = np.broadcast_to(torch.as_tensor(r["episode_step"]).cpu().numpy().astype(np.int64),
-                                            (self.config.train.n_envs,)).copy()
+        saved = torch.as_tensor(r["episode_step"]).cpu().numpy().astype(np.int64)
+        self.episode_step = np.broadcast_to(saved, (self.config.train.n_envs,)).copy()
         self.episode_return = r["episode_return"].cpu().numpy()
         self.episode_time = r["episode_time"].cpu().numpy()
         self.loss_sums = dict(r["loss_sums"])
