@@ -41,7 +41,14 @@ Resuming: a run whose run file has every step, the study's settings and a readab
 of the study's audit settings is not run again; a run file with fewer steps is resumed from its
 last checkpoint (``hjbcheck train --resume``); a run file with other settings is an error of
 that run. A second study into a DIR while one runs there refuses (the first holds DIR/.study.lock).
-A failed run is recorded with its error (one line) and the others go on. Exit status:
+A failed run is recorded with its error (one line) and the others go on.
+
+Reusing (``--reuse OTHER_DIR``): a run not yet started takes, instead of training, the finished
+run of another study directory whose run file has exactly its settings (the same check as
+resuming: algorithm, seed, task, train and algorithm config) and its steps, copied with its
+audit when that audit is of this study's audit settings (else only audited here). Studies share
+arms (our VIP, its ablation, the random-dt arm); the copy is the run that training would give,
+since the same seed gives the same run on the same machine. Exit status:
 0 when every run succeeded, 1 when some failed (the results are written either way), 2 bad
 input (nothing run).
 """
@@ -58,7 +65,7 @@ import re
 import sys
 import time
 from collections.abc import Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -625,6 +632,53 @@ def job_state(job: Job) -> str:
     return "done" if _audit_current(job) else "audit"
 
 
+def _copy_file(src: Path, dst: Path) -> None:
+    hio.write_bytes(dst, src.read_bytes())
+
+
+def reuse_finished(job: Job, sources: Iterable[Path], seen: dict | None = None) -> Path | None:
+    """Copy into the job's place a finished run of another study directory with the job's
+    settings and steps (`_run_file_mismatch`), with its audit when that is current for the job;
+    the source run file, or None when no directory has one.
+
+    `seen` caches the read run files' headers between calls. The audit (audit.json last) and
+    run.csv are copied before run.pt, so a copy killed half way leaves a "new" job.
+    """
+    from hjbcheck.run import read_run_file
+
+    seen = {} if seen is None else seen
+    for source in sources:
+        for path in sorted(Path(source).glob(f"runs/*/seed-{job.seed}/run.pt")):
+            if path.resolve() == Path(job.run).resolve():
+                continue
+            if path not in seen:
+                try:
+                    data = read_run_file(path)
+                    seen[path] = {k: data[k] for k in ("algo", "seed", "task", "config", "steps")}
+                except UserError:
+                    seen[path] = None
+            data = seen[path]
+            if data is None or data["steps"] != job.steps or _run_file_mismatch(job, data):
+                continue
+            dst = Path(job.run)
+            audit_src = path.parent / Path(job.audit_dir).name
+            if _audit_current(replace(job, audit_dir=str(audit_src))):
+                audit_dir = Path(job.audit_dir)
+                lock = audit_dir.with_name(f".{audit_dir.name}.lock")
+                with hio.exclusive_lock(lock, f"another process is writing the audit "
+                                              f"{audit_dir} (it holds {lock})",
+                                        guards=[audit_dir]):
+                    files = sorted(f for f in audit_src.iterdir() if f.is_file())
+                    for f in sorted(files, key=lambda f: f.name == "audit.json"):
+                        _copy_file(f, audit_dir / f.name)
+            for name in ("run.csv",):
+                if (path.parent / name).is_file():
+                    _copy_file(path.parent / name, dst.parent / name)
+            _copy_file(path, dst)
+            return path
+    return None
+
+
 def finished_metrics(job: Job) -> dict:
     """The metrics of a finished run, from its run file's curves and its audit.json."""
     from hjbcheck.run import read_run_file
@@ -1000,15 +1054,22 @@ def _exclusive(out: Path):
 
 
 def _run_study(study: Study, out: Path, executor, jobs: list[Job], budget: str,
-               progress: bool) -> list[dict]:
+               progress: bool, reuse: Iterable[Path] = ()) -> list[dict]:
     header = _header(study, jobs, budget)
     records: dict[int, dict] = {}
     todo = []
+    seen: dict = {}
+    reused = 0
     for i, job in enumerate(jobs):
         try:
             state = job_state(job)
+            copied = state == "new" and reuse and reuse_finished(job, reuse, seen) is not None
+            if copied:
+                reused += 1
+                state = job_state(job)
             if state == "done":
-                records[i] = _record(job, "ok", "done", finished_metrics(job))
+                records[i] = _record(job, "ok", "reused" if copied else "done",
+                                     finished_metrics(job))
                 continue
         except UserError as exc:
             records[i] = _record(job, "failed", error=str(exc))
@@ -1022,6 +1083,9 @@ def _run_study(study: Study, out: Path, executor, jobs: list[Job], budget: str,
         return [records.get(i) or _record(job, "pending") for i, job in enumerate(jobs)]
 
     write_results(out, header, ordered())
+    if progress and reused:
+        sys.stderr.write(f"study: {reused} runs copied from --reuse directories (the same "
+                         "settings, seed and steps)\n")
     bar = _Progress(len(jobs), len(jobs) - len(todo), progress)
     if progress and len(todo) < len(jobs):
         sys.stderr.write(f"study: {len(jobs) - len(todo)} of {len(jobs)} runs finished or "
@@ -1069,6 +1133,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="environment steps per run, replacing the budget's")
     p.add_argument("--seeds", nargs="+", default=None, metavar="SEED",
                    help="seeds replacing the study's (integers or ranges A-B)")
+    p.add_argument("--reuse", nargs="+", default=[], metavar="DIR",
+                   help="other study directories: a run not yet started copies their finished "
+                        "run of the same settings, seed and steps (and its audit when that is "
+                        "of this study's audit settings) instead of training")
     p.add_argument("--list", action="store_true",
                    help="list the runs and what each needs (new, resume, audit, done); run "
                         "nothing")
@@ -1094,11 +1162,17 @@ def run(args) -> int:
         return 0
     # The directory's lock before the executor: a second study refuses before it starts a
     # cluster (seconds for Dask) or connects to one.
+    reuse = [Path(d) for d in args.reuse]
+    for d in reuse:
+        if not (d / "runs").is_dir():
+            raise UserError(f"--reuse {d}: not a study directory (no {d / 'runs'}); give the "
+                            "--out of another study")
     check_executor_options(args.executor, workers=args.workers, scheduler=args.scheduler)
     with _exclusive(out):
         executor = make_executor(args.executor, workers=args.workers, scheduler=args.scheduler)
         try:
-            records = _run_study(study, out, executor, jobs, args.budget, not args.quiet)
+            records = _run_study(study, out, executor, jobs, args.budget, not args.quiet,
+                                 reuse)
         finally:
             executor.close()
     failed = [r for r in records if r["status"] == "failed"]

@@ -74,11 +74,15 @@ def _write(path, text=TINY):
     return path
 
 
-def _run(path, out, seeds=None, steps=None):
+def _run(path, out, seeds=None, steps=None, reuse=()):
     study = hstudy.load_study(path)
     jobs = hstudy.expand(study, out, seeds=seeds, steps=steps)
     executor = Serial()
-    records = hstudy.run_study(study, out, executor, jobs, progress=False)
+    if reuse:
+        records = hstudy._run_study(study, pathlib.Path(out), executor, jobs, "laptop", False,
+                                    [pathlib.Path(d) for d in reuse])
+    else:
+        records = hstudy.run_study(study, out, executor, jobs, progress=False)
     return records, executor
 
 
@@ -286,6 +290,45 @@ def test_a_study_runs_then_skips_what_is_finished(tmp_path, cache):
     again, ex = _run(_write(tmp_path / "s.toml", TINY.replace("states = 64", "states = 48")),
                      out, seeds=[1])
     assert [r["state"] for r in again] == ["audit", "audit"]
+
+
+def test_reuse_copies_only_runs_of_the_same_settings(tmp_path, cache, capsys):
+    first = tmp_path / "first"
+    records, _ = _run(_write(tmp_path / "a.toml"), first, seeds=[1])
+    # Another study: its "tanh" arm is the first's vip, "small" differs in one setting, and
+    # the audit settings of "b2" differ from the first's.
+    other = TINY.split("[variants.vip]")[0] + (
+        '[variants.tanh]\nalgo = "vip"\n'
+        '[variants.small]\nalgo = "vip"\nset = { "algo.batch_size" = 31 }\n')
+    out = tmp_path / "second"
+    again, ex = _run(_write(tmp_path / "b.toml", other), out, seeds=[1], reuse=[first])
+    assert ex.ran == [("small", 1)]
+    assert [r["state"] for r in again] == ["reused", "new"]
+    assert _numbers(again)[("tanh", 1)] == _numbers(records)[("vip", 1)]
+    src = first / "runs" / "vip" / "seed-1"
+    dst = out / "runs" / "tanh" / "seed-1"
+    assert (dst / "run.pt").read_bytes() == (src / "run.pt").read_bytes()
+    assert (dst / "run.csv").read_bytes() == (src / "run.csv").read_bytes()
+    assert not list(out.rglob(".*.tmp"))
+    # Finished now: a second start skips it like any run of its own.
+    again, ex = _run(tmp_path / "b.toml", out, seeds=[1], reuse=[first])
+    assert ex.ran == [] and [r["state"] for r in again] == ["done", "done"]
+
+    # Other audit settings: the training is copied, the audit done here.
+    third = tmp_path / "third"
+    again, ex = _run(_write(tmp_path / "c.toml", other.replace("states = 64", "states = 48")),
+                     third, seeds=[1], reuse=[first])
+    assert ex.ran == [("tanh", 1), ("small", 1)] and again[0]["state"] == "audit"
+    assert (third / "runs" / "tanh" / "seed-1" / "run.pt").read_bytes() == \
+        (src / "run.pt").read_bytes()
+    # Other steps: nothing to copy.
+    _, ex = _run(tmp_path / "b.toml", tmp_path / "fourth", seeds=[1], steps=20, reuse=[first])
+    assert ex.ran == [("tanh", 1), ("small", 1)]
+
+    code = cli.main(["study", str(tmp_path / "b.toml"), "--out", str(tmp_path / "fifth"),
+                     "--reuse", str(tmp_path / "a.toml")])
+    assert code == 2 and "not a study directory" in capsys.readouterr().err
+    assert not (tmp_path / "fifth").exists()
 
 
 def test_an_interrupted_study_resumes_to_the_same_numbers(tmp_path, cache):
