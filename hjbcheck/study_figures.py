@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from hjbcheck import figures
-from hjbcheck.audit.sections import AUDITED, DtSweepSection
+from hjbcheck.audit.sections import AUDITED, DtSweepSection, SweepCurve
 from hjbcheck.errors import UserError
 from hjbcheck.paper_figures import check_numbers
 
@@ -72,6 +72,8 @@ class Sweep:
     optimal: float | None = None
     random_dt: float | None = None
     dt_range: tuple | None = None
+    lqr_gap: list | None = None
+    """The optimal (LQR) law's return gap under the same hold (linear-quadratic tasks)."""
 
 
 @dataclass
@@ -138,11 +140,14 @@ def _sweep(audit, where) -> Sweep | None:
         if not isinstance(section, DtSweepSection) or section.mean_return is None:
             return None
         curve = section.policies[AUDITED]
+        law = section.lqr_law
         sweep = Sweep(dt_grid=list(section.dt_grid), mean_return=curve.mean_return,
-                      return_gap=curve.return_gap, optimal=section.mean_optimal_return)
+                      return_gap=curve.return_gap, optimal=section.mean_optimal_return,
+                      lqr_gap=law.return_gap if isinstance(law, SweepCurve) else None)
         check_numbers([sweep.optimal], where, "mean_optimal_return")
     grid = check_numbers(sweep.dt_grid, where, "dt_grid", none=False)
-    for what, values in (("mean_return", sweep.mean_return), ("return_gap", sweep.return_gap)):
+    for what, values in (("mean_return", sweep.mean_return), ("return_gap", sweep.return_gap),
+                         ("lqr_law.return_gap", sweep.lqr_gap)):
         if values is not None and len(check_numbers(values, where, what)) != len(grid):
             raise UserError(f"{where}: malformed dt_sweep ({what} is not as long as the dt "
                             "grid)")
@@ -359,6 +364,7 @@ def dt_sweep_figure(data: StudyData, colours: dict):
     fig = figures.new_figure(11.0 if analytic else 6.6, 4.4)
     ax_ret, *rest = fig.subplots(1, 2 if analytic else 1, squeeze=False)[0]
     optima: dict = {}
+    gap_means = []
     for v in swept:
         sweeps = list(data.sweeps[v].values())
         grids = {tuple(s.dt_grid) for s in sweeps}
@@ -370,6 +376,8 @@ def dt_sweep_figure(data: StudyData, colours: dict):
             series.append((rest[0], np.array([_values(s.return_gap) for s in sweeps])))
         for ax, y in series:
             mean, std = _mean_std(y)
+            if ax is not ax_ret:
+                gap_means.append(mean)
             ax.plot(dt, mean, "-o", color=colours[v], ms=4, label=f"{v} ({_seeds(len(y))})")
             ax.fill_between(dt, mean - std, mean + std, color=colours[v], alpha=0.15, lw=0)
         for s in sweeps:
@@ -391,12 +399,32 @@ def dt_sweep_figure(data: StudyData, colours: dict):
     if analytic:
         ax_gap = rest[0]
         ax_gap.set_ylabel("return gap (V*(x0) − J) / |V*(x0)|")
-        ax_gap.axhline(0.0, color=figures.TRUTH_COLOUR, lw=0.8)
         ax_gap.set_title("return gap (mean ± std over seeds)", fontsize=9)
+        # log where the methods' gaps span decades (a linear axis flattens the small ones); a
+        # spread reaching below zero is clipped at the axis
+        low, high = min(float(np.min(m)) for m in gap_means), max(float(np.max(m))
+                                                                  for m in gap_means)
+        laws = {(tuple(s.dt_grid), tuple(s.lqr_gap)) for v in swept
+                for s in data.sweeps[v].values() if s.lqr_gap is not None}
+        if len(laws) == 1:  # one law curve when every audit held it on the same states
+            grid, gaps = next(iter(laws))
+            law = np.array(gaps)
+            line, = ax_gap.plot(np.array(grid), law, color=figures.TRUTH_COLOUR, ls="--",
+                                lw=1.2, label="LQR law clip(−Kx), same hold")
+            ax_gap.legend(handles=[line], fontsize=7, loc="upper left")
+            low = min(low, float(np.min(law))) if np.all(law > 0) else 0.0
+        if low > 0 and high > 30 * low:
+            ax_gap.set_yscale("log")
+            ax_gap.set_title("return gap (mean ± std over seeds; log scale)", fontsize=9)
+        else:
+            ax_gap.axhline(0.0, color=figures.TRUTH_COLOUR, lw=0.8)
     for ax in (ax_ret, *rest):
         ax.set_xlabel("decision interval dt (s, held fixed in each rollout)")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
+    # one legend for both panels (the same variants), below them
+    handles, _ = ax_ret.get_legend_handles_labels()
+    fig.legend(handles=handles, fontsize=7, loc="outside lower center",
+               ncol=min(len(handles), 4))
     fig.suptitle(f"study {data.name} (task {data.task}): return against decision interval",
                  fontsize=10)
     return fig

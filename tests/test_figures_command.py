@@ -284,6 +284,12 @@ def test_study_dt_sweep_is_the_mean_of_the_audits(study_dir):
                ["mean_return"] for s in (1, 2)]
     np.testing.assert_allclose(line.get_ydata(), np.mean(returns, axis=0), rtol=1e-12)
     assert line.get_color() == figures.ALGORITHM_COLOURS["vip"]
+    # the optimal law's own gap under the same hold, which every policy's gap includes
+    law = next(ln for ln in fig.axes[1].get_lines() if ln.get_label().startswith("LQR law"))
+    audit = json.loads((study_dir / "runs" / "vip" / "seed-1" / "run-audit" /
+                        "audit.json").read_text())
+    np.testing.assert_allclose(law.get_ydata(), audit["dt_sweep"]["lqr_law"]["return_gap"],
+                               rtol=1e-12)
 
 
 def test_a_study_whose_audit_is_of_another_algorithm_is_refused(study_dir, tmp_path, capsys):
