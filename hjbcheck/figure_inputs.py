@@ -3,10 +3,9 @@
 An input is a run file (RUN.pt, with its audit directory <stem>-audit/ when there is one), an
 audit directory (AUDIT_DIR/audit.json, with the run file beside it when there is one) or a study
 directory (STUDY_DIR/results.json of `hjbcheck study`). The algorithm and the task come from the
-files: a run file's "algo" and "task", an audit's task section and the algorithm in its critic's
-source ("PATH (ALGO, seed S, N steps)", as `hjbcheck audit` and `hjbcheck study` write it), a
-study's variants. A label that names another algorithm than its file's, or a run and an audit
-that disagree, is a UserError (one line).
+files: a run file's "algo" and "task", an audit's task section and its critic section's
+algorithm, seed and steps (`audit_run`), a study's variants. A label that names another
+algorithm than its file's, or a run and an audit that disagree, is a UserError (one line).
 """
 
 from __future__ import annotations
@@ -24,6 +23,7 @@ __all__ = [
     "RunInput",
     "StudyInput",
     "audit_algorithm",
+    "audit_run",
     "check_label",
     "claimed_algorithm",
     "read",
@@ -31,7 +31,9 @@ __all__ = [
 ]
 
 # `hjbcheck audit` and `hjbcheck study` write the critic's source as "PATH (ALGO, seed S, N steps)",
-# a baseline's followed by "; critic DESCRIPTION" (which critic is audited).
+# a baseline's followed by "; critic DESCRIPTION" (which critic is audited). The audit.json files
+# written before the critic section had the algorithm, seed and steps as keys of their own
+# have them only there.
 AUDIT_SOURCE = re.compile(
     r"\((?P<algo>[A-Za-z0-9_-]+), seed (?P<seed>-?\d+), (?P<steps>\d+) steps\)(; critic .*)?$")
 
@@ -129,11 +131,56 @@ class StudyInput:
         return self.path / "runs" / variant / f"seed-{seed}" / "run-audit" / "audit.json"
 
 
-def audit_algorithm(audit) -> str | None:
-    """The algorithm named in an audit's critic source, or None."""
-    source = audit.critic.source
+# The keys of the critic section that name its run (hjbcheck.audit.sections.RunSource), their
+# kinds and their groups in AUDIT_SOURCE.
+_RUN_KEYS = {"algorithm": (str, "algo"), "seed": (int, "seed"), "steps": (int, "steps")}
+
+
+def audit_run(critic: Any, where) -> dict:
+    """The run an audit's critic section (its audit.json dict) names: {"algorithm", "seed",
+    "steps"}, each None where it names none (a user's own critic).
+
+    The section's keys of those names first; in a file without them (written before them),
+    the critic's source line (AUDIT_SOURCE). UserError when a key is of the wrong kind or says
+    another run than the source line.
+    """
+    if not isinstance(critic, dict):
+        raise UserError(f"{where}: critic should be a mapping, not {str(critic)[:40]!r}")
+    source = critic.get("source")
     match = AUDIT_SOURCE.search(source) if isinstance(source, str) else None
-    return match["algo"] if match else None
+    out = {}
+    for key, (kind, group) in _RUN_KEYS.items():
+        said = None if match is None else kind(match[group])
+        value = critic.get(key)
+        if value is None:
+            out[key] = said
+            continue
+        if type(value) is not kind:  # a bool is no seed, a float no step count
+            raise UserError(f"{where}: critic.{key} should be "
+                            f"{'a name' if kind is str else 'an integer'}, not "
+                            f"{str(value)[:40]!r}; audit the run again (hjbcheck audit)")
+        if said is not None and said != value:
+            raise UserError(f"{where}: critic.{key} is {value!r} but critic.source says "
+                            f"{said!r}; audit the run again (hjbcheck audit)")
+        out[key] = value
+    return out
+
+
+def audit_algorithm(audit, where="audit.json") -> str | None:
+    """The algorithm of the run an analytic Audit's critic names (`audit_run`), or None."""
+    return audit_run(audit.critic.to_json(), where)["algorithm"]
+
+
+def _check_audit_of(named: dict, run, run_path, audit_path) -> None:
+    """UserError unless the run an audit names (`audit_run`) is the run file's."""
+    if named["algorithm"] is not None and named["algorithm"] != run.algo_name:
+        raise UserError(f"{audit_path} audits a {named['algorithm']} run, but {run_path} is a "
+                        f"run of {run.algo_name}; audit the run again (hjbcheck audit)")
+    said, have = (named["seed"], named["steps"]), (run.seed, run.steps)
+    if None not in said and said != have:
+        raise UserError(f"{audit_path} audits a run of seed {said[0]} at {said[1]} steps, but "
+                        f"{run_path} is of seed {have[0]} at {have[1]} steps; audit the run "
+                        "again (hjbcheck audit)")
 
 
 def _read_json(path: Path) -> Any:
@@ -141,6 +188,12 @@ def _read_json(path: Path) -> Any:
         return json.loads(path.read_text())
     except (OSError, ValueError) as exc:
         raise UserError(f"{path}: not readable JSON ({exc})") from None
+
+
+def _monte_carlo_critic(audit: dict) -> Any:
+    """A Monte-Carlo audit.json's critic section (its top-level source in files from before
+    it had one)."""
+    return audit.get("critic", {"source": audit.get("source")})
 
 
 def _audit(path: Path):
@@ -167,17 +220,18 @@ def _run_input(where: str, run_path: Path | None, audit_path: Path | None, devic
         if audit is None:
             raise UserError(f"{audit_path}: a Monte-Carlo audit without its run file; give "
                             "the run file")
-        return RunInput(where=where, algo=audit_algorithm(audit), task_params=audit.task.params,
-                        audit=audit, audit_path=audit_path)
+        return RunInput(where=where, algo=audit_algorithm(audit, audit_path),
+                        task_params=audit.task.params, audit=audit, audit_path=audit_path)
     algo, params = run.algo_name, run.task.params()
     if audit is not None:
         if audit.task.params != params:
             raise UserError(f"{audit_path} is the audit of another task than {run_path}; "
                             "audit the run again (hjbcheck audit)")
-        named = audit_algorithm(audit)
-        if named is not None and named != run.algo_name:
-            raise UserError(f"{audit_path} audits a {named} run, but {run_path} is a run of "
-                            f"{run.algo_name}; audit the run again (hjbcheck audit)")
+        _check_audit_of(audit_run(audit.critic.to_json(), audit_path), run, run_path, audit_path)
+    elif audit_path is not None:  # a Monte-Carlo audit.json, read as its dict
+        doc = _read_json(audit_path)
+        _check_audit_of(audit_run(_monte_carlo_critic(doc), audit_path), run, run_path,
+                        audit_path)
     return RunInput(where=where, algo=algo, task_params=params, run=run, audit=audit,
                     audit_path=audit_path)
 
@@ -214,18 +268,21 @@ def _study(path: Path) -> StudyInput:
         audit = _audit(audit_path)
         task: str | None
         if isinstance(audit, Audit):
-            task, named = audit.task.name, audit_algorithm(audit)
+            task, named = audit.task.name, audit_run(audit.critic.to_json(), audit_path)
         else:  # an environment task's Monte-Carlo audit: its dict as written
             audit = _read_json(audit_path)
-            params, source = audit.get("task"), AUDIT_SOURCE.search(str(audit.get("source")))
+            params = audit.get("task")
             task = params.get("kind") if isinstance(params, dict) else None
-            named = source["algo"] if source else None
+            named = audit_run(_monte_carlo_critic(audit), audit_path)
         if task != study.task:
             raise UserError(f"{audit_path}: an audit of task {task!r}, but the "
                             f"study is of {study.task!r}")
-        if named is not None and named != algos[variant]:
-            raise UserError(f"{audit_path}: audits a {named} run, but variant {variant!r} of "
-                            f"the study is {algos[variant]}")
+        if named["algorithm"] is not None and named["algorithm"] != algos[variant]:
+            raise UserError(f"{audit_path}: audits a {named['algorithm']} run, but variant "
+                            f"{variant!r} of the study is {algos[variant]}")
+        if named["seed"] is not None and named["seed"] != seed:
+            raise UserError(f"{audit_path}: audits a run of seed {named['seed']}, but the "
+                            f"study's run there is of seed {seed}")
         study.audits[(variant, seed)] = audit
     return study
 

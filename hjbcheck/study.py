@@ -709,6 +709,7 @@ def _record(job: Job, status: str, state: str = "", metrics: dict | None = None,
 def _train_and_audit(job: Job, state: str) -> None:
     from hjbcheck import tasks
     from hjbcheck.audit.core import audit_critic
+    from hjbcheck.audit.sections import RunSource
     from hjbcheck.run import get_algorithm, load_run
     from hjbcheck.train import train
 
@@ -728,7 +729,7 @@ def _train_and_audit(job: Job, state: str) -> None:
         run.critic, run.task, run.algo.policy, run.algo.models,
         states=job.audit["states"], seed=job.audit["seed"], thresholds=job.audit["thresholds"],
         dt_grid=job.audit["dt_grid"], slice_resolution=job.audit["slice_resolution"],
-        source=f"{job.run} ({run.algo_name}, seed {run.seed}, {run.steps} steps)")
+        source=RunSource.of(job.run, run))
     # Under a lock on the audit directory, whose next holder removes what a killed write left.
     audit_dir = Path(job.audit_dir)
     lock = audit_dir.with_name(f".{audit_dir.name}.lock")

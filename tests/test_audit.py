@@ -76,6 +76,9 @@ def test_exact_lqr_critic_passes(exact):
                 "vgi_contraction", "dt_sweep", "verdict", "timings"):
         assert key in d
     assert d["critic"]["differentiation"] == "autograd"
+    # a user's own critic: no run file, so none of the run's keys (RunSource)
+    assert set(d["critic"]) == {"source", "differentiation", "input"}
+    assert d["critic"]["source"] == "QuadraticCritic"
     assert d["gradient"]["rel_l2"] < 1e-10 and d["value"]["rel_l2"] < 1e-10
     assert d["gradient"]["cosine_mean"] == pytest.approx(1.0)
     assert d["policy"]["rel_l2"] < 1e-10

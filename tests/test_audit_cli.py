@@ -66,6 +66,13 @@ def test_audit_writes_report_and_exits_0(runs, cache, tmp_path, capsys):
     assert set(d["dt_sweep"]["policies"]) == {"audited", "maddpg (maddpg.pt)"}
     assert "skipped" not in d["model"]  # VIP's learned models are audited
     assert d["verdict"]["pass"] is False  # an untrained critic
+    # the run file's algorithm, seed and steps as keys of their own, and in the source line
+    assert d["critic"] == {"source": f"{runs['vip']} (vip, seed 0, 0 steps)",
+                           "differentiation": "autograd", "input": "torch",
+                           "run": str(runs["vip"]), "algorithm": "vip", "seed": 0, "steps": 0}
+    assert read_audit(out / "audit.json").critic.algorithm == "vip"
+    assert f"Critic: `{runs['vip']} (vip, seed 0, 0 steps)` (trained by vip; gradients by " \
+        "autograd" in (out / "report.md").read_text()
     assert "verdict: FAIL" in stdout and "checks" in stdout
     assert not list(out.glob(".*.tmp"))  # atomic writes leave no temporaries
 

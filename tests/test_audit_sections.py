@@ -23,6 +23,7 @@ from hjbcheck.audit.sections import (
     Audit,
     DtSweepSection,
     PolicySection,
+    RunSource,
     Skipped,
     coordinate_names,
     read_audit,
@@ -222,3 +223,20 @@ def test_coordinate_names_are_one_based_and_read_from_v1_files_too():
     old = read_audit(V1["full"])  # main wrote no names: they follow from the layout
     assert isinstance(old.task.coordinates, Skipped) and old.task.names()[2] == "x2"
     assert "coordinates" not in old.to_json()["task"]
+
+
+def test_the_critic_names_its_run_by_keys_and_v1_files_read_without_them():
+    old = read_audit(V1["full"])  # a user's critic, and written before the run's keys
+    assert (old.critic.run, old.critic.algorithm, old.critic.seed, old.critic.steps) == \
+        (None,) * 4
+    assert set(old.to_json()["critic"]) == {"source", "differentiation", "input"}
+    source = RunSource(run="r.pt", algorithm="maddpg", seed=3, steps=40,
+                       critic="V(x) = Q(x, pi(x))")
+    assert source.line == "r.pt (maddpg, seed 3, 40 steps); critic V(x) = Q(x, pi(x))"
+    d = _load("full")
+    d["critic"] = {**d["critic"], "source": source.line, **source.keys()}
+    a = Audit.from_json(d)
+    assert (a.critic.run, a.critic.algorithm, a.critic.seed, a.critic.steps) == \
+        ("r.pt", "maddpg", 3, 40)
+    assert a.to_json() == d
+    assert "(trained by maddpg; gradients by autograd" in report.report_markdown(a)

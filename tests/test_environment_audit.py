@@ -293,6 +293,9 @@ def test_hjbcheck_audit_writes_the_sections_figures_and_one_line_errors(tmp_path
                      "--model-dts", "0.05,0.2", "--sweep-dt", "0.05,0.1"]) == 0
     doc = json.loads((out / "audit.json").read_text())
     assert doc["schema"] == "hjbcheck.audit.monte_carlo/1" and "value" in doc
+    source = f"{run} (vip, seed 0, 5 steps)"
+    assert doc["source"] == source and doc["critic"] == {
+        "source": source, "run": str(run), "algorithm": "vip", "seed": 0, "steps": 5}
     assert doc["settings"]["model_dts"] == [0.05, 0.2]
     assert doc["vgi_contraction"]["dt_grid"] == [0.05, 0.2]
     assert doc["dt_sweep"]["dt_grid"] == [0.05, 0.1]

@@ -5,6 +5,7 @@ exit status 2, and nothing written."""
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -16,6 +17,7 @@ import pytest
 from hjbcheck import cli, figure_inputs, figures, paper_figures, study_figures
 from hjbcheck import study as hstudy
 from hjbcheck.config import RunConfig, TrainConfig
+from hjbcheck.errors import UserError
 from hjbcheck.run import get_algorithm, load_run
 from hjbcheck.tasks import make
 from hjbcheck.train import train
@@ -286,17 +288,99 @@ def test_study_dt_sweep_is_the_mean_of_the_audits(study_dir):
     assert line.get_color() == figures.ALGORITHM_COLOURS["vip"]
 
 
+RUN_KEYS = ("run", "algorithm", "seed", "steps")
+
+
+def _old_style(audit: dict) -> dict:
+    """An audit.json as written before the critic section named its run's algorithm, seed and
+    steps as keys of their own (only its source line names them)."""
+    audit["critic"] = {k: v for k, v in audit["critic"].items() if k not in RUN_KEYS}
+    return audit
+
+
+def test_the_audits_name_their_runs_by_keys_of_their_own(study_dir):
+    for variant, algo in (("vip", "vip"), ("novgi", "vip-novgi")):
+        run = study_dir / "runs" / variant / "seed-2" / "run.pt"
+        audit = json.loads((run.parent / "run-audit" / "audit.json").read_text())
+        assert {k: audit["critic"][k] for k in RUN_KEYS} == {
+            "run": str(run), "algorithm": algo, "seed": 2, "steps": 30}
+        assert audit["critic"]["source"] == f"{run} ({algo}, seed 2, 30 steps)"
+
+
 def test_a_study_whose_audit_is_of_another_algorithm_is_refused(study_dir, tmp_path, capsys):
     copy = tmp_path / "study"
     shutil.copytree(study_dir, copy)
     path = copy / "runs" / "novgi" / "seed-2" / "run-audit" / "audit.json"
-    audit = json.loads(path.read_text())
-    audit["critic"]["source"] = audit["critic"]["source"].replace("(vip-novgi,", "(maddpg,")
-    path.write_text(json.dumps(audit))
-    assert figures_main(copy, "--out", tmp_path / "figs") == 2
-    err = capsys.readouterr().err
-    assert "audits a maddpg run, but variant 'novgi' of the study is vip-novgi" in err
+    written = json.loads(path.read_text())
+    critic, source = written["critic"], written["critic"]["source"]
+    maddpg = source.replace("(vip-novgi,", "(maddpg,")
+    # critic sections as written now, and one from before the run's keys -> the one line
+    cases = [({**critic, "algorithm": "maddpg", "source": maddpg},
+              "audits a maddpg run, but variant 'novgi' of the study is vip-novgi"),
+             ({**critic, "algorithm": "maddpg"},
+              "critic.algorithm is 'maddpg' but critic.source says 'vip-novgi'"),
+             ({**critic, "steps": 30.0}, "critic.steps should be an integer"),
+             ({**critic, "seed": 1, "source": source.replace("seed 2,", "seed 1,")},
+              "audits a run of seed 1, but the study's run there is of seed 2"),
+             (_old_style({"critic": {**critic, "source": maddpg}})["critic"],
+              "audits a maddpg run, but variant 'novgi' of the study is vip-novgi")]
+    for edited, message in cases:
+        path.write_text(json.dumps({**written, "critic": edited}))
+        assert figures_main(copy, "--out", tmp_path / "figs") == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and message in err[0], (edited, err)
+        assert not (tmp_path / "figs").exists()
+
+
+def test_a_study_of_audits_from_before_the_run_keys_is_read(study_dir, tmp_path):
+    copy = tmp_path / "study"
+    shutil.copytree(study_dir, copy)
+    for path in copy.glob("runs/*/seed-*/run-audit/audit.json"):
+        path.write_text(json.dumps(_old_style(json.loads(path.read_text()))))
+    study = figure_inputs.read(str(copy))
+    assert study.audits and all(figure_inputs.audit_algorithm(a) == study.algos[variant]
+                                for (variant, _), a in study.audits.items())
+    assert figures_main(copy, "--out", tmp_path / "figs") == 0
+
+
+def test_a_run_with_the_audit_of_another_run_beside_it_is_refused(runs, tmp_path, capsys):
+    copy = tmp_path / "vip"
+    shutil.copytree(runs["vip"].parent, copy)
+    path = copy / "run-audit" / "audit.json"
+    written = json.loads(path.read_text())
+    assert {k: written["critic"][k] for k in ("algorithm", "seed", "steps")} == {
+        "algorithm": "vip", "seed": 0, "steps": 60}
+    source = written["critic"]["source"]
+    earlier = source.replace("60 steps)", "40 steps)")
+    for critic in ({**written["critic"], "steps": 40, "source": earlier},
+                   _old_style({"critic": {**written["critic"], "source": earlier}})["critic"]):
+        path.write_text(json.dumps({**written, "critic": critic}))
+        assert figures_main(copy / "run.pt", "--out", tmp_path / "figs") == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "audits a run of seed 0 at 40 steps, but" in err[0]
+        assert "is of seed 0 at 60 steps; audit the run again" in err[0]
+    path.write_text(json.dumps({**written, "critic": {**written["critic"], "algorithm": "dpi",
+                                                      "source": source.replace("(vip,", "(dpi,")}}))
+    assert figures_main(copy / "run-audit", "--out", tmp_path / "figs") == 2
+    assert "audits a dpi run, but" in capsys.readouterr().err
     assert not (tmp_path / "figs").exists()
+
+
+def test_an_audit_names_its_run_by_its_keys_else_by_its_source_line():
+    line = "x/run.pt (dpi, seed 4, 50 steps); critic V(x)"
+    keys = {"algorithm": "dpi", "seed": 4, "steps": 50}
+    assert figure_inputs.audit_run({"source": line, **keys}, "a") == keys
+    assert figure_inputs.audit_run({"source": line}, "a") == keys  # written before the keys
+    assert figure_inputs.audit_run({"source": "mine", **keys}, "a") == keys
+    assert figure_inputs.audit_run({"source": "mine"}, "a") == dict.fromkeys(keys)
+    for bad, message in (
+            ({"source": line, "seed": 5},
+             "a: critic.seed is 5 but critic.source says 4; audit the run again (hjbcheck audit)"),
+            ({"source": line, "seed": True}, "critic.seed should be an integer"),
+            ({"source": 3, "algorithm": ["dpi"]}, "critic.algorithm should be a name, not \"['dpi']\""),
+            ([1], "a: critic should be a mapping")):
+        with pytest.raises(UserError, match=re.escape(message)):
+            figure_inputs.audit_run(bad, "a")
 
 
 def test_labels_name_algorithms_as_words():

@@ -341,6 +341,10 @@ STUDY_ENTRIES = [
     (AUDIT, ("dt_sweep", "policies", "audited", "return_gap"), [10**400, 1], True),
     (AUDIT, ("dt_sweep", "policies", "audited", "mean_return"), [float("inf"), None], False),
     (AUDIT, ("critic", "source"), 3, False),  # TypeError: expected string
+    (AUDIT, ("critic", "algorithm"), [1], True),
+    (AUDIT, ("critic", "seed"), 1.5, True),
+    (AUDIT, ("critic", "steps"), 10**400, True),
+    (AUDIT, ("critic", "algorithm"), None, False),  # the source line's, as before the key
 ]
 
 

@@ -16,7 +16,7 @@ from pathlib import Path
 
 from hjbcheck import threads
 from hjbcheck.audit.core import DEFAULT_DT_GRID, audit_critic
-from hjbcheck.audit.sections import ComparedRun
+from hjbcheck.audit.sections import ComparedRun, RunSource
 from hjbcheck.audit.verdict import DEFAULT_THRESHOLDS, parse_thresholds
 from hjbcheck.config import parse_device
 from hjbcheck.errors import UserError
@@ -127,12 +127,6 @@ def _policy_and_models(run):
     return run.algo.policy, run.algo.models
 
 
-def _source(path, run) -> str:
-    critic = getattr(run.algo, "critic_description", None)  # which critic a baseline offers
-    return f"{path} ({run.algo_name}, seed {run.seed}, {run.steps} steps)" + \
-        (f"; critic {critic}" if critic else "")
-
-
 def _plain(x):
     """JSON-able: numpy numbers as floats, non-finite numbers as None (audit.json has no NaN)."""
     if isinstance(x, dict):
@@ -186,8 +180,11 @@ def _monte_carlo(args, run, out_dir: Path, model_dts, sweep_dts) -> int:
     report = environment_audit.audit_environment(run, count=args.mc_states, dt=args.mc_dt,
                                                  seed=args.seed, model_dts=model_dts,
                                                  sweep_dts=sweep_dts)
+    source = RunSource.of(args.run, run)
     doc = _plain({
-        "schema": MONTE_CARLO_SCHEMA, "task": run.task.params(), "source": _source(args.run, run),
+        # "source" as the /1 layout had it; "critic" as the analytic audit.json's critic section
+        "schema": MONTE_CARLO_SCHEMA, "task": run.task.params(), "source": source.line,
+        "critic": {"source": source.line, **source.keys()},
         "settings": {"states": args.mc_states, "dt": args.mc_dt, "seed": args.seed,
                      "model_dts": report["vgi_contraction"]["dt_grid"],
                      "sweep_dts": report["dt_sweep"]["dt_grid"]},
@@ -195,10 +192,10 @@ def _monte_carlo(args, run, out_dir: Path, model_dts, sweep_dts) -> int:
     })
     value, grad = doc["value"], doc.get("gradient", {}).get("all", {})
     lines = [f"# Monte-Carlo audit of {doc['source']}", "",
-             (f"Task {run.task.name}: no analytic ground truth, so the critic is compared with "
-              "the discounted return of the run's own deterministic policy from "
-              f"{args.mc_states} states (rollouts at dt {args.mc_dt:g}, checked at "
-              f"{2 * args.mc_dt:g}; hjbcheck.audit.monte_carlo)."), "",
+             (f"Task {run.task.name}: no analytic ground truth, so the critic (trained by "
+              f"{source.algorithm}) is compared with the discounted return of the run's own "
+              f"deterministic policy from {args.mc_states} states (rollouts at dt "
+              f"{args.mc_dt:g}, checked at {2 * args.mc_dt:g}; hjbcheck.audit.monte_carlo)."), "",
              "| quantity | relative L2 error | uncertainty |", "|---|---|---|",
              f"| V | {_num(value.get('rel_l2'))} | {_num(value.get('uncertainty'))} |",
              f"| grad V | {_num(grad.get('rel_l2'))} | {_num(grad.get('uncertainty'))} |", ""]
@@ -258,7 +255,7 @@ def run(args) -> int:
         dt_grid=dt_grid, slice_dims=slice_dims, slice_resolution=args.slice_resolution,
         cache_dir=args.cache_dir, cache=not args.no_cache, device=str(device),
         ground_truth_options=gt_options)
-    result = audit(main.critic, main.task, policy, models, source=_source(args.run, main),
+    result = audit(main.critic, main.task, policy, models, source=RunSource.of(args.run, main),
                    compare={label: _policy_and_models(o)[0] for label, (_, o) in others.items()})
     # Each compared run's own critic, policy and models on the same states and ground truth
     # (the cache entry the first audit wrote), under the same thresholds.
@@ -266,7 +263,7 @@ def run(args) -> int:
     for label, (path, other) in others.items():
         o_policy, o_models = _policy_and_models(other)
         o_result = audit(other.critic, main.task, o_policy, o_models, timings=False,
-                         source=_source(path, other))
+                         source=RunSource.of(path, other))
         compared[label] = ComparedRun.of(o_result.audit)
     if compared:
         result.audit.compared = compared

@@ -50,6 +50,7 @@ from hjbcheck.audit.sections import (
     ResidualSection,
     ResidualStats,
     RolloutHow,
+    RunSource,
     SelfCheck,
     Skipped,
     SliceMaps,
@@ -340,7 +341,7 @@ def audit_critic(critic, task, policy=None, models=None, *, states: int = 512, s
                  slice_resolution: int = 31, cache_dir=None, cache: bool = True,
                  device="cpu", timings: bool = True, ground_truth=None,
                  compare: dict | None = None, processes: int = 1,
-                 source: str | None = None,
+                 source: str | RunSource | None = None,
                  ground_truth_options: dict | None = None) -> AuditResult:
     """Audit a critic against ground truth: value, gradient, policy, HJB residual, models, VGI.
 
@@ -385,8 +386,11 @@ def audit_critic(critic, task, policy=None, models=None, *, states: int = 512, s
         {label: policy} of other policies for the dt sweep (e.g. a MADDPG baseline).
     processes : int
         Worker processes for trajectory optimisation.
-    source : str, optional
-        Where the critic came from (the run file), for the report.
+    source : str or RunSource, optional
+        Where the critic came from, for the report: a description, or the RunSource of the run
+        file it was loaded from (hjbcheck.audit.sections.RunSource.of(path, run)), whose run,
+        algorithm, seed and steps audit.json's critic section then names as keys of their own.
+        Default: the critic's type name.
     ground_truth_options : dict, optional
         Options of the trajectory-optimisation ground truth (analytic.trajopt.solve): horizon,
         intervals, degree, tol, max_iter, terminal_share_max, max_horizon_factor, stretch,
@@ -475,8 +479,7 @@ def _audit(critic, task, policy, models, *, states, seed, thresholds, dt_grid, s
         hjbcheck_version=_version(),
         hjbcheck_source=provenance.source_commit(),
         task=_task_section(task),
-        critic=CriticSection(source=source or type(critic).__name__,
-                             differentiation=critic_fn.differentiation, input=critic_fn.kind),
+        critic=_critic_section(critic, critic_fn, source),
         settings=cfg, ground_truth=ground, value=value, gradient=gradient,
         policy=policy_section, hjb_residual=residual, model=model,
         vgi_contraction=contraction, dt_sweep=sweep,
@@ -502,6 +505,13 @@ def _true_model(task):
     from hjbcheck.models import TrueModel
 
     return TrueModel(task, substeps=16)
+
+
+def _critic_section(critic, critic_fn, source) -> CriticSection:
+    how = {"differentiation": critic_fn.differentiation, "input": critic_fn.kind}
+    if isinstance(source, RunSource):
+        return CriticSection(source=source.line, **how, **source.keys())
+    return CriticSection(source=source or type(critic).__name__, **how)
 
 
 def _task_section(task) -> TaskSection:

@@ -210,8 +210,10 @@ def report_markdown(a: Audit) -> str:
     v = a.verdict
     figures = a.figures if isinstance(a.figures, dict) else {}
     out = [f"# hjbcheck audit: {a.task.name}", "",
-           (f"Critic: `{a.critic.source}` (gradients by {a.critic.differentiation}, "
-           f"{a.critic.input} input). Schema `{a.schema}`."), "",
+           (f"Critic: `{a.critic.source}` ("
+            + (f"trained by {a.critic.algorithm}; " if a.critic.algorithm else "")
+            + f"gradients by {a.critic.differentiation}, {a.critic.input} input). "
+            f"Schema `{a.schema}`."), "",
            f"**Verdict: {'PASS' if v.passed else 'FAIL'}**"
            + ("" if v.passed else " (failed: " + ", ".join(f"`{n}`" for n in v.failed) + ")"),
            "", _task_line(a) + ".", "",

@@ -56,6 +56,7 @@ __all__ = [
     "ResidualSection",
     "ResidualStats",
     "RolloutHow",
+    "RunSource",
     "SelfCheck",
     "Skipped",
     "SliceMaps",
@@ -308,11 +309,62 @@ def coordinate_names(state_dim: int, n_agents: int) -> list[str]:
     return [f"s{k + 1}" for k in range(state_dim)]
 
 
+@dataclass(frozen=True, kw_only=True)
+class RunSource:
+    """The run file a critic was loaded from, as audit.json's critic section names it.
+
+    Attributes
+    ----------
+    run : str
+        The run file's path, as given.
+    algorithm : str
+        The registered algorithm that trained it.
+    seed, steps : int
+        Its training seed and the environment steps done.
+    critic : str or None
+        Which critic a baseline offers (its ``critic_description``), None for the method's own.
+    """
+
+    run: str
+    algorithm: str
+    seed: int
+    steps: int
+    critic: str | None = None
+
+    @classmethod
+    def of(cls, path, run) -> RunSource:
+        """The source of a loaded run file (hjbcheck.run.Run) read from `path`."""
+        return cls(run=str(path), algorithm=run.algo_name, seed=int(run.seed),
+                   steps=int(run.steps), critic=getattr(run.algo, "critic_description", None))
+
+    @property
+    def line(self) -> str:
+        """The human-readable source: "PATH (ALGO, seed S, N steps)[; critic DESCRIPTION]"."""
+        return (f"{self.run} ({self.algorithm}, seed {self.seed}, {self.steps} steps)"
+                + (f"; critic {self.critic}" if self.critic else ""))
+
+    def keys(self) -> dict:
+        """The keys of its own that the critic section writes: run, algorithm, seed, steps."""
+        return {"run": self.run, "algorithm": self.algorithm, "seed": self.seed,
+                "steps": self.steps}
+
+
 @dataclass(kw_only=True)
 class CriticSection(Record):
+    """Where the critic came from and how it was differentiated.
+
+    `source` is the human-readable line; a critic from a run file also has the run's `run`
+    (path), `algorithm`, `seed` and `steps` as keys of their own (RunSource.keys), absent for a
+    user's own critic and in files written before them.
+    """
+
     source: str
     differentiation: str
     input: str
+    run: str | None = field(default=None, metadata=OPTIONAL)
+    algorithm: str | None = field(default=None, metadata=OPTIONAL)
+    seed: int | None = field(default=None, metadata=OPTIONAL)
+    steps: int | None = field(default=None, metadata=OPTIONAL)
 
 
 @dataclass(frozen=True, kw_only=True)
