@@ -122,6 +122,7 @@ _AUDIT_KEYS = ("states", "seed", "dt_grid", "slice_resolution", "thresholds", "m
 _ANALYTIC_AUDIT_KEYS = ("states", "dt_grid", "slice_resolution", "thresholds")
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 BUDGETS = ("laptop", "paper")
+REUSED = "reused.json"  # beside a run file copied by --reuse: {"from": the source run file}
 
 
 # --------------------------------------------------------------------------------------------
@@ -674,6 +675,7 @@ def reuse_finished(job: Job, sources: Iterable[Path], seen: dict | None = None) 
             for name in ("run.csv",):
                 if (path.parent / name).is_file():
                     _copy_file(path.parent / name, dst.parent / name)
+            hio.write_json(dst.parent / REUSED, {"from": str(path)})
             _copy_file(path, dst)
             return path
     return None
@@ -699,11 +701,21 @@ def _one_line(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
 
 
+def _reused_from(job: Job) -> str | None:
+    """The run file this job's run was copied from (study --reuse), or None."""
+    try:
+        with open(Path(job.run).parent / REUSED, encoding="utf-8") as fh:
+            source = json.load(fh)["from"]
+        return source if isinstance(source, str) and Path(job.run).exists() else None
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
 def _record(job: Job, status: str, state: str = "", metrics: dict | None = None,
             error: str | None = None, seconds: float | None = None) -> dict:
     return {"variant": job.variant, "seed": job.seed, "status": status, "state": state,
             "error": error, "metrics": metrics or {}, "run": job.run, "audit": job.audit_dir,
-            "seconds": seconds}
+            "seconds": seconds, "reused_from": _reused_from(job)}
 
 
 def _train_and_audit(job: Job, state: str) -> None:
@@ -713,6 +725,8 @@ def _train_and_audit(job: Job, state: str) -> None:
     from hjbcheck.run import get_algorithm, load_run
     from hjbcheck.train import train
 
+    if state == "new":  # a run trained here, not the copy a marker left behind may name
+        (Path(job.run).parent / REUSED).unlink(missing_ok=True)
     if state in ("new", "resume"):
         spec = get_algorithm(job.algo)
         config = hconfig.RunConfig(
@@ -963,10 +977,11 @@ def _results_md(header: dict, records: list[dict], agg: dict) -> str:
             lines.append(f"| {v} | " + " | ".join(cells) + " |")
     lines += ["", "## Runs", "",
               "| variant | seed | status | " + " | ".join(_LABELS[m] for m in head)
-              + " | error |", "|---|---|---|" + "---|" * (len(head) + 1)]
+              + " | error or note |", "|---|---|---|" + "---|" * (len(head) + 1)]
     for r in records:
         cells = [_g(r["metrics"].get(m)) for m in head]
-        error = (r["error"] or "").replace("|", "\\|")
+        note = f"copied from {r['reused_from']} (--reuse)" if r.get("reused_from") else ""
+        error = (r["error"] or note).replace("|", "\\|")
         lines.append(f"| {r['variant']} | {r['seed']} | {r['status']} | " + " | ".join(cells)
                      + f" | {error} |")
     return "\n".join(lines) + "\n"

@@ -309,10 +309,13 @@ def test_reuse_copies_only_runs_of_the_same_settings(tmp_path, cache, capsys):
     dst = out / "runs" / "tanh" / "seed-1"
     assert (dst / "run.pt").read_bytes() == (src / "run.pt").read_bytes()
     assert (dst / "run.csv").read_bytes() == (src / "run.csv").read_bytes()
+    assert again[0]["reused_from"] == str(src / "run.pt") and again[1]["reused_from"] is None
+    assert f"copied from {src / 'run.pt'} (--reuse)" in (out / "results.md").read_text()
     assert not list(out.rglob(".*.tmp"))
     # Finished now: a second start skips it like any run of its own.
     again, ex = _run(tmp_path / "b.toml", out, seeds=[1], reuse=[first])
     assert ex.ran == [] and [r["state"] for r in again] == ["done", "done"]
+    assert again[0]["reused_from"] == str(src / "run.pt")  # said on every later start too
 
     # Other audit settings: the training is copied, the audit done here.
     third = tmp_path / "third"
