@@ -40,12 +40,15 @@ __all__ = [
 
 # One colour per registered algorithm (hjbcheck.run.ALGORITHMS), in every figure.
 ALGORITHM_COLOURS = {"vip": "#1f77b4", "vip-novgi": "#ff7f0e", "maddpg": "#d62728",
-                     "dpi": "#9467bd", "ipi": "#8c564b", "hjbppo": "#e377c2", "ctmbrl": "#bcbd22"}
+                     "dpi": "#9467bd", "ipi": "#8c564b", "hjbppo": "#e377c2", "ctmbrl": "#bcbd22",
+                     "mappo": "#637939", "matd3": "#393b79", "maddpg-torchrl": "#17becf"}
 TRUTH_COLOUR = "k"  # ground truth and the optimum
 # Labels that share their algorithm with another label in a figure (variants of one method)
 # take one of these, none of them an algorithm's colour.
-VARIANT_COLOURS = ("#2ca02c", "#17becf", "#393b79", "#e6550d", "#31a354", "#843c39",
-                   "#3182bd", "#d6616b", "#637939", "#7b4173", "#e7ba52", "#00a087")
+VARIANT_COLOURS = ("#2ca02c", "#e6550d", "#843c39", "#3182bd", "#d6616b", "#e7ba52",
+                   "#00a087", "#7f7f7f", "#5254a3", "#ce6dbd", "#8c6d31", "#7b4173")
+# Colours nearer than this (RGB distance, channels in [0, 1]) read as one in a legend.
+_DISTINCT = 0.2
 FORMATS = ("png", "pdf")
 
 
@@ -62,16 +65,23 @@ def method_colours(methods: dict) -> dict:
     for label, algo in methods.items():
         if algo in ALGORITHM_COLOURS and algos.count(algo) == 1:
             out[label] = ALGORITHM_COLOURS[algo]
-    taken = set(out.values())
+    taken = list(out.values())
     for label in sorted(label for label in methods if label not in out):
         start = zlib.crc32(label.encode("utf-8")) % len(VARIANT_COLOURS)
-        for k in range(len(VARIANT_COLOURS)):
-            colour = VARIANT_COLOURS[(start + k) % len(VARIANT_COLOURS)]
-            if colour not in taken:
-                break
-        out[label] = colour  # more labels than colours: repeats the last tried
-        taken.add(colour)
+        order = [VARIANT_COLOURS[(start + k) % len(VARIANT_COLOURS)]
+                 for k in range(len(VARIANT_COLOURS))]
+        # the first colour distinct from every one in use, else the farthest from them
+        distance = {c: min((_rgb_distance(c, t) for t in taken), default=1.0) for c in order}
+        colour = next((c for c in order if distance[c] >= _DISTINCT),
+                      max(order, key=lambda c: distance[c]))
+        out[label] = colour
+        taken.append(colour)
     return {label: out[label] for label in methods}
+
+
+def _rgb_distance(a: str, b: str) -> float:
+    rgb = [[int(c[i:i + 2], 16) / 255 for i in (1, 3, 5)] for c in (a, b)]
+    return float(sum((x - y) ** 2 for x, y in zip(*rgb)) ** 0.5)
 
 
 def new_figure(width: float = 6.4, height: float = 4.8) -> Figure:

@@ -409,6 +409,15 @@ def test_one_colour_per_method_in_every_figure():
     assert not {colours[k] for k in ("tanh", "relu", "tanh_everywhere")} & set(
         figures.ALGORITHM_COLOURS.values())
     assert figures.method_colours(dict(reversed(variants.items()))) == colours
+    # and none so near another in use that a legend confuses them (osc_loss_terms: two
+    # vip-novgi variants beside vip; osc_baselines: every registered algorithm)
+    for labels in ({"residual": "vip-novgi", "residual-anchor": "vip-novgi",
+                    "residual-anchor-vgi": "vip"},
+                   {a: a for a in figures.ALGORITHM_COLOURS},
+                   {f"v{k}": "vip" for k in range(6)}):
+        used = list(figures.method_colours(labels).values())
+        assert min(figures._rgb_distance(a, b) for i, a in enumerate(used)
+                   for b in used[i + 1:]) >= figures._DISTINCT, labels
 
 
 def test_study_learning_curves_are_the_mean_of_the_runs_curves(study_dir, tmp_path):
