@@ -201,6 +201,7 @@ def _section(command, methods, args, budget, study_times, study_note, load, load
     ran = [m for m in methods if m.skipped is None]
     ref = next(m for m in ran if m.name == REFERENCE)
     fewer = [f"{m.name} {m.steps}" for m in ran if m.steps != args.steps]
+    spread, widest = max((max(m.window_s) / min(m.window_s) - 1, m.name) for m in ran)
     rounds = (f"{args.rounds} rounds (every second in reverse order)" if args.rounds > 1
               else "1 round")
     lines = [f"## {SECTION}", "", f"Command: `{command}`", "",
@@ -215,10 +216,14 @@ def _section(command, methods, args, budget, study_times, study_note, load, load
               "probe or checkpoints), 'rounds' each round's, 'vs "
               f"{REFERENCE}' the ratio to `{REFERENCE}`'s least. 'CPU' is the process CPU time "
               "of the whole train call per step (logging included; least over the rounds), "
-              "less sensitive than wall time to the other processes. Shared 2-core machine "
+              f"less sensitive than wall time to the other processes, 'CPU vs {REFERENCE}' its "
+              f"ratio to {REFERENCE}'s. Shared 2-core machine "
               f"with other work on it: load average {load[0]:.2f} / {load[1]:.2f} / "
               f"{load[2]:.2f} at the start, {load_end[0]:.2f} / {load_end[1]:.2f} / "
-              f"{load_end[2]:.2f} at the end."), "",
+              f"{load_end[2]:.2f} at the end."
+              + (f" One method's rounds differ by up to {100 * spread:.0f} % ({widest}): "
+                 "read the wall-time ratios with that uncertainty." if args.rounds > 1
+                 else "")), "",
              ("The window is not the same phase for every method. The off-policy methods "
               "update in every step once the buffer holds batch_size transitions; the "
               "on-policy ones (IPI, HJBPPO, MAPPO) once per rollout of replay_size "
@@ -241,14 +246,15 @@ def _section(command, methods, args, budget, study_times, study_note, load, load
              f"Code: {code_version()}.", "",
              (f"| algo | study variant | steps | updates | first update / actor | ms/step | "
               f"rounds (ms/step) | vs {REFERENCE} | after actors (ms/step) | CPU (ms/step) | "
+              f"CPU vs {REFERENCE} | "
               f"est. {budget}: window x {budget} (s) | est. {budget}: extrapolated (s) | "
               "study train s (runs) | study / est. |"),
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     starts = []
     for m in methods:
         variant = m.variant or "(not in the study: defaults)"
         if m.skipped is not None:
-            lines.append(f"| {m.name} | {variant} | skipped: {m.skipped} |" + " |" * 11)
+            lines.append(f"| {m.name} | {variant} | skipped: {m.skipped} |" + " |" * 12)
             continue
         first, actor, how = first_updates(m)
         starts.append(f"- {m.name}: {how}.")
@@ -261,7 +267,9 @@ def _section(command, methods, args, budget, study_times, study_note, load, load
                  ", ".join(f"{1e3 * t / m.steps:.2f}" for t in m.window_s),
                  f"{m.per_step / ref.per_step:.2f}",
                  "-" if m.steady is None else f"{1e3 * m.steady:.2f}",
-                 f"{1e3 * min(m.cpu_s) / m.steps:.2f}", f"{m.per_step * budget:.0f}",
+                 f"{1e3 * min(m.cpu_s) / m.steps:.2f}",
+                 f"{min(m.cpu_s) / m.steps / (min(ref.cpu_s) / ref.steps):.2f}",
+                 f"{m.per_step * budget:.0f}",
                  f"{est:.0f}", "-" if study is None else f"{study[0]:.0f} ({study[1]})",
                  "-" if study is None else f"{study[0] / est:.1f}"]
         lines.append("| " + " | ".join(cells) + " |")
