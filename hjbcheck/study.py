@@ -48,9 +48,22 @@ run of another study directory whose run file has exactly its settings (the same
 resuming: algorithm, seed, task, train and algorithm config) and its steps, copied with its
 audit when that audit is of this study's audit settings (else only audited here). Studies share
 arms (our VIP, its ablation, the random-dt arm); the copy is the run that training would give,
-since the same seed gives the same run on the same machine. Exit status:
-0 when every run succeeded, 1 when some failed (the results are written either way), 2 bad
-input (nothing run).
+since the same seed gives the same run on the same machine.
+
+Interrupting: Ctrl-C (SIGINT, to the whole process group in a terminal), or SIGINT or SIGTERM to
+the study process alone, stops the study: no run starts after it, the trainings in progress
+finish their step, checkpoint it and end (on local workers; on Dask the runs in progress are
+cut, see hjbcheck.sweep), and the runs stopped part way are recorded as "interrupted" with the
+steps their run file holds (a run not begun stays "pending"). The results files are written
+once more, one line says what stopped and the command that resumes (the same command), and the
+exit status is 130 (SIGINT) or 143 (SIGTERM). An interrupted run is no failure: the aggregate
+leaves it out as it does a pending one, and running the study again resumes it from its
+checkpoint, to the numbers of an uninterrupted study. A second signal stops the study at once
+(the runs in progress keep their last checkpoint). A training that a signal to its worker alone
+interrupts stops the study likewise.
+
+Exit status: 0 when every run succeeded, 1 when some failed (the results are written either
+way), 2 bad input (nothing run), 130 or 143 interrupted.
 """
 
 from __future__ import annotations
@@ -62,7 +75,10 @@ import io
 import json
 import math
 import re
+import shlex
+import signal
 import sys
+import threading
 import time
 from collections.abc import Iterable
 from dataclasses import dataclass, field, replace
@@ -79,6 +95,7 @@ __all__ = [
     "SCHEMA",
     "Job",
     "Study",
+    "StudyInterrupted",
     "Variant",
     "add_arguments",
     "aggregate",
@@ -700,10 +717,11 @@ def _one_line(exc: BaseException) -> str:
 
 
 def _record(job: Job, status: str, state: str = "", metrics: dict | None = None,
-            error: str | None = None, seconds: float | None = None) -> dict:
+            error: str | None = None, seconds: float | None = None, step: int | None = None,
+            signame: str | None = None) -> dict:
     return {"variant": job.variant, "seed": job.seed, "status": status, "state": state,
             "error": error, "metrics": metrics or {}, "run": job.run, "audit": job.audit_dir,
-            "seconds": seconds}
+            "seconds": seconds, "step": step, "signal": signame}
 
 
 def _train_and_audit(job: Job, state: str) -> None:
@@ -803,12 +821,15 @@ def _monte_carlo_audit(job: Job) -> None:
 def execute(job: Job) -> dict:
     """Train (or resume) and audit one run, in one torch and BLAS thread; its record.
 
-    The record: variant, seed, status ("ok" or "failed"), state (what was done: "new",
-    "resume", "audit", "done"), error (one line, or None), metrics (read_metrics), run, audit,
-    seconds. Any error of the run is caught and recorded: the study goes on.
+    The record: variant, seed, status ("ok", "failed" or "interrupted"), state (what was done:
+    "new", "resume", "audit", "done"), error (one line, or None), metrics (read_metrics), run,
+    audit, seconds, and for an interrupted training the step saved and the signal's name
+    (step, signal; else None). Any error of the run is caught and recorded: the study goes on.
     """
     import torch
     from threadpoolctl import threadpool_limits
+
+    from hjbcheck.train import TrainingInterrupted
 
     t0 = time.perf_counter()
     threads = torch.get_num_threads()
@@ -821,6 +842,9 @@ def execute(job: Job) -> dict:
                 _train_and_audit(job, state)
             metrics = finished_metrics(job)
         return _record(job, "ok", state, metrics, seconds=time.perf_counter() - t0)
+    except TrainingInterrupted as stop:  # checkpointed: a rerun resumes it
+        return _record(job, "interrupted", state, seconds=time.perf_counter() - t0,
+                       step=stop.step, signame=signal.Signals(stop.signum).name)
     except Exception as exc:  # noqa: BLE001  a failed run is recorded; the others go on
         return _record(job, "failed", state, error=_one_line(exc),
                        seconds=time.perf_counter() - t0)
@@ -906,7 +930,8 @@ def _results_md(header: dict, records: list[dict], agg: dict) -> str:
     # The columns some run has (an environment task's study has no analytic metrics).
     head = [m for m in METRICS if any(s[m]["n"] for s in agg["per_variant"].values())] \
         or list(METRICS)
-    counts = {s: sum(r["status"] == s for r in records) for s in ("ok", "failed", "pending")}
+    counts = {s: sum(r["status"] == s for r in records)
+              for s in ("ok", "failed", "interrupted", "pending")}
     lines = [f"# Study {header['name']}", ""]
     if header["description"]:
         lines += [header["description"], ""]
@@ -914,7 +939,9 @@ def _results_md(header: dict, records: list[dict], agg: dict) -> str:
         (f"Study file `{header['file']}`: task {header['task']}, {header['steps']} steps per "
          f"run ({header['budget']} budget), seeds {', '.join(map(str, header['seeds']))}. "
          f"{len(records)} runs: {counts['ok']} ok, {counts['failed']} failed, "
-         f"{counts['pending']} not run yet."), "",
+         + (f"{counts['interrupted']} interrupted (a rerun resumes them), "
+            if counts["interrupted"] else "")
+         + f"{counts['pending']} not run yet."), "",
         "## Per variant", "",
         ("mean ± std [min, max] (n) over the seeds' successful runs; the audit's relative L2 "
          "errors and return gap (lower is better), the share of runs whose audit passed, the "
@@ -966,6 +993,8 @@ def _results_md(header: dict, records: list[dict], agg: dict) -> str:
     for r in records:
         cells = [_g(r["metrics"].get(m)) for m in head]
         error = (r["error"] or "").replace("|", "\\|")
+        if r["status"] == "interrupted":
+            error = f"{r['signal']} at step {r['step']} of {header['steps']}; a rerun resumes it"
         lines.append(f"| {r['variant']} | {r['seed']} | {r['status']} | " + " | ".join(cells)
                      + f" | {error} |")
     return "\n".join(lines) + "\n"
@@ -995,7 +1024,8 @@ def _duration(seconds: float) -> str:
 
 
 class _Progress:
-    """One line on stderr per finished run: runs done of all, skipped, failed, elapsed, ETA."""
+    """One line on stderr per finished run: runs done of all, skipped, failed, elapsed, ETA;
+    and one per interrupted run (not counted as done)."""
 
     def __init__(self, total: int, skipped: int, enabled: bool):
         self.total, self.done, self.skipped, self.failed = total, skipped, skipped, 0
@@ -1004,6 +1034,12 @@ class _Progress:
         self.ran = 0
 
     def update(self, record: dict) -> None:
+        if record["status"] == "interrupted":
+            if self.enabled:
+                sys.stderr.write(f"study: {record['variant']} seed {record['seed']} "
+                                 f"interrupted ({record['signal']}) at step {record['step']}\n")
+                sys.stderr.flush()
+            return
         self.done += 1
         self.ran += 1
         self.failed += record["status"] == "failed"
@@ -1092,14 +1128,114 @@ def _run_study(study: Study, out: Path, executor, jobs: list[Job], budget: str,
                          "refused before this start; running the other "
                          f"{len(todo)} on {min(executor.workers, len(todo))} workers\n")
     index = {id(jobs[i]): i for i in todo}
-    for job, outcome in executor.map_unordered(execute, [jobs[i] for i in todo]):
-        i = index[id(job)]
-        if isinstance(outcome, BaseException):  # the engine lost the job (a dead worker)
-            outcome = _record(job, "failed", error=_one_line(outcome))
-        records[i] = outcome
-        bar.update(outcome)
+    with _StopOnSignal(executor) as stop:
+        for job, outcome in executor.map_unordered(execute, [jobs[i] for i in todo]):
+            i = index[id(job)]
+            if isinstance(outcome, BaseException):  # the engine lost the job (a dead worker)
+                outcome = (_stopped_record(job, stop.name) if stop.signum is not None
+                           else _record(job, "failed", error=_one_line(outcome)))
+            if outcome["status"] == "interrupted":
+                if stop.signum is None:  # a signal to its worker alone
+                    stop.stop(signal.Signals[outcome["signal"]])
+                else:  # the study's (its worker may have had the forwarded SIGINT last)
+                    outcome = {**outcome, "signal": stop.name}
+            records[i] = outcome
+            bar.update(outcome)
+            write_results(out, header, ordered())
+            if stop.signum is not None and not stop.interrupts:
+                break  # an executor that runs the jobs here: the job in progress has ended
+        if stop.signum is None:
+            return ordered()
+        for i in todo:
+            if i not in records:  # not begun, or cut (Dask)
+                records[i] = _stopped_record(jobs[i], stop.name)
         write_results(out, header, ordered())
-    return ordered()
+    raise StudyInterrupted(stop.signum, ordered())
+
+
+class StudyInterrupted(Exception):
+    """SIGINT or SIGTERM stopped the study (the module docstring); the results are written.
+
+    Attributes
+    ----------
+    signum : int
+    records : list of dict
+        Every run's record, in job order.
+    """
+
+    def __init__(self, signum: int, records: list[dict]):
+        self.signum, self.records = signum, records
+        super().__init__(f"{signal.Signals(signum).name}: study stopped")
+
+
+class _StopOnSignal:
+    """Within the block (in the main thread), the first SIGINT or SIGTERM stops the study: it
+    sets `signum` and interrupts the executor (which starts no more jobs and asks the running
+    ones to stop), and the loop records what ends. A second one ends the process at once."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self, executor) -> None:
+        self.signum: int | None = None
+        # An executor without interrupt() runs the jobs in this process (tests): the loop ends
+        # after the job in progress, which a training's own handler stops.
+        self._interrupt = getattr(executor, "interrupt", None)
+        self.previous: dict = {}
+
+    @property
+    def interrupts(self) -> bool:
+        return self._interrupt is not None
+
+    @property
+    def name(self) -> str | None:
+        return None if self.signum is None else signal.Signals(self.signum).name
+
+    def stop(self, signum: int) -> None:
+        self.signum = signum
+        if self._interrupt is not None:
+            self._interrupt()
+
+    def _handle(self, signum: int, frame) -> None:
+        if self.signum is None:
+            self.stop(signum)
+            return
+        sys.stderr.write(f"hjbcheck study: {signal.Signals(signum).name} again: stopped at "
+                         "once; the runs in progress resume from their last checkpoint when "
+                         "the same command is run again\n")
+        sys.stderr.flush()
+        signal.signal(signum, signal.SIG_DFL)
+        signal.raise_signal(signum)
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            for s in self.SIGNALS:
+                self.previous[s] = signal.signal(s, self._handle)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for s, handler in self.previous.items():
+            signal.signal(s, handler)
+
+
+def _stopped_record(job: Job, signame: str | None) -> dict:
+    """The record of a job that a stop left unfinished, from its files: ok when it finished
+    after all, interrupted (the steps of its run file) when it began, else pending."""
+    from hjbcheck.run import read_run_file
+
+    try:
+        state = job_state(job)
+        if state == "done":
+            return _record(job, "ok", "done", finished_metrics(job))
+        if state == "new":
+            return _record(job, "pending")
+        return _record(job, "interrupted", state, step=int(read_run_file(job.run)["steps"]),
+                       signame=signame)
+    except UserError as exc:
+        return _record(job, "failed", error=str(exc))
+    except (OSError, ValueError, KeyError) as exc:
+        return _record(job, "failed", error=_one_line(exc))
+
+
 
 
 # --------------------------------------------------------------------------------------------
@@ -1116,7 +1252,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "  DIR/results.csv, results.json, results.md (rewritten after every run).\n"
         "resumes: run it again with the same DIR; finished runs are skipped, interrupted\n"
         "  ones resumed from their last checkpoint.\n"
-        "exit status: 0 every run ok, 1 some runs failed (see results.md), 2 bad input."
+        "Ctrl-C (SIGINT) or SIGTERM: no run starts after it, the trainings in progress\n"
+        "  checkpoint their step and end (interrupted runs), the results are written and\n"
+        "  the command exits (130, 143); run it again to resume.\n"
+        "exit status: 0 every run ok, 1 some runs failed (see results.md), 2 bad input,\n"
+        "  130 or 143 interrupted."
     )
     p.add_argument("study", help="the study file (TOML; see studies/)")
     p.add_argument("--out", required=True, help="study directory (created; reused to resume)")
@@ -1141,6 +1281,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="list the runs and what each needs (new, resume, audit, done); run "
                         "nothing")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
+
+
+def _command_line(argv) -> str:
+    """This command as given (running it again resumes the study)."""
+    prog = Path(sys.argv[0])
+    if prog.name == "cli.py" and prog.parent.name == "hjbcheck":  # python -m hjbcheck.cli
+        program = [sys.executable, "-m", "hjbcheck.cli"]
+    else:
+        program = [sys.argv[0] if prog.name == "hjbcheck" else "hjbcheck"]
+    return shlex.join(program + list(argv))
 
 
 def run(args) -> int:
@@ -1168,13 +1318,25 @@ def run(args) -> int:
             raise UserError(f"--reuse {d}: not a study directory (no {d / 'runs'}); give the "
                             "--out of another study")
     check_executor_options(args.executor, workers=args.workers, scheduler=args.scheduler)
+    signum: int | None = None
     with _exclusive(out):
         executor = make_executor(args.executor, workers=args.workers, scheduler=args.scheduler)
         try:
             records = _run_study(study, out, executor, jobs, args.budget, not args.quiet,
                                  reuse)
+        except StudyInterrupted as stopped:
+            records, signum = stopped.records, stopped.signum
         finally:
             executor.close()
+    if signum is not None:
+        count = {s: sum(r["status"] == s for r in records)
+                 for s in ("ok", "failed", "interrupted", "pending")}
+        sys.stderr.write(
+            f"hjbcheck study: {signal.Signals(signum).name}: stopped, {count['interrupted']} "
+            f"runs interrupted (they resume from their checkpoints), {count['pending']} not "
+            f"started, {count['ok']} ok, {count['failed']} failed (see {out / 'results.md'}); "
+            f"resume with: {_command_line(getattr(args, '_argv', sys.argv[1:]))}\n")
+        return 128 + signum
     failed = [r for r in records if r["status"] == "failed"]
     print(f"wrote {out / 'results.md'}, results.csv and results.json: {len(records)} runs, "
           f"{len(records) - len(failed)} ok, {len(failed)} failed")

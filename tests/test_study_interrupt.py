@@ -1,0 +1,261 @@
+"""Ctrl-C and SIGTERM during `hjbcheck study`: the study stops, and a rerun resumes it.
+
+Real `python -m hjbcheck.cli study` processes (one local worker each, in their own session)
+train a study of one variant and two seeds. Once the first run has checkpointed, the test
+freezes the study's process group (SIGSTOP), checks that the run is still far from its last
+step (so the signal cannot land after its training ended), sends the signal to the study
+process alone or to the whole group (a terminal's Ctrl-C), and lets the group go on (SIGCONT).
+Each study must then end with 130 (SIGINT) or 143 (SIGTERM), one line that names the command
+that resumes it, the first run recorded as interrupted at the step its run file holds, the
+second not started, no temporary or lock file left and no process of it left; the rerun of the
+same command ends with the numbers of an uninterrupted study.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shlex
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from test_study_reliability import Serial, _env, _gone, _numbers
+
+from hjbcheck import cli
+from hjbcheck import study as hstudy
+from hjbcheck.run import read_run_file
+
+psutil = pytest.importorskip("psutil")
+
+STEPS = 100
+STUDY = f"""
+task = "oscillator"
+steps = {STEPS}
+seeds = [1, 2]
+[task_params]
+episode_steps = 10
+[set]
+"algo.critic_hidden" = [16, 16]
+"algo.model_hidden" = [16]
+"algo.actor_hidden" = [8]
+"algo.batch_size" = 32
+"train.log_every" = 5
+"train.checkpoint_every" = 5
+"train.probe_states" = 16
+[audit]
+states = 64
+dt_grid = [0.05, 0.2]
+slice_resolution = 5
+[variants.vip]
+algo = "vip"
+"""
+# (signal, to the whole process group?, executor) of each interrupted study.
+CASES = {"sigint": (signal.SIGINT, False, "local"), "ctrl-c": (signal.SIGINT, True, "local"),
+         "sigterm-group": (signal.SIGTERM, True, "local")}
+SLOW_CASES = {"sigterm": (signal.SIGTERM, False, "local"),
+              "dask-ctrl-c": (signal.SIGINT, True, "dask")}
+
+
+def _argv(path: Path, out: Path, executor: str) -> list[str]:
+    return [sys.executable, "-m", "hjbcheck.cli", "study", str(path), "--out", str(out),
+            "--workers", "1", "--executor", executor, "--quiet"]
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    return tmp_path_factory.mktemp("study-cache")
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory, cache):
+    """The uninterrupted study's results.json, run in this process."""
+    d = tmp_path_factory.mktemp("reference")
+    (d / "s.toml").write_text(STUDY)
+    saved = os.environ.get("HJBCHECK_CACHE")
+    os.environ["HJBCHECK_CACHE"] = str(cache)
+    try:
+        study = hstudy.load_study(d / "s.toml")
+        hstudy.run_study(study, d / "out", Serial(), hstudy.expand(study, d / "out"),
+                         progress=False)
+    finally:
+        if saved is None:
+            del os.environ["HJBCHECK_CACHE"]
+        else:
+            os.environ["HJBCHECK_CACHE"] = saved
+    results = json.loads((d / "out" / "results.json").read_text())
+    assert [r["status"] for r in results["runs"]] == ["ok", "ok"]
+    return results
+
+
+def _last_step(csv: Path) -> int:
+    """The step of the last row of a run's curves (-1 before the first)."""
+    try:
+        rows = csv.read_text().splitlines()[1:]
+    except FileNotFoundError:
+        return -1
+    return int(rows[-1].split(",")[0]) if rows else -1
+
+
+# A process in uninterruptible sleep stops on its way back to user code: a worker that spawns
+# a process (git, for the run file's provenance) waits so for the child's exec, and the child
+# stops before it.
+_FROZEN = (psutil.STATUS_STOPPED, psutil.STATUS_ZOMBIE, psutil.STATUS_DISK_SLEEP,
+           psutil.STATUS_DEAD)
+
+
+def _freeze(proc: subprocess.Popen) -> None:
+    """SIGSTOP to the study's process group, and wait until none of its processes runs."""
+    os.killpg(proc.pid, signal.SIGSTOP)
+    while True:
+        try:
+            group = [psutil.Process(proc.pid), *psutil.Process(proc.pid).children(True)]
+            if all(p.status() in _FROZEN for p in group):
+                return
+        except psutil.NoSuchProcess:
+            pass
+        time.sleep(0.01)
+
+
+def _interrupt(cases: dict, tmp_path_factory, cache) -> dict:
+    """{case: (argv, out, exit status, stderr, the step the first run was frozen at)}: one
+    study per case, started together (their imports overlap), each signalled once its first
+    run has checkpointed a few steps."""
+    started = {}
+    for name, (signum, group, executor) in cases.items():
+        d = tmp_path_factory.mktemp(name)
+        (d / "s.toml").write_text(STUDY)
+        argv = _argv(d / "s.toml", d / "out", executor)
+        # stderr to a file: a pipe would stay open as long as any process of the study lives.
+        with open(d / "stderr", "w") as err:
+            proc = subprocess.Popen(argv, cwd=d, env=_env(d, cache), stdout=subprocess.DEVNULL,
+                                    stderr=err, start_new_session=True)
+        started[name] = (d, argv, proc)
+    frozen: dict[str, int] = {}
+    try:
+        while len(frozen) < len(started):
+            for name, (d, _, proc) in started.items():
+                csv = d / "out/runs/vip/seed-1/run.csv"
+                if name in frozen or (_last_step(csv) < 5 and proc.poll() is None):
+                    continue
+                assert proc.poll() is None, (d / "stderr").read_text()
+                signum, group, _ = cases[name]
+                _freeze(proc)
+                try:
+                    frozen[name] = _last_step(csv)
+                    # The stop reaches the training within a few steps (SIGCONT to the study
+                    # process, its poll, the worker's): far more than that are left.
+                    assert frozen[name] <= STEPS // 2, f"{name}: the run was too far on"
+                    (os.killpg if group else os.kill)(proc.pid, signum)
+                finally:
+                    os.killpg(proc.pid, signal.SIGCONT)
+            time.sleep(0.02)
+        done = {}
+        for name, (d, argv, proc) in started.items():
+            code = proc.wait()
+            assert _gone(proc.pid), f"{name}: a process of the interrupted study is left"
+            done[name] = (argv, d / "out", code, (d / "stderr").read_text(), frozen[name])
+        return done
+    finally:
+        for _, _, proc in started.values():  # what is left after a failure
+            try:
+                os.killpg(proc.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+
+
+@pytest.fixture(scope="module")
+def interrupted(tmp_path_factory, cache):
+    return _interrupt(CASES, tmp_path_factory, cache)
+
+
+def _check_stopped(case: tuple, signum: int, local: bool = True) -> dict:
+    """The checks every interrupted study passes; its results.json.
+
+    On Dask the run in progress is cut when the study ends the cluster, a few seconds after the
+    signal (the workers' grace period): its record is what its files hold then, interrupted or
+    (rarely, when its training and audit ended in that time) ok.
+    """
+    argv, out, code, err, frozen = case
+    name = signal.Signals(signum).name
+    assert code == 128 + signum, err
+    # One line, no traceback: what stopped, and the command that resumes (the same one).
+    assert err.count("\n") == 1 and err.startswith(f"hjbcheck study: {name}: stopped, "), err
+    assert err.rstrip("\n").endswith(f"; resume with: {shlex.join(argv)}"), err
+    results = json.loads((out / "results.json").read_text())
+    first, second = results["runs"]
+    # The second run was not started after the signal; nothing counts the first as failed.
+    assert second["status"] == "pending" and not Path(second["run"]).exists(), second
+    md = (out / "results.md").read_text()
+    if not local and first["status"] == "ok":
+        assert first["state"] == "done" and "1 ok, 0 failed, 1 not run yet" in md
+        return results
+    assert first["status"] == "interrupted" and first["signal"] == name, first
+    assert first["error"] is None and first["metrics"] == {}
+    assert read_run_file(first["run"])["steps"] == first["step"]
+    assert results["per_variant"]["vip"]["value_rel_l2"]["n"] == 0
+    assert "0 ok, 0 failed, 1 interrupted (a rerun resumes them), 1 not run yet" in md
+    assert "| interrupted |" in md and f"{name} at step {first['step']} of {STEPS}" in md
+    if local:  # the training stopped itself, at a step after the one the test froze it at
+        assert frozen <= first["step"] < STEPS, (frozen, first)
+        assert not list(out.rglob("*.tmp")) and not list(out.rglob(".*.lock"))
+    return results
+
+
+def test_sigint_to_the_study_process_stops_it_and_the_rerun_resumes(interrupted, reference,
+                                                                     cache, monkeypatch,
+                                                                     capsys):
+    """SIGINT to the study process alone: it stops its worker's training (which checkpoints
+    the step it is in); the same command run again resumes that run from its checkpoint and
+    ends with the uninterrupted study's numbers (exit 0)."""
+    argv, out, *_ = case = interrupted["sigint"]
+    _check_stopped(case, signal.SIGINT)
+    monkeypatch.setenv("HJBCHECK_CACHE", str(cache))
+    monkeypatch.chdir(out.parent)
+    assert cli.main(argv[3:]) == 0
+    assert "2 runs, 2 ok, 0 failed" in capsys.readouterr().out
+    results = json.loads((out / "results.json").read_text())
+    assert [r["state"] for r in results["runs"]] == ["resume", "new"]
+    assert _numbers(results) == _numbers(reference)
+    assert not list(out.rglob("*.tmp")) and not list(out.rglob(".*.lock"))
+
+
+def test_ctrl_c_to_the_process_group_stops_the_study(interrupted):
+    """SIGINT to every process of the study (a terminal's Ctrl-C): the worker leaves the stop
+    to the study process, which ends as with SIGINT to it alone."""
+    _check_stopped(interrupted["ctrl-c"], signal.SIGINT)
+
+
+def test_sigterm_to_the_process_group_stops_the_study(interrupted, reference, monkeypatch):
+    """SIGTERM to every process of the study: exit 143, the same records; the local pool's
+    forkserver outlives it (else the pool takes its workers for dead). The rerun resumes."""
+    case = interrupted["sigterm-group"]
+    _check_stopped(case, signal.SIGTERM)
+    out = case[1]
+    study = hstudy.load_study(out.parent / "s.toml")
+    records = hstudy.run_study(study, out, Serial(), hstudy.expand(study, out), progress=False)
+    assert [r["state"] for r in records] == ["resume", "new"]
+    assert _numbers(json.loads((out / "results.json").read_text())) == _numbers(reference)
+
+
+@pytest.mark.slow
+def test_sigterm_to_the_study_process_and_ctrl_c_to_a_dask_study(tmp_path_factory, cache,
+                                                                 reference, monkeypatch):
+    """SIGTERM to the study process alone (exit 143); Ctrl-C to a study on a Dask LocalCluster
+    (its workers ignore the signal; the study cancels the jobs and ends the cluster, so the
+    run in progress keeps its last checkpoint): exit 130. Both reruns end with the
+    uninterrupted study's numbers and leave no temporary or lock file."""
+    pytest.importorskip("dask.distributed")
+    done = _interrupt(SLOW_CASES, tmp_path_factory, cache)
+    _check_stopped(done["sigterm"], signal.SIGTERM)
+    _check_stopped(done["dask-ctrl-c"], signal.SIGINT, local=False)
+    monkeypatch.setenv("HJBCHECK_CACHE", str(cache))
+    for case in done.values():
+        out = case[1]
+        study = hstudy.load_study(out.parent / "s.toml")
+        hstudy.run_study(study, out, Serial(), hstudy.expand(study, out), progress=False)
+        assert _numbers(json.loads((out / "results.json").read_text())) == _numbers(reference)
+        assert not list(out.rglob("*.tmp")) and not list(out.rglob(".*.lock"))
