@@ -1072,7 +1072,8 @@ def run_study(study: Study, out, executor, jobs: list[Job], budget: str = "lapto
               progress: bool = True) -> list[dict]:
     """Run the jobs that are not finished on `executor` and write the results after each.
 
-    Returns the records in job order.
+    Returns the records in job order. Raises StudyInterrupted (its records written) when SIGINT
+    or SIGTERM stopped the study, or stopped a training on its worker (the module docstring).
     """
     out = Path(out)
     with _exclusive(out):
@@ -1234,8 +1235,6 @@ def _stopped_record(job: Job, signame: str | None) -> dict:
         return _record(job, "failed", error=str(exc))
     except (OSError, ValueError, KeyError) as exc:
         return _record(job, "failed", error=_one_line(exc))
-
-
 
 
 # --------------------------------------------------------------------------------------------

@@ -19,23 +19,29 @@ same seed gives the same numbers only at the same count), and the workers' envir
 to one BLAS/OpenMP thread before any library starts its pool.
 
 Stopping (`Executor.interrupt`, which a signal handler of the caller may call): no job starts
-after it, and `map_unordered` yields the outcomes of the jobs that were running and then ends
+after it, and `map_unordered` yields the outcomes of the jobs that ran to an end and then ends
 (the others are not yielded). The caller decides to stop; the workers do not stop by
 themselves on a terminal's Ctrl-C, which reaches the whole process group:
 
-- Local: a worker ignores SIGINT, and SIGTERM when the caller's stop follows it, except inside
-  a job's own handler (hjbcheck.train's, which finishes the step in progress, checkpoints it and
-  raises TrainingInterrupted). On `interrupt` the workers' shared stop event is set; a job not
-  yet begun returns without running, and a job whose SIGINT handler is its own (a training) is
-  sent one SIGINT, so a Ctrl-C to the group and a signal to the caller alone end alike. A
-  SIGTERM that no stop follows within `_TERM_GRACE` seconds ends the worker as by default (the
-  pool ends the other workers of a broken pool so).
-- Dask: the jobs run in the workers' threads, where no signal reaches them: `interrupt` cancels
-  the jobs not finished, and `close` then ends the cluster's workers (a LocalCluster's), cutting
-  the jobs in progress; what they wrote is atomic (hjbcheck.io), and they resume from their last
-  checkpoint when run again. The LocalCluster's workers ignore SIGINT and SIGTERM (a worker
-  plugin), so a Ctrl-C to the group leaves the stop to the caller. The workers of a cluster
-  given by its scheduler address are not stopped: their jobs in progress go on to the end.
+- Local: a job is handed to the pool only when a worker is free, so none waits in the pool's
+  queue and none is handed over once the caller has stopped (which it may do on the outcome
+  before: a worker's training stopped by a signal of its own). A worker ignores SIGINT, and a
+  SIGTERM that the caller's stop follows, except inside a job's own handler (hjbcheck.train's,
+  which finishes the step in progress, checkpoints it and raises TrainingInterrupted). On
+  `interrupt` the workers' shared stop event is set: a job not yet begun returns without
+  running, and a job that installs a SIGINT handler of its own (a training) is sent one SIGINT,
+  so a Ctrl-C to the group and a signal to the caller alone end alike. A SIGTERM that no stop
+  follows within `_TERM_GRACE` seconds ends the worker as by default (the pool ends the other
+  workers of a broken pool so). The forkserver is started with SIGTERM blocked: the pool learns
+  its workers' exit codes through it, and takes them all for dead when it is gone.
+- Dask: the jobs run in the workers' threads, where no signal reaches them: on `interrupt`,
+  `map_unordered` cancels the jobs not finished and closes the client and a LocalCluster
+  before it returns, ending its workers after their grace period (a few seconds, in which the
+  jobs in progress go on) and cutting the jobs in progress; what they wrote is atomic
+  (hjbcheck.io), and they resume from their last checkpoint when run again. The LocalCluster's
+  workers ignore SIGINT and SIGTERM (a worker plugin), so a Ctrl-C to the group leaves the stop
+  to the caller. The workers of a cluster given by its scheduler address are not stopped:
+  their jobs in progress go on to the end (the caller reads their files before that).
 """
 
 from __future__ import annotations
@@ -149,7 +155,8 @@ class Executor(Protocol):
 
     def interrupt(self) -> None:
         """Stop: no job starts after it; `map_unordered` yields the outcomes of the jobs that
-        were running and ends. Only sets a flag: safe in a signal handler."""
+        ran to an end and ends (the module docstring). Safe in a signal handler: it takes no
+        lock that this process may hold."""
         ...
 
     def close(self) -> None:
