@@ -68,7 +68,8 @@ T = TypeVar("T")
 
 # Read by OpenBLAS, MKL and OpenMP when they start their thread pools.
 _THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
-# How often the caller's loop looks at its stop flag, and a worker at its job's signal handler.
+# How often the caller's loop wakes (to run a signal handler, to look at its stop flag), and a
+# worker looks at its job's signal handler.
 _POLL_S = 0.1
 # A SIGTERM to a local worker that the caller's stop does not follow within this time ends it.
 _TERM_GRACE = 10.0
@@ -226,7 +227,10 @@ class LocalExecutor:
             item = todo.popleft()
             running[pool.submit(_run_job, fn, item)] = item
         while running:
-            done, _ = concurrent.futures.wait(running, return_when=concurrent.futures.FIRST_COMPLETED)
+            # With a timeout: the kernel may hand a signal to another thread of this process,
+            # and the handler then runs only when the main thread next runs Python code.
+            done, _ = concurrent.futures.wait(running, timeout=_POLL_S,
+                                              return_when=concurrent.futures.FIRST_COMPLETED)
             for future in done:
                 item = running.pop(future)
                 error = future.exception()
