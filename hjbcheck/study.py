@@ -139,6 +139,7 @@ _AUDIT_KEYS = ("states", "seed", "dt_grid", "slice_resolution", "thresholds", "m
 _ANALYTIC_AUDIT_KEYS = ("states", "dt_grid", "slice_resolution", "thresholds")
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 BUDGETS = ("laptop", "paper")
+REUSED = "reused.json"  # beside a run file copied by --reuse: {"from": the source run file}
 
 
 # --------------------------------------------------------------------------------------------
@@ -691,6 +692,7 @@ def reuse_finished(job: Job, sources: Iterable[Path], seen: dict | None = None) 
             for name in ("run.csv",):
                 if (path.parent / name).is_file():
                     _copy_file(path.parent / name, dst.parent / name)
+            hio.write_json(dst.parent / REUSED, {"from": str(path)})
             _copy_file(path, dst)
             return path
     return None
@@ -716,20 +718,34 @@ def _one_line(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
 
 
+def _reused_from(job: Job) -> str | None:
+    """The run file this job's run was copied from (study --reuse), or None."""
+    try:
+        with open(Path(job.run).parent / REUSED, encoding="utf-8") as fh:
+            source = json.load(fh)["from"]
+        return source if isinstance(source, str) and Path(job.run).exists() else None
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
 def _record(job: Job, status: str, state: str = "", metrics: dict | None = None,
             error: str | None = None, seconds: float | None = None, step: int | None = None,
             signame: str | None = None) -> dict:
     return {"variant": job.variant, "seed": job.seed, "status": status, "state": state,
             "error": error, "metrics": metrics or {}, "run": job.run, "audit": job.audit_dir,
-            "seconds": seconds, "step": step, "signal": signame}
+            "seconds": seconds, "reused_from": _reused_from(job), "step": step,
+            "signal": signame}
 
 
 def _train_and_audit(job: Job, state: str) -> None:
     from hjbcheck import tasks
     from hjbcheck.audit.core import audit_critic
+    from hjbcheck.audit.sections import RunSource
     from hjbcheck.run import get_algorithm, load_run
     from hjbcheck.train import train
 
+    if state == "new":  # a run trained here, not the copy a marker left behind may name
+        (Path(job.run).parent / REUSED).unlink(missing_ok=True)
     if state in ("new", "resume"):
         spec = get_algorithm(job.algo)
         config = hconfig.RunConfig(
@@ -746,7 +762,7 @@ def _train_and_audit(job: Job, state: str) -> None:
         run.critic, run.task, run.algo.policy, run.algo.models,
         states=job.audit["states"], seed=job.audit["seed"], thresholds=job.audit["thresholds"],
         dt_grid=job.audit["dt_grid"], slice_resolution=job.audit["slice_resolution"],
-        source=f"{job.run} ({run.algo_name}, seed {run.seed}, {run.steps} steps)")
+        source=RunSource.of(job.run, run))
     # Under a lock on the audit directory, whose next holder removes what a killed write left.
     audit_dir = Path(job.audit_dir)
     lock = audit_dir.with_name(f".{audit_dir.name}.lock")
@@ -823,8 +839,8 @@ def execute(job: Job) -> dict:
 
     The record: variant, seed, status ("ok", "failed" or "interrupted"), state (what was done:
     "new", "resume", "audit", "done"), error (one line, or None), metrics (read_metrics), run,
-    audit, seconds, and for an interrupted training the step saved and the signal's name
-    (step, signal; else None). Any error of the run is caught and recorded: the study goes on.
+    audit, seconds, reused_from (the run file --reuse copied, or None), and for an interrupted
+    training the step saved and the signal's name (step, signal; else None). Any error of the run is caught and recorded: the study goes on.
     """
     import torch
     from threadpoolctl import threadpool_limits
@@ -989,12 +1005,13 @@ def _results_md(header: dict, records: list[dict], agg: dict) -> str:
             lines.append(f"| {v} | " + " | ".join(cells) + " |")
     lines += ["", "## Runs", "",
               "| variant | seed | status | " + " | ".join(_LABELS[m] for m in head)
-              + " | error |", "|---|---|---|" + "---|" * (len(head) + 1)]
+              + " | error or note |", "|---|---|---|" + "---|" * (len(head) + 1)]
     for r in records:
         cells = [_g(r["metrics"].get(m)) for m in head]
-        error = (r["error"] or "").replace("|", "\\|")
+        note = f"copied from {r['reused_from']} (--reuse)" if r.get("reused_from") else ""
         if r["status"] == "interrupted":
-            error = f"{r['signal']} at step {r['step']} of {header['steps']}; a rerun resumes it"
+            note = f"{r['signal']} at step {r['step']} of {header['steps']}; a rerun resumes it"
+        error = (r["error"] or note).replace("|", "\\|")
         lines.append(f"| {r['variant']} | {r['seed']} | {r['status']} | " + " | ".join(cells)
                      + f" | {error} |")
     return "\n".join(lines) + "\n"
