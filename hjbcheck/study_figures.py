@@ -424,7 +424,7 @@ def dt_sweep_figure(data: StudyData, colours: dict):
     # one legend for both panels (the same variants), below them
     handles, _ = ax_ret.get_legend_handles_labels()
     fig.legend(handles=handles, fontsize=7, loc="outside lower center",
-               ncol=min(len(handles), 4))
+               ncol=min(len(handles), 4 if analytic else 2))  # as wide as the panels
     fig.suptitle(f"study {data.name} (task {data.task}): return against decision interval",
                  fontsize=10)
     return fig
