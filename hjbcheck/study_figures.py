@@ -425,8 +425,9 @@ def dt_sweep_figure(data: StudyData, colours: dict):
     handles, _ = ax_ret.get_legend_handles_labels()
     fig.legend(handles=handles, fontsize=7, loc="outside lower center",
                ncol=min(len(handles), 4 if analytic else 2))  # as wide as the panels
-    fig.suptitle(f"study {data.name} (task {data.task}): return against decision interval",
-                 fontsize=10)
+    # one panel is narrower than a long study and task name: the title on two lines there
+    fig.suptitle(f"study {data.name} (task {data.task}):" + (" " if analytic else "\n")
+                 + "return against decision interval", fontsize=10)
     return fig
 
 
