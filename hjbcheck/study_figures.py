@@ -433,21 +433,28 @@ def dt_sweep_figure(data: StudyData, colours: dict):
 
 def _on_grid(runs: dict) -> tuple[np.ndarray, np.ndarray, str]:
     """(grid, returns (seeds, grid), how) of {seed: (steps, return)}: the logged steps where
-    every seed logged the same ones, else each seed's finite returns interpolated linearly onto
-    the union of the seeds' steps within the range every seed covers."""
+    every seed logged the same ones, else the union of the seeds' steps within the range every
+    seed covers; each seed's finite returns interpolated linearly onto it (a log interval in
+    which no episode ended, as with episodes longer than the interval, has none)."""
     curves = [runs[s] for s in sorted(runs)]
     first = curves[0][0]
-    if all(np.array_equal(x, first) for x, _ in curves):
+    same = all(np.array_equal(x, first) for x, _ in curves)
+    if same and all(np.isfinite(y).all() for _, y in curves):
         return first, np.array([y for _, y in curves]), "the steps every seed logged"
-    lo, hi = max(x[0] for x, _ in curves), min(x[-1] for x, _ in curves)
-    grid = np.unique(np.concatenate([x[(x >= lo) & (x <= hi)] for x, _ in curves]))
+    if same:
+        grid = first
+    else:
+        lo, hi = max(x[0] for x, _ in curves), min(x[-1] for x, _ in curves)
+        grid = np.unique(np.concatenate([x[(x >= lo) & (x <= hi)] for x, _ in curves]))
     y = []
     for x, r in curves:
         ok = np.isfinite(r)
         y.append(np.interp(grid, x[ok], r[ok], left=np.nan, right=np.nan) if ok.any()
                  else np.full(len(grid), np.nan))
-    return grid, np.array(y), ("linear interpolation of each seed's logged returns onto the "
-                               "union of the seeds' logged steps (within the range all cover)")
+    return grid, np.array(y), ("linear interpolation of each seed's finite logged returns onto "
+                               + ("the steps every seed logged" if same else
+                                  "the union of the seeds' logged steps (within the range all "
+                                  "cover)"))
 
 
 def learning_curves(data: StudyData) -> dict:

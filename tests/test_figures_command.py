@@ -433,16 +433,20 @@ def test_study_learning_curves_are_the_mean_of_the_runs_curves(study_dir, tmp_pa
                 for s in (1, 2)]
         assert str(study_dir / "runs" / v / "seed-1" / "run.pt") in shown["inputs"]
         curve = shown["numbers"]["curves"][v]
-        # Both seeds logged the same steps: those, no interpolation.
+        # Both seeds logged the same steps: those; where no episode of a seed ended in a log
+        # interval, its return interpolated between its neighbours (none before its first).
         assert curve["steps"] == runs[0]["transitions"] == runs[1]["transitions"]
-        assert curve["grid"] == "the steps every seed logged" and curve["seeds"] == [1, 2]
-        returns = np.array([r["return_discounted"] for r in runs])
-        finite = np.isfinite(returns).all(axis=0)
+        assert "the steps every seed logged" in curve["grid"] and curve["seeds"] == [1, 2]
+        x = np.array(runs[0]["transitions"], dtype=float)
+        returns = np.array([r["return_discounted"] for r in runs], dtype=float)
+        filled = np.array([np.interp(x, x[np.isfinite(y)], y[np.isfinite(y)], left=np.nan,
+                                     right=np.nan) for y in returns])
+        finite = np.isfinite(filled).all(axis=0)
         assert finite.sum() >= 2  # the episodes of 10 steps end within the 30
         np.testing.assert_allclose(np.array(curve["mean"], dtype=float)[finite],
-                                   returns.mean(axis=0)[finite], rtol=1e-12)
+                                   filled.mean(axis=0)[finite], rtol=1e-12)
         np.testing.assert_allclose(np.array(curve["std"], dtype=float)[finite],
-                                   returns.std(axis=0, ddof=1)[finite], rtol=1e-12)
+                                   filled.std(axis=0, ddof=1)[finite], rtol=1e-12)
         assert all(m is None for m, ok in zip(curve["mean"], finite) if not ok)
         assert curve["training_dt"] is None
     # The figure draws those numbers, each variant in its colour.
