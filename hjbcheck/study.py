@@ -689,9 +689,8 @@ def reuse_finished(job: Job, sources: Iterable[Path], seen: dict | None = None) 
                     files = sorted(f for f in audit_src.iterdir() if f.is_file())
                     for f in sorted(files, key=lambda f: f.name == "audit.json"):
                         _copy_file(f, audit_dir / f.name)
-            for name in ("run.csv",):
-                if (path.parent / name).is_file():
-                    _copy_file(path.parent / name, dst.parent / name)
+            if (path.parent / "run.csv").is_file():
+                _copy_file(path.parent / "run.csv", dst.parent / "run.csv")
             hio.write_json(dst.parent / REUSED, {"from": str(path)})
             _copy_file(path, dst)
             return path

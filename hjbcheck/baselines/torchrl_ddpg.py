@@ -26,6 +26,7 @@ the value of the sampled-data problem (actions held for dt_fixed).
 
 from __future__ import annotations
 
+import abc
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -142,7 +143,7 @@ class MATD3Config(TorchRLMADDPGConfig):
             raise UserError(f"algo.policy_delay must be >= 1, got {self.policy_delay}")
 
 
-class _CentralisedDeterministic:
+class _CentralisedDeterministic(abc.ABC):
     """The two methods' shared part; implements hjbcheck.algorithm.Algorithm.
 
     Parameters
@@ -189,16 +190,17 @@ class _CentralisedDeterministic:
         self.generator = torch.Generator(device=self.device).manual_seed(int(seed) + 1)
         self.updates = 0
 
+    @abc.abstractmethod
     def _make_loss(self, actor, qvalue):
-        raise NotImplementedError
+        """The torchrl loss module of the method (DDPGLoss, TD3Loss)."""
 
+    @abc.abstractmethod
     def _critic_params(self) -> list:
         """Each critic's parameters, to load into loss.<critic>_network."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def _losses(self, td) -> dict[str, torch.Tensor]:
         """This update's losses (names as the trainer's curves show them)."""
-        raise NotImplementedError
 
     # -- policies -------------------------------------------------------------------------
     def _tensor(self, v) -> torch.Tensor:
