@@ -37,7 +37,7 @@ class Capabilities:
     terminations : bool
         Some states are terminal (hjbcheck.tasks.Step.terminal): an episode ends there, no
         reward accrues after it and the value there is 0. The algorithm must handle terminal
-        transitions (hjbcheck.algorithm.Requirements.terminations).
+        transitions (hjbcheck.algorithms.protocol.Requirements.terminations).
     """
 
     analytic_dynamics: bool

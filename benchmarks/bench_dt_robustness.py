@@ -32,9 +32,9 @@ from results import code_version, command_line, map_jobs, publish
 
 from analytic import lqr
 from hjbcheck import audit_critic, tasks
-from hjbcheck.baselines.maddpg import MADDPGConfig
-from hjbcheck.run import load_run
-from hjbcheck.train import DEFAULT_STEPS, train
+from hjbcheck.algorithms.baselines.maddpg import MADDPGConfig
+from hjbcheck.training.loop import DEFAULT_STEPS, train
+from hjbcheck.training.runfile import load_run
 
 SECTION = "VIP and fixed-dt MADDPG across dt"
 ALGOS = ("vip", "maddpg")

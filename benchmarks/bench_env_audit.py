@@ -22,7 +22,7 @@ from results import code_version, command_line, publish
 from hjbcheck import tasks
 from hjbcheck.audit import environment_audit as ea
 from hjbcheck.audit import monte_carlo as mc
-from hjbcheck.train import train
+from hjbcheck.training.loop import train
 
 SECTION = "Environment audit time"
 

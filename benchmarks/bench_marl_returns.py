@@ -25,7 +25,7 @@ from results import code_version, command_line, publish
 
 from hjbcheck import tasks
 from hjbcheck.audit.monte_carlo import policy_of
-from hjbcheck.run import load_run
+from hjbcheck.training.runfile import load_run
 
 
 def _returns(task, policy, episodes: int) -> np.ndarray:

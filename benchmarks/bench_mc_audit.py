@@ -13,7 +13,7 @@ import torch
 from results import code_version, command_line, publish
 
 from hjbcheck.audit.monte_carlo import audit_run
-from hjbcheck.run import load_run
+from hjbcheck.training.runfile import load_run
 
 SECTION = "Monte-Carlo audit"
 

@@ -2,7 +2,7 @@
 
 In one process (same machine state, same torch threads), on the paper's two-agent oscillator:
 
-1. A supervised Sobolev fit of VIP's value network (hjbcheck.models.ValueNetwork with
+1. A supervised Sobolev fit of VIP's value network (hjbcheck.algorithms.networks.ValueNetwork with
    VIPConfig's default widths and activation, Adam at VIPConfig's critic learning rate, batch
    512) to the exact V* = -x'Px and grad V* = -2Px of analytic.lqr.solve_problem, on two state
    distributions: the box [-1, 1]^4 (a fresh uniform batch per update) and the states of LQR
@@ -10,11 +10,11 @@ In one process (same machine state, same torch threads), on the paper's two-agen
    replay_size states, batches drawn from them), the distribution VIP's data approach as its
    policy approaches the optimum. The loss is the two relative mean squares,
    mean (V - V*)^2 / mean V*^2 + mean |grad V - grad V*|^2 / mean |grad V*|^2.
-2. VIP trained by the package's trainer (hjbcheck.train.train) in chunks of --eval-every
+2. VIP trained by the package's trainer (hjbcheck.training.loop.train) in chunks of --eval-every
    environment steps (each chunk a --resume of the run file, which reproduces one
    uninterrupted run), for each config of VIP_CONFIGS.
 
-Both are evaluated on the same states, the trainer's LQR probe (hjbcheck.train.LQRProbe:
+Both are evaluated on the same states, the trainer's LQR probe (hjbcheck.training.loop.LQRProbe:
 states on exact optimal trajectories from the initial distribution, kept only where
 analytic.lqr.bound_validity proves that |Kx(t)| stays inside u_max, so LQR is the constrained
 optimum there), by the same code (LQRProbe.errors). Times exclude the evaluations: for VIP the
@@ -45,11 +45,12 @@ from results import code_version, command_line, publish
 
 from analytic import lqr
 from hjbcheck import tasks
-from hjbcheck.config import RunConfig, TrainConfig
-from hjbcheck.models import ValueNetwork
-from hjbcheck.run import get_algorithm
-from hjbcheck.train import LQRProbe, train
-from hjbcheck.vip import VIPConfig, value_and_grad
+from hjbcheck.algorithms.hjb import value_and_grad
+from hjbcheck.algorithms.networks import ValueNetwork
+from hjbcheck.algorithms.registry import get_algorithm
+from hjbcheck.algorithms.vip import VIPConfig
+from hjbcheck.support.config import RunConfig, TrainConfig
+from hjbcheck.training.loop import LQRProbe, train
 
 SECTION = "VIP time to accuracy"
 THRESHOLDS = (0.20, 0.10, 0.05, 0.02)
@@ -158,7 +159,7 @@ def supervised_fit(task, solution, probe: LQRProbe, sampler, seed: int, budget_s
 
 def vip_run(task, overrides: dict, seed: int, budget_s: float, steps_max: int, eval_every: int,
             eval_states: int, out: Path) -> tuple[Progress, dict]:
-    """VIP by hjbcheck.train.train, resumed every eval_every steps until done or out of time."""
+    """VIP by hjbcheck.training.loop.train, resumed every eval_every steps until done or out of time."""
     config = RunConfig(
         train=TrainConfig(log_every=eval_every, checkpoint_every=eval_every,
                           probe_states=eval_states),
@@ -283,7 +284,7 @@ def _section(command, args, load, probe, scales, fits, box_eval, vips, wall) -> 
         f"Command: `{command}`", "",
         ("Relative L2 error of grad V against the discounted LQR gradient -2Px on "
         f"{len(probe.states)} states of exact optimal trajectories from the oscillator's initial "
-        "distribution (hjbcheck.train.LQRProbe, seed 0; kept where analytic.lqr.bound_validity "
+        "distribution (hjbcheck.training.loop.LQRProbe, seed 0; kept where analytic.lqr.bound_validity "
         "proves the bound inactive along the trajectory: all of them), the same states and "
         "code for every method. Wall time to each threshold, evaluations excluded (VIP: the "
         "trainer's time_s). One process, torch threads "
@@ -296,7 +297,7 @@ def _section(command, args, load, probe, scales, fits, box_eval, vips, wall) -> 
         f"{VIPConfig().lr_critic:g}, batch {FIT_BATCH}, loss mean (V - V*)^2 / mean V*^2 + "
         "mean |grad V - grad V*|^2 / mean |grad V*|^2 on the exact LQR labels (on the box the "
         "labels are the unconstrained -x'Px also where the bound is active; the evaluation "
-        "states are all bound-valid). VIP: `hjbcheck.train.train` with the default TrainConfig "
+        "states are all bound-valid). VIP: `hjbcheck.training.loop.train` with the default TrainConfig "
         f"(8 envs, 1 update per step) resumed every {args.eval_every} steps."), "",
         (f"rms |grad V*| is {scales[0]:.3g} on the evaluation states and {scales[1]:.3g} on the "
          "box: the same absolute error is a larger relative error here than on the box, where "

@@ -4,7 +4,7 @@ Two sections of benchmarks/RESULTS.md (the baselines extra must be installed):
 
 - "torchrl baselines throughput": in one process and one torch thread, each method trains
   `--throughput-steps` environment steps on the oscillator with its default settings
-  (hjbcheck.train.train); reported are the trainer's environment steps, updates and gradient
+  (hjbcheck.training.loop.train); reported are the trainer's environment steps, updates and gradient
   steps per second of its time_s, and the cost of one update on a fixed replay batch (off-policy
   methods; median of `--repeats` timed blocks), each as a ratio to the hand-written MADDPG's
   measured in the same process (the methods alternate, block by block).
@@ -32,9 +32,9 @@ from bench_vip_seeds import METRICS, _num, _stats, audit_one, run_path, train_on
 from results import code_version, command_line, publish
 
 from hjbcheck import tasks
-from hjbcheck.config import RunConfig, TrainConfig
-from hjbcheck.run import get_algorithm
-from hjbcheck.train import train
+from hjbcheck.algorithms.registry import get_algorithm
+from hjbcheck.support.config import RunConfig, TrainConfig
+from hjbcheck.training.loop import train
 
 THROUGHPUT = "torchrl baselines throughput"
 SEEDS = "Library MADDPG against the hand-written one"
@@ -100,7 +100,7 @@ def _throughput_section(command, rows, steps, repeats, load, threads) -> str:
     ref = rows[REFERENCE]
     lines = [f"## {THROUGHPUT}", "", f"Command: `{command}`", "",
              (f"Each method's default settings on the oscillator, {steps} environment steps "
-              "of `hjbcheck.train.train` (8 parallel episodes, seed 0) in one process, "
+              "of `hjbcheck.training.loop.train` (8 parallel episodes, seed 0) in one process, "
               f"{threads} torch thread; rates per second of the trainer's time_s (acting, "
               "environment and updates). A MAPPO update is one rollout (replay_size "
               "transitions, epochs x minibatches gradient steps); the others make one "
@@ -125,7 +125,7 @@ def _throughput_section(command, rows, steps, repeats, load, threads) -> str:
 def _seeds_section(command, algos, seeds, rows, args, load, wall) -> str:
     first = rows[algos[0], seeds[0]]
     lines = [f"## {SEEDS}", "", f"Command: `{command}`", "",
-             (f"Default runs (`hjbcheck.train.train`, default TrainConfig and algorithm "
+             (f"Default runs (`hjbcheck.training.loop.train`, default TrainConfig and algorithm "
               f"config) on the oscillator, {args.steps} environment steps each, seeds "
               f"{', '.join(map(str, seeds))}, one torch thread; each audited by "
               f"`hjbcheck.audit_critic` with its defaults ({first['states']} trajectory "

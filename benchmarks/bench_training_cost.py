@@ -1,8 +1,8 @@
 """Benchmark: the training cost of every registered algorithm on the oscillator, in one process.
 
 Section "Training cost per method" of benchmarks/RESULTS.md. Every algorithm of
-hjbcheck.run.ALGORITHMS (one whose optional extra is missing is skipped, with the reason)
-trains `--steps` environment steps on the oscillator through hjbcheck.train.train with the
+hjbcheck.algorithms.registry.ALGORITHMS (one whose optional extra is missing is skipped, with the reason)
+trains `--steps` environment steps on the oscillator through hjbcheck.training.loop.train with the
 settings that the study file `--study` (default studies/osc_baselines.toml) gives its variant
 (VIP and vip-novgi with studies/oscillator_vip.toml, the baselines with their defaults), one
 torch thread. The methods take turns, round-robin, `--rounds` times (every second round in
@@ -36,12 +36,12 @@ from pathlib import Path
 import torch
 from results import code_version, command_line, publish
 
-from hjbcheck import config as hconfig
 from hjbcheck import tasks
-from hjbcheck.errors import UserError
-from hjbcheck.run import ALGORITHMS, get_algorithm
+from hjbcheck.algorithms.registry import ALGORITHMS, get_algorithm
 from hjbcheck.study import Job, expand, load_study
-from hjbcheck.train import train
+from hjbcheck.support import config as hconfig
+from hjbcheck.support.errors import UserError
+from hjbcheck.training.loop import train
 
 SECTION = "Training cost per method"
 REFERENCE = "vip"
@@ -205,8 +205,8 @@ def _section(command, methods, args, budget, study_times, study_note, load, load
     rounds = (f"{args.rounds} rounds (every second in reverse order)" if args.rounds > 1
               else "1 round")
     lines = [f"## {SECTION}", "", f"Command: `{command}`", "",
-             (f"Every algorithm of `hjbcheck.run.ALGORITHMS` on the oscillator, "
-              f"`hjbcheck.train.train` with the settings `{args.study}` gives it (VIP and "
+             (f"Every algorithm of `hjbcheck.algorithms.registry.ALGORITHMS` on the oscillator, "
+              f"`hjbcheck.training.loop.train` with the settings `{args.study}` gives it (VIP and "
               "vip-novgi: studies/oscillator_vip.toml; the baselines: their defaults), seed "
               f"{args.seed}, {args.steps} environment steps per measurement"
               + (f" (**fewer for {', '.join(fewer)}**, set with --steps-for)" if fewer else "")

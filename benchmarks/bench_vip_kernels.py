@@ -1,4 +1,4 @@
-"""Batched VGI target and HJB residual (hjbcheck.vip) against per-sample Python loops.
+"""Batched VGI target and HJB residual (hjbcheck.algorithms.vip) against per-sample Python loops.
 
 On a batch of oscillator transitions (default 1024) with the paper's network sizes (value
 network 128-128 tanh, dynamics and reward models 128-128 ReLU, normalisation fitted), it times
@@ -27,8 +27,9 @@ from results import write_section
 from torch.func import jacrev, vmap
 
 from hjbcheck import tasks
-from hjbcheck.models import DynamicsModel, RewardModel, ValueNetwork
-from hjbcheck.vip import hjb_residual, vgi_target
+from hjbcheck.algorithms.hjb import hjb_residual
+from hjbcheck.algorithms.networks import DynamicsModel, RewardModel, ValueNetwork
+from hjbcheck.algorithms.vip import vgi_target
 
 SECTION = "Batched VGI target and HJB residual"
 

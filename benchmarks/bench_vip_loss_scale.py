@@ -27,8 +27,8 @@ from results import write_section
 
 from analytic import lqr
 from hjbcheck import tasks
-from hjbcheck.models import TrueModel
-from hjbcheck.vip import VIP, VIPConfig, vgi_target
+from hjbcheck.algorithms.networks import TrueModel
+from hjbcheck.algorithms.vip import VIP, VIPConfig, vgi_target
 
 SECTION = "VIP critic loss scaling"
 EPISODES = 400

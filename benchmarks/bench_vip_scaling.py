@@ -1,6 +1,6 @@
 """VIP update cost against the state dimension: oscillator chains of N = 2, 4, 8, 16 agents.
 
-For each N it builds hjbcheck.vip.VIP with the default VIPConfig (learned SiLU models, the
+For each N it builds hjbcheck.algorithms.vip.VIP with the default VIPConfig (learned SiLU models, the
 on-policy residual and VGI target with the policy Jacobian, one actor per agent) on a batch of
 --batch simulated transitions (states uniform in the task's box, actions uniform within u_max),
 past the actors' delay so that every update trains the models, the critic and the actors, and
@@ -30,7 +30,7 @@ import torch
 from results import code_version, command_line, publish
 
 from hjbcheck import tasks
-from hjbcheck.vip import VIP, VIPConfig, vgi_target
+from hjbcheck.algorithms.vip import VIP, VIPConfig, vgi_target
 
 SECTION = "VIP update cost against state dimension"
 AGENTS = (2, 4, 8, 16)

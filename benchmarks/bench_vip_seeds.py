@@ -1,7 +1,7 @@
 """Benchmark: VIP and VIP without VGI on the oscillator over seeds, audited against LQR.
 
 For each algorithm (default vip and vip-novgi) and seed (default 111..115, the first five of
-the paper's 111-120), trains a default run with hjbcheck.train.train (the demo's 5000 steps by
+the paper's 111-120), trains a default run with hjbcheck.training.loop.train (the demo's 5000 steps by
 default) into OUT_DIR/ALGO/seedSEED/run.pt and audits it with hjbcheck.audit_critic (the call
 behind `hjbcheck audit`, default settings: 512 states per distribution, seed 0). Reported per
 run, on the audit's "trajectory" states (optimal trajectories from the initial distribution,
@@ -42,10 +42,11 @@ from results import code_version, command_line, map_jobs, publish
 
 from analytic import lqr
 from hjbcheck import audit_critic, tasks
-from hjbcheck.config import RunConfig, TrainConfig, to_dict
-from hjbcheck.io import write_text
-from hjbcheck.run import get_algorithm, load_run
-from hjbcheck.train import DEFAULT_STEPS, train
+from hjbcheck.algorithms.registry import get_algorithm
+from hjbcheck.support.config import RunConfig, TrainConfig, to_dict
+from hjbcheck.support.files import write_text
+from hjbcheck.training.loop import DEFAULT_STEPS, train
+from hjbcheck.training.runfile import load_run
 
 SECTION = "VIP and VIP w/o VGI over seeds"
 ALGOS = ("vip", "vip-novgi")
@@ -212,7 +213,7 @@ def _section(command, args, algos, seeds, rows, trained, load, train_wall, wall)
     lines = [
         f"## {SECTION}", "",
         f"Command: `{command}`", "",
-        (f"Default runs (`hjbcheck.train.train`, default TrainConfig and VIPConfig) on the "
+        (f"Default runs (`hjbcheck.training.loop.train`, default TrainConfig and VIPConfig) on the "
          f"oscillator, {args.steps} environment steps each ({steps_note}), seeds "
          f"{', '.join(map(str, seeds))}; "
          f"each audited by `hjbcheck.audit_critic` with its defaults ({first['states']} "

@@ -33,9 +33,10 @@ import torch
 from results import code_version, command_line, map_jobs, publish
 
 from hjbcheck import audit_critic, tasks
-from hjbcheck.config import RunConfig, TrainConfig
-from hjbcheck.run import get_algorithm, load_run
-from hjbcheck.train import DEFAULT_STEPS, train
+from hjbcheck.algorithms.registry import get_algorithm
+from hjbcheck.support.config import RunConfig, TrainConfig
+from hjbcheck.training.loop import DEFAULT_STEPS, train
+from hjbcheck.training.runfile import load_run
 
 SECTION = "VIP across tasks"
 ALGOS = ("vip", "vip-novgi")

@@ -10,7 +10,7 @@ import sys
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
-from hjbcheck.io import write_text
+from hjbcheck.support.files import write_text
 
 RESULTS = Path(__file__).with_name("RESULTS.md")
 

@@ -19,11 +19,11 @@ __all__ = ["COMMANDS", "build_parser", "main"]
 
 # subcommand -> (module, one-line help)
 COMMANDS = {
-    "train": ("hjbcheck.train", "train VIP (or an ablation or baseline) on a task and save run.pt"),
-    "groundtruth": ("hjbcheck.groundtruth", "write ground truth (value, gradient, control) for states of a task"),
-    "audit": ("hjbcheck.audit.command", "audit a run against ground truth: audit.json, report.md, figures"),
-    "study": ("hjbcheck.study", "train and audit every run of a study file; results per variant"),
-    "figures": ("hjbcheck.figures_command", "draw the figures of runs, audits and studies (PNG, PDF)"),
+    "train": ("hjbcheck.commands.train", "train VIP (or an ablation or baseline) on a task and save run.pt"),
+    "groundtruth": ("hjbcheck.commands.groundtruth", "write ground truth (value, gradient, control) for states of a task"),
+    "audit": ("hjbcheck.commands.audit", "audit a run against ground truth: audit.json, report.md, figures"),
+    "study": ("hjbcheck.commands.study", "train and audit every run of a study file; results per variant"),
+    "figures": ("hjbcheck.commands.figures", "draw the figures of runs, audits and studies (PNG, PDF)"),
 }
 
 
@@ -41,7 +41,7 @@ class _Version(argparse.Action):
         super().__init__(option_strings, dest, nargs=0, default=default, help=help)
 
     def __call__(self, parser, namespace, values, option_string=None):
-        from hjbcheck import provenance
+        from hjbcheck.support import provenance
 
         sys.stdout.write(f"hjbcheck {provenance.version()} ({provenance.source_commit()})\n")
         parser.exit()

@@ -1,5 +1,5 @@
-"""`hjbcheck study FILE --out DIR`: train and audit every (variant, seed) run of a study file and
-aggregate their audits per variant.
+"""Studies: train and audit every (variant, seed) run of a study file and aggregate their audits
+per variant (`hjbcheck study FILE --out DIR`, hjbcheck.commands.study).
 
 A study file (TOML) names a task, a budget, seeds and variants:
 
@@ -22,18 +22,18 @@ A study file (TOML) names a task, a budget, seeds and variants:
     set = { "algo.activation" = "relu" }
     [variants.paper]
     algo = "vip"
-    preset = "paper"               # optional: a config preset (hjbcheck.config)
+    preset = "paper"               # optional: a config preset (hjbcheck.support.config)
     config = "other.toml"          # optional: this variant's config file
     task_params = { dt_range = [0.05, 0.05] }   # optional: this variant's task parameters
 
 A variant's settings are, each over the one before: its preset, its config file (else the
 study's), the study's task_params and set, its own task_params and set.
 
-Each run is its own directory DIR/runs/<variant>/seed-<seed>/ with run.pt (hjbcheck.train) and
+Each run is its own directory DIR/runs/<variant>/seed-<seed>/ with run.pt (hjbcheck.training.loop) and
 run-audit/ (the files of `hjbcheck audit`; for an environment task, which has no analytic
 truth, its Monte-Carlo audit with --mc-states, --mc-dt and --seed from [audit], and beside it
 policy-return.json, the policy's mean discounted return over the audit's states). The runs go
-to an executor (hjbcheck.sweep: local processes or Dask); each returns its metrics, and only
+to an executor (hjbcheck.executors: local processes or Dask); each returns its metrics, and only
 this process writes DIR/results.csv, results.json and results.md (after every finished run,
 atomically).
 
@@ -53,7 +53,7 @@ since the same seed gives the same run on the same machine.
 Interrupting: Ctrl-C (SIGINT, to the whole process group in a terminal), or SIGINT or SIGTERM to
 the study process alone, stops the study: no run starts after it, the trainings in progress
 finish their step, checkpoint it and end (on local workers; on Dask the runs in progress are
-cut, see hjbcheck.sweep), and the runs stopped part way are recorded as "interrupted" with the
+cut, see hjbcheck.executors), and the runs stopped part way are recorded as "interrupted" with the
 steps their run file holds (a run not begun stays "pending"). The results files are written
 once more, one line says what stopped and the command that resumes (the same command), and the
 exit status is 130 (SIGINT) or 143 (SIGTERM). An interrupted run is no failure: the aggregate
@@ -75,10 +75,8 @@ import io
 import json
 import math
 import re
-import shlex
 import signal
 import sys
-import threading
 import time
 from collections.abc import Iterable
 from dataclasses import dataclass, field, replace
@@ -86,9 +84,13 @@ from pathlib import Path
 from typing import Any
 
 from analytic.problem import ProblemError
-from hjbcheck import config as hconfig
-from hjbcheck import io as hio
-from hjbcheck.errors import UserError
+from hjbcheck.support import config as hconfig
+from hjbcheck.support import files
+from hjbcheck.support.config import first_difference
+from hjbcheck.support.errors import UserError
+from hjbcheck.support.locks import exclusive_lock
+from hjbcheck.support.progress import duration
+from hjbcheck.support.signals import SignalScope
 
 __all__ = [
     "METRICS",
@@ -97,15 +99,15 @@ __all__ = [
     "Study",
     "StudyInterrupted",
     "Variant",
-    "add_arguments",
     "aggregate",
     "execute",
     "expand",
     "job_state",
     "load_study",
     "read_metrics",
-    "run",
+    "run_jobs",
     "run_study",
+    "study_lock",
 ]
 
 SCHEMA = "hjbcheck.study/1"
@@ -484,8 +486,8 @@ def expand(study: Study, out, budget: str = "laptop", steps: int | None = None,
         Replaces the study's seeds.
     """
     from hjbcheck import tasks
-    from hjbcheck.audit.command import default_out_dir
-    from hjbcheck.run import get_algorithm
+    from hjbcheck.algorithms.registry import get_algorithm
+    from hjbcheck.audit.result import default_out_dir
 
     n_steps = study_steps(study, budget, steps)
     seed_list = tuple(seeds) if seeds is not None else study.seeds
@@ -528,7 +530,7 @@ def read_metrics(audit: dict, curves: dict, policy_return: dict | None = None) -
     training's own (exploring) episodes. A metric the run's kind of audit does not give, or a
     part it skipped, is None.
     """
-    from hjbcheck.audit.command import MONTE_CARLO_SCHEMA
+    from hjbcheck.audit.environment_audit import MONTE_CARLO_SCHEMA
 
     def get(section: str, key: str):
         value = audit.get(section, {}).get(key)
@@ -580,33 +582,22 @@ def _monte_carlo_metrics(audit: dict) -> dict:
             "fd_gradient_cosine": get("gradient", "all", "cosine_mean")}
 
 
-def _first_difference(now: dict, had: dict, prefix: str) -> str | None:
-    for k in list(now) + [k for k in had if k not in now]:
-        a, b = now.get(k), had.get(k)
-        if isinstance(a, dict) and isinstance(b, dict):
-            d = _first_difference(a, b, f"{prefix}{k}.")
-            if d:
-                return d
-        elif a != b:
-            return f"{prefix}{k} ({b!r} in the run file, {a!r} in the study)"
-    return None
-
-
 def _run_file_mismatch(job: Job, data: dict) -> str | None:
     """What in a run file differs from the job's settings (None when it is this job's run)."""
     if data["algo"] != job.algo:
         return f"algo ({data['algo']!r} in the run file, {job.algo!r} in the study)"
     if data["seed"] != job.seed:
         return f"seed ({data['seed']} in the run file, {job.seed} in the study)"
-    return _first_difference(job.task_params, data["task"], "task.") or \
-        _first_difference({"train": job.train, "algo": job.algo_config},
-                          {k: data["config"].get(k, {}) for k in ("train", "algo")}, "")
+    return first_difference(job.task_params, data["task"], "task.", "in the study") or \
+        first_difference({"train": job.train, "algo": job.algo_config},
+                         {k: data["config"].get(k, {}) for k in ("train", "algo")}, "",
+                         "in the study")
 
 
 def _audit_current(job: Job) -> bool:
     """audit.json is there, readable, and of the job's audit settings (for the Monte-Carlo
     audit, its policy-return.json too)."""
-    from hjbcheck.audit.command import MONTE_CARLO_SCHEMA
+    from hjbcheck.audit.environment_audit import MONTE_CARLO_SCHEMA
 
     try:
         with open(Path(job.audit_dir) / "audit.json", encoding="utf-8") as fh:
@@ -632,7 +623,7 @@ def _audit_current(job: Job) -> bool:
 def job_state(job: Job) -> str:
     """"new" (no run file), "resume" (fewer steps than the job's), "audit" (trained, no
     current audit) or "done". UserError when the run file is another run's."""
-    from hjbcheck.run import read_run_file
+    from hjbcheck.training.runfile import read_run_file
 
     path = Path(job.run)
     if not path.exists():
@@ -651,7 +642,7 @@ def job_state(job: Job) -> str:
 
 
 def _copy_file(src: Path, dst: Path) -> None:
-    hio.write_bytes(dst, src.read_bytes())
+    files.write_bytes(dst, src.read_bytes())
 
 
 def reuse_finished(job: Job, sources: Iterable[Path], seen: dict | None = None) -> Path | None:
@@ -662,7 +653,7 @@ def reuse_finished(job: Job, sources: Iterable[Path], seen: dict | None = None) 
     `seen` caches the read run files' headers between calls. The audit (audit.json last) and
     run.csv are copied before run.pt, so a copy killed half way leaves a "new" job.
     """
-    from hjbcheck.run import read_run_file
+    from hjbcheck.training.runfile import read_run_file
 
     seen = {} if seen is None else seen
     for source in sources:
@@ -683,15 +674,15 @@ def reuse_finished(job: Job, sources: Iterable[Path], seen: dict | None = None) 
             if _audit_current(replace(job, audit_dir=str(audit_src))):
                 audit_dir = Path(job.audit_dir)
                 lock = audit_dir.with_name(f".{audit_dir.name}.lock")
-                with hio.exclusive_lock(lock, f"another process is writing the audit "
+                with exclusive_lock(lock, f"another process is writing the audit "
                                               f"{audit_dir} (it holds {lock})",
                                         guards=[audit_dir]):
-                    files = sorted(f for f in audit_src.iterdir() if f.is_file())
-                    for f in sorted(files, key=lambda f: f.name == "audit.json"):
+                    audit_files = sorted(f for f in audit_src.iterdir() if f.is_file())
+                    for f in sorted(audit_files, key=lambda f: f.name == "audit.json"):
                         _copy_file(f, audit_dir / f.name)
             if (path.parent / "run.csv").is_file():
                 _copy_file(path.parent / "run.csv", dst.parent / "run.csv")
-            hio.write_json(dst.parent / REUSED, {"from": str(path)})
+            files.write_json(dst.parent / REUSED, {"from": str(path)})
             _copy_file(path, dst)
             return path
     return None
@@ -699,7 +690,7 @@ def reuse_finished(job: Job, sources: Iterable[Path], seen: dict | None = None) 
 
 def finished_metrics(job: Job) -> dict:
     """The metrics of a finished run, from its run file's curves and its audit.json."""
-    from hjbcheck.run import read_run_file
+    from hjbcheck.training.runfile import read_run_file
 
     with open(Path(job.audit_dir) / "audit.json", encoding="utf-8") as fh:
         audit = json.load(fh)
@@ -738,10 +729,11 @@ def _record(job: Job, status: str, state: str = "", metrics: dict | None = None,
 
 def _train_and_audit(job: Job, state: str) -> None:
     from hjbcheck import tasks
+    from hjbcheck.algorithms.registry import get_algorithm
     from hjbcheck.audit.core import audit_critic
     from hjbcheck.audit.sections import RunSource
-    from hjbcheck.run import get_algorithm, load_run
-    from hjbcheck.train import train
+    from hjbcheck.training.loop import train
+    from hjbcheck.training.runfile import load_run
 
     if state == "new":  # a run trained here, not the copy a marker left behind may name
         (Path(job.run).parent / REUSED).unlink(missing_ok=True)
@@ -765,14 +757,14 @@ def _train_and_audit(job: Job, state: str) -> None:
     # Under a lock on the audit directory, whose next holder removes what a killed write left.
     audit_dir = Path(job.audit_dir)
     lock = audit_dir.with_name(f".{audit_dir.name}.lock")
-    with hio.exclusive_lock(lock, f"another process is writing the audit {audit_dir} (it holds "
+    with exclusive_lock(lock, f"another process is writing the audit {audit_dir} (it holds "
                                   f"{lock})", guards=[audit_dir]):
         result.write(audit_dir)
 
 
 def _monte_carlo_args(argv: list[str]) -> argparse.Namespace:
     """`hjbcheck audit`'s options parsed from `argv` (its own parser: its defaults and checks)."""
-    from hjbcheck.audit import command
+    from hjbcheck.commands import audit as command
 
     parser = argparse.ArgumentParser(prog="hjbcheck audit")
     command.add_arguments(parser)
@@ -805,8 +797,9 @@ def _monte_carlo_audit(job: Job) -> None:
     import numpy as np
 
     from hjbcheck import tasks
-    from hjbcheck.audit import command, monte_carlo
-    from hjbcheck.run import load_run
+    from hjbcheck.audit import monte_carlo
+    from hjbcheck.commands import audit as command
+    from hjbcheck.training.runfile import load_run
 
     a = job.audit
     args = _monte_carlo_args([job.run, "--out", job.audit_dir, "--mc-states", str(a["states"]),
@@ -820,7 +813,7 @@ def _monte_carlo_audit(job: Job) -> None:
     states = monte_carlo.sample_states(env, policy, a["states"], a["seed"])
     value = monte_carlo.monte_carlo_value(env, policy, states, dt=a["dt"], seed=a["seed"])
     episodes = _episode_returns(env, policy, a["episodes"], a["seed"])
-    hio.write_json(Path(job.audit_dir) / POLICY_RETURN, {
+    files.write_json(Path(job.audit_dir) / POLICY_RETURN, {
         "schema": POLICY_RETURN_SCHEMA, "method": "monte_carlo",
         "source": f"{job.run} ({run.algo_name}, seed {run.seed}, {run.steps} steps)",
         "settings": {k: a[k] for k in ("states", "dt", "seed", "episodes")},
@@ -844,7 +837,7 @@ def execute(job: Job) -> dict:
     import torch
     from threadpoolctl import threadpool_limits
 
-    from hjbcheck.train import TrainingInterrupted
+    from hjbcheck.training.loop import TrainingInterrupted
 
     t0 = time.perf_counter()
     threads = torch.get_num_threads()
@@ -1021,11 +1014,11 @@ def write_results(out, header: dict, records: list[dict]) -> dict:
     out = Path(out)
     agg = aggregate(records, list(header["algos"]))
     paths = {"csv": out / "results.csv", "json": out / "results.json", "md": out / "results.md"}
-    hio.write_text(paths["csv"], _results_csv(agg))
-    hio.write_json(paths["json"], {"schema": SCHEMA, "study": header, "runs": records,
+    files.write_text(paths["csv"], _results_csv(agg))
+    files.write_json(paths["json"], {"schema": SCHEMA, "study": header, "runs": records,
                                    "metrics": agg["metrics"], "per_variant": agg["per_variant"],
                                    "paired": agg["paired"]})
-    hio.write_text(paths["md"], _results_md(header, records, agg))
+    files.write_text(paths["md"], _results_md(header, records, agg))
     return paths
 
 
@@ -1034,12 +1027,7 @@ def write_results(out, header: dict, records: list[dict]) -> dict:
 # --------------------------------------------------------------------------------------------
 
 
-def _duration(seconds: float) -> str:
-    s = round(seconds)
-    return f"{s // 3600}h{s // 60 % 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
-
-
-class _Progress:
+class RunProgress:
     """One line on stderr per finished run: runs done of all, skipped, failed, elapsed, ETA;
     and one per interrupted run (not counted as done)."""
 
@@ -1063,10 +1051,10 @@ class _Progress:
             return
         elapsed = time.monotonic() - self.t0
         left = self.total - self.done
-        eta = _duration(elapsed / self.ran * left) if left else "0m00s"
+        eta = duration(elapsed / self.ran * left) if left else "0m00s"
         what = "ok" if record["status"] == "ok" else f"FAILED: {record['error']}"
         sys.stderr.write(f"study: {self.done}/{self.total} runs ({self.skipped} skipped, "
-                         f"{self.failed} failed), {_duration(elapsed)} elapsed, ETA {eta}  "
+                         f"{self.failed} failed), {duration(elapsed)} elapsed, ETA {eta}  "
                          f"[{record['variant']} seed {record['seed']}: {what}]\n")
         sys.stderr.flush()
 
@@ -1092,21 +1080,21 @@ def run_study(study: Study, out, executor, jobs: list[Job], budget: str = "lapto
     or SIGTERM stopped the study, or stopped a training on its worker (the module docstring).
     """
     out = Path(out)
-    with _exclusive(out):
-        return _run_study(study, out, executor, jobs, budget, progress)
+    with study_lock(out):
+        return run_jobs(study, out, executor, jobs, budget, progress)
 
 
-def _exclusive(out: Path):
+def study_lock(out: Path):
     """An advisory lock on the study directory (DIR/.study.lock) while running, so that a second
     study into it refuses instead of training the same runs and overwriting the results files
     with its own view of them."""
     lock = out / ".study.lock"
-    return hio.exclusive_lock(lock, f"another hjbcheck study is running in {out} (it holds "
+    return exclusive_lock(lock, f"another hjbcheck study is running in {out} (it holds "
                                     f"{lock}); wait for it to end or choose another --out",
                               guards=[out])  # the results files, which only it writes
 
 
-def _run_study(study: Study, out: Path, executor, jobs: list[Job], budget: str,
+def run_jobs(study: Study, out: Path, executor, jobs: list[Job], budget: str,
                progress: bool, reuse: Iterable[Path] = ()) -> list[dict]:
     header = _header(study, jobs, budget)
     records: dict[int, dict] = {}
@@ -1139,13 +1127,13 @@ def _run_study(study: Study, out: Path, executor, jobs: list[Job], budget: str,
     if progress and reused:
         sys.stderr.write(f"study: {reused} runs copied from --reuse directories (the same "
                          "settings, seed and steps)\n")
-    bar = _Progress(len(jobs), len(jobs) - len(todo), progress)
+    bar = RunProgress(len(jobs), len(jobs) - len(todo), progress)
     if progress and len(todo) < len(jobs):
         sys.stderr.write(f"study: {len(jobs) - len(todo)} of {len(jobs)} runs finished or "
                          "refused before this start; running the other "
                          f"{len(todo)} on {min(executor.workers, len(todo))} workers\n")
     index = {id(jobs[i]): i for i in todo}
-    with _StopOnSignal(executor) as stop:
+    with _StopStudy(executor) as stop:
         for job, outcome in executor.map_unordered(execute, [jobs[i] for i in todo]):
             i = index[id(job)]
             if isinstance(outcome, BaseException):  # the engine lost the job (a dead worker)
@@ -1185,27 +1173,20 @@ class StudyInterrupted(Exception):
         super().__init__(f"{signal.Signals(signum).name}: study stopped")
 
 
-class _StopOnSignal:
+class _StopStudy(SignalScope):
     """Within the block (in the main thread), the first SIGINT or SIGTERM stops the study: it
     sets `signum` and interrupts the executor (which starts no more jobs and asks the running
     ones to stop), and the loop records what ends. A second one ends the process at once."""
 
-    SIGNALS = (signal.SIGINT, signal.SIGTERM)
-
     def __init__(self, executor) -> None:
-        self.signum: int | None = None
+        super().__init__()
         # An executor without interrupt() runs the jobs in this process (tests): the loop ends
         # after the job in progress, which a training's own handler stops.
         self._interrupt = getattr(executor, "interrupt", None)
-        self.previous: dict = {}
 
     @property
     def interrupts(self) -> bool:
         return self._interrupt is not None
-
-    @property
-    def name(self) -> str | None:
-        return None if self.signum is None else signal.Signals(self.signum).name
 
     def stop(self, signum: int) -> None:
         self.signum = signum
@@ -1223,21 +1204,11 @@ class _StopOnSignal:
         signal.signal(signum, signal.SIG_DFL)
         signal.raise_signal(signum)
 
-    def __enter__(self):
-        if threading.current_thread() is threading.main_thread():
-            for s in self.SIGNALS:
-                self.previous[s] = signal.signal(s, self._handle)
-        return self
-
-    def __exit__(self, *exc) -> None:
-        for s, handler in self.previous.items():
-            signal.signal(s, handler)
-
 
 def _stopped_record(job: Job, signame: str | None) -> dict:
     """The record of a job that a stop left unfinished, from its files: ok when it finished
     after all, interrupted (the steps of its run file) when it began, else pending."""
-    from hjbcheck.run import read_run_file
+    from hjbcheck.training.runfile import read_run_file
 
     try:
         state = job_state(job)
@@ -1251,109 +1222,3 @@ def _stopped_record(job: Job, signame: str | None) -> dict:
         return _record(job, "failed", error=str(exc))
     except (OSError, ValueError, KeyError) as exc:
         return _record(job, "failed", error=_one_line(exc))
-
-
-# --------------------------------------------------------------------------------------------
-# Command line
-# --------------------------------------------------------------------------------------------
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    from hjbcheck.sweep import EXECUTORS
-
-    p.formatter_class = argparse.RawDescriptionHelpFormatter
-    p.epilog = (
-        "writes: DIR/runs/<variant>/seed-<seed>/run.pt and run-audit/ per run, and\n"
-        "  DIR/results.csv, results.json, results.md (rewritten after every run).\n"
-        "resumes: run it again with the same DIR; finished runs are skipped, interrupted\n"
-        "  ones resumed from their last checkpoint.\n"
-        "Ctrl-C (SIGINT) or SIGTERM: no run starts after it, the trainings in progress\n"
-        "  checkpoint their step and end (interrupted runs), the results are written and\n"
-        "  the command exits (130, 143); run it again to resume.\n"
-        "exit status: 0 every run ok, 1 some runs failed (see results.md), 2 bad input,\n"
-        "  130 or 143 interrupted."
-    )
-    p.add_argument("study", help="the study file (TOML; see studies/)")
-    p.add_argument("--out", required=True, help="study directory (created; reused to resume)")
-    p.add_argument("--executor", choices=EXECUTORS, default="local",
-                   help="local processes (default) or Dask distributed (the dist extra)")
-    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
-                   help="with --executor dask: join the cluster at tcp://HOST:PORT instead of "
-                        "starting a local one")
-    p.add_argument("--workers", type=int, default=None,
-                   help="worker processes, one thread each (default: one per core)")
-    p.add_argument("--budget", choices=BUDGETS, default="laptop",
-                   help="the study's steps (laptop, default) or paper_steps (paper)")
-    p.add_argument("--steps", type=int, default=None,
-                   help="environment steps per run, replacing the budget's")
-    p.add_argument("--seeds", nargs="+", default=None, metavar="SEED",
-                   help="seeds replacing the study's (integers or ranges A-B)")
-    p.add_argument("--reuse", nargs="+", default=[], metavar="DIR",
-                   help="other study directories: a run not yet started copies their finished "
-                        "run of the same settings, seed and steps (and its audit when that is "
-                        "of this study's audit settings) instead of training")
-    p.add_argument("--list", action="store_true",
-                   help="list the runs and what each needs (new, resume, audit, done); run "
-                        "nothing")
-    p.add_argument("--quiet", action="store_true", help="no progress lines")
-
-
-def _command_line(argv) -> str:
-    """This command as given (running it again resumes the study)."""
-    prog = Path(sys.argv[0])
-    if prog.name == "cli.py" and prog.parent.name == "hjbcheck":  # python -m hjbcheck.cli
-        program = [sys.executable, "-m", "hjbcheck.cli"]
-    else:
-        program = [sys.argv[0] if prog.name == "hjbcheck" else "hjbcheck"]
-    return shlex.join(program + list(argv))
-
-
-def run(args) -> int:
-    from hjbcheck.sweep import check_executor_options, make_executor
-
-    study = load_study(args.study)
-    seeds = parse_seeds(args.seeds) if args.seeds is not None else None
-    jobs = expand(study, args.out, budget=args.budget, steps=args.steps, seeds=seeds)
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise UserError(f"--out {out} is a file; give a directory")
-    if args.list:
-        for job in jobs:
-            try:
-                state = job_state(job)
-            except UserError as exc:
-                state = f"refused: {exc}"
-            print(f"{job.variant}\tseed {job.seed}\t{job.algo}\t{job.steps} steps\t{state}")
-        return 0
-    # The directory's lock before the executor: a second study refuses before it starts a
-    # cluster (seconds for Dask) or connects to one.
-    reuse = [Path(d) for d in args.reuse]
-    for d in reuse:
-        if not (d / "runs").is_dir():
-            raise UserError(f"--reuse {d}: not a study directory (no {d / 'runs'}); give the "
-                            "--out of another study")
-    check_executor_options(args.executor, workers=args.workers, scheduler=args.scheduler)
-    signum: int | None = None
-    with _exclusive(out):
-        executor = make_executor(args.executor, workers=args.workers, scheduler=args.scheduler)
-        try:
-            records = _run_study(study, out, executor, jobs, args.budget, not args.quiet,
-                                 reuse)
-        except StudyInterrupted as stopped:
-            records, signum = stopped.records, stopped.signum
-        finally:
-            executor.close()
-    if signum is not None:
-        count = {s: sum(r["status"] == s for r in records)
-                 for s in ("ok", "failed", "interrupted", "pending")}
-        sys.stderr.write(
-            f"hjbcheck study: {signal.Signals(signum).name}: stopped, {count['interrupted']} "
-            f"runs interrupted (they resume from their checkpoints), {count['pending']} not "
-            f"started, {count['ok']} ok, {count['failed']} failed (see {out / 'results.md'}); "
-            f"resume with: {_command_line(getattr(args, '_argv', sys.argv[1:]))}\n")
-        return 128 + signum
-    failed = [r for r in records if r["status"] == "failed"]
-    print(f"wrote {out / 'results.md'}, results.csv and results.json: {len(records)} runs, "
-          f"{len(records) - len(failed)} ok, {len(failed)} failed")
-    return 1 if failed else 0
-

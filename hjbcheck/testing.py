@@ -27,12 +27,13 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from analytic import lqr
-from hjbcheck import groundtruth, vip
+from hjbcheck import groundtruth
+from hjbcheck.algorithms import vip
+from hjbcheck.algorithms.networks import TrueModel
 from hjbcheck.audit import contraction, residual_map
 from hjbcheck.audit.callables import BatchFunction
-from hjbcheck.errors import UserError
 from hjbcheck.groundtruth import GroundTruth
-from hjbcheck.models import TrueModel
+from hjbcheck.support.errors import UserError
 from hjbcheck.tasks import LinearQuadraticTask, Oscillator, Problem, make
 
 __all__ = [
@@ -430,7 +431,7 @@ _ONE_STEP_MAPS = ("exact", "euler")
 def _one_step_jacobian(task: Problem, x, u, dt, model=None, device="cpu", one_step="exact"):
     """J = dx'/dx under the action u held over dt: (M, n, n).
 
-    one_step "exact": the task's true zero-order-hold map (hjbcheck.models.TrueModel: exp(A dt)
+    one_step "exact": the task's true zero-order-hold map (hjbcheck.algorithms.networks.TrueModel: exp(A dt)
     for linear-quadratic tasks, RK4 otherwise) or a learned one-step model, by autograd;
     "euler": I + dt f_x(x, u), the first-order map of the paper's contraction proof.
     """
@@ -464,7 +465,7 @@ def contraction_modulus(task: Problem, dt, states, actions=None, model=None, dev
     states : array (M, n)
     actions : array (M, m), optional
         The held actions; default u = 0 (the Jacobian of a linear task does not depend on u).
-    model : hjbcheck.models.DynamicsModel or callable, optional
+    model : hjbcheck.algorithms.networks.DynamicsModel or callable, optional
         A learned one-step model: an object with next_state(x, u, dt), or a function
         (x, u, dt) -> x' on tensors; default the task's true map.
     device : str
@@ -484,7 +485,7 @@ def contraction_modulus(task: Problem, dt, states, actions=None, model=None, dev
 def _true_vgi_target(critic, task: Problem, x, u, dt, device) -> np.ndarray:
     """g = grad_x r(x, u) dt + e^{-rho dt} J' grad V(x') (paper eq. vgi_eq), true model: (M, n).
 
-    hjbcheck.vip.vgi_target with the task's exact one-step map and reward (TrueModel); the
+    hjbcheck.algorithms.vip.vgi_target with the task's exact one-step map and reward (TrueModel); the
     critic must be a torch function, since VIP differentiates V(x') by autograd.
     """
     fn = BatchFunction(critic, "critic", (x[:1],), device)
@@ -645,7 +646,7 @@ def assert_model_derivatives_close(task: Problem, states, dt, dynamics=None, rew
     against the true map's; the identity part is exact in any x' = x + dt h model) and
     ||grad_x r_model - grad_x r|| <= rtol ||grad_x r||, relative L2 over the batch. A model's
     values can fit while its derivatives do not: on the oscillator a ReLU model with a 0.8%
-    rate error had its Jacobian 20% and grad_x r 19% off (hjbcheck/vip.py).
+    rate error had its Jacobian 20% and grad_x r 19% off (hjbcheck/algorithms/vip.py).
 
     Parameters
     ----------
@@ -710,7 +711,7 @@ def assert_vgi_fixed_point(task: Problem, critic, states, dt, actions=None, rtol
         The held actions; default, for linear-quadratic tasks, the Hamiltonian maximiser under
         the critic's gradient (u* = -Kx for the exact value).
 
-    The target is hjbcheck.vip.vgi_target with the task's exact model, so the critic must be a
+    The target is hjbcheck.algorithms.vip.vgi_target with the task's exact model, so the critic must be a
     torch function (a numpy critic is refused with UserError).
     rtol : float
     device : str

@@ -1,6 +1,6 @@
 """What the paper's figure scripts share: loading the runs their options name, main().
 
-The figures are hjbcheck.paper_figures' (the per-run figures of `hjbcheck figures`); each
+The figures are hjbcheck.figures.run' (the per-run figures of `hjbcheck figures`); each
 script names its runs by method (--vip, --novgi, --maddpg) and checks that every file is a run
 of that method, of one task. Figures are written atomically as PNG (the --out path) and PDF
 beside it.
@@ -13,11 +13,13 @@ import sys
 from pathlib import Path
 
 from analytic.problem import ProblemError
-from hjbcheck import figure_inputs, figures, paper_figures
 from hjbcheck.audit.sections import read_audit
-from hjbcheck.errors import UserError
-from hjbcheck.io import check_writable, write_bytes
-from hjbcheck.run import load_run
+from hjbcheck.figures import inputs as figure_inputs
+from hjbcheck.figures import plot
+from hjbcheck.figures import run as run_figures
+from hjbcheck.support.errors import UserError
+from hjbcheck.support.files import check_writable, write_bytes
+from hjbcheck.training.runfile import load_run
 
 
 def load_runs(paths: dict, device="cpu") -> dict:
@@ -25,7 +27,7 @@ def load_runs(paths: dict, device="cpu") -> dict:
     runs = {label: load_run(path, device) for label, path in paths.items()}
     for label, run in runs.items():
         figure_inputs.check_label(label, run.algo_name, paths[label])
-    paper_figures.check_same_task({label: run.task.params() for label, run in runs.items()},
+    run_figures.check_same_task({label: run.task.params() for label, run in runs.items()},
                                   paths)
     return runs
 
@@ -33,7 +35,7 @@ def load_runs(paths: dict, device="cpu") -> dict:
 def load_audits(paths: dict) -> dict:
     """{label: Audit} read from {label: audit.json path}, of one task."""
     audits = {label: read_audit(path) for label, path in paths.items()}
-    paper_figures.audits_of_one_task(audits, paths)
+    run_figures.audits_of_one_task(audits, paths)
     return audits
 
 
@@ -46,13 +48,13 @@ def check_audit_labels(audits: dict, paths: dict) -> None:
 
 def colours(runs: dict) -> dict:
     """The figures' colour per label ({label: Run or Audit}), by the runs' algorithms."""
-    return figures.method_colours({label: figure_inputs.claimed_algorithm(label)
+    return plot.method_colours({label: figure_inputs.claimed_algorithm(label)
                                    for label in runs})
 
 
 def save(fig, out) -> None:
     """The figure as PNG at `out` and as PDF beside it, each atomically."""
-    data = figures.render(fig)
+    data = plot.render(fig)
     write_bytes(out, data["png"])
     write_bytes(Path(out).with_suffix(".pdf"), data["pdf"])
     print(f"wrote {out} and {Path(out).with_suffix('.pdf')}")

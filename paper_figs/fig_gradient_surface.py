@@ -10,7 +10,7 @@ optimal control held over each decision interval, dt drawn from the task's dt ra
 ground truth (input bound inactive along its optimal trajectory); `auto` takes u* and grad V*
 from trajectory optimisation where the bound is active. The titles give each critic's largest
 absolute error against the ground truth (the paper reports < 0.02 with VGI and frequently
-> 0.08 without). The drawing is hjbcheck.paper_figures' (as in `hjbcheck figures`).
+> 0.08 without). The drawing is hjbcheck.figures.run' (as in `hjbcheck figures`).
 
     python paper_figs/fig_gradient_surface.py --vip runs/vip.pt --novgi runs/novgi.pt \\
         --out figs/gradient_surface.png
@@ -23,18 +23,18 @@ import sys
 
 from _common import colours, load_runs, parse_args, run_main, save
 
-from hjbcheck import paper_figures
+from hjbcheck.figures import run as run_figures
 
 
 def build(paths: dict, seed: int = 0, steps: int | None = None, ground_truth="lqr",
           device="cpu"):
     """The trajectory, the ground truth and the critics' gradients on it; return the figure."""
     runs = load_runs(paths, device)
-    data = paper_figures.surface_data(runs, seed, steps, ground_truth)
+    data = run_figures.surface_data(runs, seed, steps, ground_truth)
     for label, err in data.max_abs_error.items():
         print(f"{label}: max |grad V - grad V*| = {err:.4g} over {len(data.states)} steps x "
               f"{data.truth.shape[1]} components")
-    return paper_figures.gradient_surface_figure(data, colours(runs))
+    return run_figures.gradient_surface_figure(data, colours(runs))
 
 
 def main(argv=None) -> int:

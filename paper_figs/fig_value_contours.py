@@ -14,7 +14,7 @@ trajectory (analytic.lqr.bound_validity): with `--ground-truth lqr` (the default
 the ground-truth panels is blank; `--ground-truth auto` fills it by CasADi trajectory
 optimisation (hjbcheck.groundtruth.compute; `--processes` spreads it over workers). The
 relative L2 errors in the titles are over the points with a valid ground truth. The drawing is
-hjbcheck.paper_figures' (`hjbcheck figures` draws it too, with the difference panels).
+hjbcheck.figures.run' (`hjbcheck figures` draws it too, with the difference panels).
 
     python paper_figs/fig_value_contours.py --vip runs/vip.pt --novgi runs/novgi.pt \\
         --out figs/value_contours.png
@@ -27,18 +27,18 @@ import sys
 
 from _common import colours, load_runs, parse_args, run_main, save
 
-from hjbcheck import paper_figures
+from hjbcheck.figures import run as run_figures
 
 
 def build(paths: dict, resolution: int, dims=None, ground_truth="lqr", processes=1,
           device="cpu"):
     """Evaluate the ground truth and the runs' critics on the slice; return the figure."""
     runs = load_runs(paths, device)
-    data = paper_figures.contour_data(runs, resolution, dims, ground_truth, processes)
+    data = run_figures.contour_data(runs, resolution, dims, ground_truth, processes)
     for label, e in data.errors.items():
         print(f"{label}: V rel. L2 error {e['value_rel_l2']:.3g}, grad rel. L2 error "
               f"{e['gradient_rel_l2']:.3g} over {data.valid_count} valid slice states")
-    return paper_figures.value_contours_figure(data, colours(runs))
+    return run_figures.value_contours_figure(data, colours(runs))
 
 
 def main(argv=None) -> int:

@@ -1,7 +1,7 @@
-"""Every registered algorithm through the algorithm protocol (hjbcheck.algorithm.Algorithm).
+"""Every registered algorithm through the algorithm protocol (hjbcheck.algorithms.protocol.Algorithm).
 
-Each algorithm of hjbcheck.run.ALGORITHMS is trained for a few steps on the oscillator with
-tiny networks through hjbcheck.train.train, then checked for the protocol's shapes and laws. A
+Each algorithm of hjbcheck.algorithms.registry.ALGORITHMS is trained for a few steps on the oscillator with
+tiny networks through hjbcheck.training.loop.train, then checked for the protocol's shapes and laws. A
 new registry entry is tested as soon as it is registered.
 """
 
@@ -15,10 +15,10 @@ import pytest
 import torch
 
 from hjbcheck import tasks
-from hjbcheck.algorithm import BATCH_KEYS, Algorithm, Requirements, check_requirements
-from hjbcheck.config import RunConfig, TrainConfig
-from hjbcheck.run import ALGORITHMS
-from hjbcheck.train import train
+from hjbcheck.algorithms.protocol import BATCH_KEYS, Algorithm, Requirements, check_requirements
+from hjbcheck.algorithms.registry import ALGORITHMS
+from hjbcheck.support.config import RunConfig, TrainConfig
+from hjbcheck.training.loop import train
 
 torch.set_num_threads(1)
 

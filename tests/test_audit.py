@@ -11,12 +11,12 @@ from hypothesis import strategies as st
 
 import hjbcheck
 from analytic import lqr
+from hjbcheck.algorithms.networks import TrueModel
 from hjbcheck.audit import cache as audit_cache
 from hjbcheck.audit import contraction, metrics
 from hjbcheck.audit.callables import BatchFunction
 from hjbcheck.audit.result import FIGURES, SCHEMA
-from hjbcheck.errors import UserError
-from hjbcheck.models import TrueModel
+from hjbcheck.support.errors import UserError
 from hjbcheck.tasks import make
 
 torch.set_num_threads(1)

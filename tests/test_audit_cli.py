@@ -9,11 +9,12 @@ import pytest
 import torch
 
 from hjbcheck import cli, tasks
+from hjbcheck.algorithms.registry import ALGORITHMS
+from hjbcheck.algorithms.vip import VIPConfig
 from hjbcheck.audit.result import FIGURES
 from hjbcheck.audit.sections import read_audit
-from hjbcheck.config import RunConfig, TrainConfig
-from hjbcheck.run import ALGORITHMS, save_run
-from hjbcheck.vip import VIPConfig
+from hjbcheck.support.config import RunConfig, TrainConfig
+from hjbcheck.training.runfile import save_run
 
 torch.set_num_threads(1)
 

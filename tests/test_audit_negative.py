@@ -1,6 +1,6 @@
 """The audit catches the known defects of published implementations when they are planted.
 
-Critics are trained with VIP's own critic loss (hjbcheck.vip: residual, anchor and VGI) on
+Critics are trained with VIP's own critic loss (hjbcheck.algorithms.vip: residual, anchor and VGI) on
 transitions of the optimal policy of the oscillator, with the task's exact models (oracle), so
 that the only difference between the runs is the planted defect:
 
@@ -26,9 +26,9 @@ import torch
 
 import hjbcheck
 from analytic import lqr
-from hjbcheck.models import TrueModel
+from hjbcheck.algorithms.networks import TrueModel
+from hjbcheck.algorithms.vip import VIP, DefectsConfig, VIPConfig, critic_loss
 from hjbcheck.tasks import Simulator, make
-from hjbcheck.vip import VIP, DefectsConfig, VIPConfig, critic_loss
 
 torch.set_num_threads(1)
 

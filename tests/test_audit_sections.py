@@ -15,6 +15,7 @@ import torch
 
 import hjbcheck
 from analytic import lqr
+from hjbcheck.algorithms.networks import TrueModel
 from hjbcheck.audit import report
 from hjbcheck.audit.contraction import log_norm_meaning
 from hjbcheck.audit.sections import (
@@ -29,8 +30,7 @@ from hjbcheck.audit.sections import (
     read_audit,
 )
 from hjbcheck.audit.verdict import CHECKS, evaluate
-from hjbcheck.errors import UserError
-from hjbcheck.models import TrueModel
+from hjbcheck.support.errors import UserError
 from hjbcheck.tasks import make
 
 FIXTURES = Path(__file__).parent / "fixtures"

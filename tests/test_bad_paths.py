@@ -68,13 +68,13 @@ def no_work(monkeypatch):
     def fail(*args, **kwargs):
         raise AssertionError("the command started its work before checking --out")
 
-    import hjbcheck.audit.command
+    import hjbcheck.commands.audit
     import hjbcheck.groundtruth
-    import hjbcheck.train
+    import hjbcheck.training.loop
 
-    monkeypatch.setattr(hjbcheck.train, "train", fail)
+    monkeypatch.setattr(hjbcheck.training.loop, "train", fail)
     monkeypatch.setattr(hjbcheck.groundtruth, "compute", fail)
-    monkeypatch.setattr(hjbcheck.audit.command, "audit_critic", fail)
+    monkeypatch.setattr(hjbcheck.commands.audit, "audit_critic", fail)
 
 
 @pytest.mark.parametrize("name", list(COMMANDS))

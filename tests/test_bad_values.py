@@ -17,9 +17,9 @@ from pathlib import Path
 import pytest
 
 from hjbcheck import cli, tasks
-from hjbcheck.config import RunConfig, TrainConfig
-from hjbcheck.run import get_algorithm
-from hjbcheck.train import train
+from hjbcheck.algorithms.registry import get_algorithm
+from hjbcheck.support.config import RunConfig, TrainConfig
+from hjbcheck.training.loop import train
 
 TRAIN = ["train", "oscillator", "--algo", "vip", "--steps", "3", "--out", "new/run.pt",
          "--quiet"]
@@ -217,7 +217,7 @@ class Serial:
 def env_run_file(tmp_path_factory) -> bytes:
     """A tiny mpe-spread run (4 steps): what the environment audit cases audit."""
     pytest.importorskip("mpe2")
-    from hjbcheck.vip import VIPConfig
+    from hjbcheck.algorithms.vip import VIPConfig
 
     out = tmp_path_factory.mktemp("env") / "env.pt"
     config = RunConfig(train=TrainConfig(n_envs=2, log_every=2, checkpoint_every=4,

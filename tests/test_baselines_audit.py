@@ -11,9 +11,10 @@ import pytest
 import torch
 
 from hjbcheck import cli, tasks
-from hjbcheck.config import RunConfig, TrainConfig
-from hjbcheck.run import ALGORITHMS, load_run
-from hjbcheck.train import train
+from hjbcheck.algorithms.registry import ALGORITHMS
+from hjbcheck.support.config import RunConfig, TrainConfig
+from hjbcheck.training.loop import train
+from hjbcheck.training.runfile import load_run
 
 torch.set_num_threads(1)
 

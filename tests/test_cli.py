@@ -14,9 +14,13 @@ import torch
 from threadpoolctl import threadpool_info
 
 import hjbcheck
-from hjbcheck import cli, groundtruth, provenance, task_options, tasks, threads, train
-from hjbcheck.errors import UserError
-from hjbcheck.run import load_run
+from hjbcheck import cli, groundtruth, tasks
+from hjbcheck.support import provenance, threads
+from hjbcheck.support.errors import UserError
+from hjbcheck.support.progress import StepProgress
+from hjbcheck.tasks import options as task_options
+from hjbcheck.training import loop as train
+from hjbcheck.training.runfile import load_run
 
 ROOT = Path(__file__).resolve().parents[1]
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -206,7 +210,7 @@ def test_progress_line_fits_the_terminal_with_elapsed_time_and_eta(monkeypatch):
     monkeypatch.setattr(train.time, "monotonic", clock)
     monkeypatch.setattr(train.shutil, "get_terminal_size", lambda: os.terminal_size((100, 20)))
     stream = _Terminal()
-    bar = train._Progress("train vip oscillator", 1000, 5000, True, stream=stream)
+    bar = StepProgress("train vip oscillator", 1000, 5000, True, stream=stream)
     clock.now += 80.0  # 1000 steps of this session in 80 s: 3000 more take 240 s
     bar.show(2000, INFO)
     line = stream.getvalue()
@@ -220,7 +224,7 @@ def test_progress_line_fits_the_terminal_with_elapsed_time_and_eta(monkeypatch):
 def test_progress_without_a_terminal_is_one_line_per_log_row(monkeypatch):
     monkeypatch.setattr(train.time, "monotonic", _Clock())
     stream = io.StringIO()
-    bar = train._Progress("train vip oscillator", 0, 200, True, stream=stream)
+    bar = StepProgress("train vip oscillator", 0, 200, True, stream=stream)
     for step in range(1, 201):
         bar.show(step, INFO, log_row=step % 100 == 0)
     bar.close()

@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 from hjbcheck.audit import cache
-from hjbcheck.run import load_run
+from hjbcheck.training.runfile import load_run
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {"PATH": "/usr/bin:/bin", "PYTHONPATH": str(ROOT), "OPENBLAS_NUM_THREADS": "1",

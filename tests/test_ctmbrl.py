@@ -1,4 +1,4 @@
-"""CT-MBRL (hjbcheck.baselines.ctmbrl): the ODE solver, the imagined return as the integral
+"""CT-MBRL (hjbcheck.algorithms.baselines.ctmbrl): the ODE solver, the imagined return as the integral
 Bellman target of the exact value, and the ensemble's per-trajectory members."""
 
 import numpy as np
@@ -8,8 +8,8 @@ import torch
 
 from analytic import lqr
 from hjbcheck import tasks
-from hjbcheck.baselines.ctmbrl import CTMBRL, CTMBRLConfig, imagine, rk4
-from hjbcheck.models import TrueModel
+from hjbcheck.algorithms.baselines.ctmbrl import CTMBRL, CTMBRLConfig, imagine, rk4
+from hjbcheck.algorithms.networks import TrueModel
 
 torch.set_num_threads(1)
 

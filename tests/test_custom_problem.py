@@ -15,7 +15,7 @@ from analytic import lqr
 from analytic.problem import LinearQuadraticProblem, Problem
 from hjbcheck import groundtruth
 from hjbcheck.cli import main
-from hjbcheck.errors import UserError
+from hjbcheck.support.errors import UserError
 
 README = Path(__file__).resolve().parent.parent / "README.md"
 SMALL = {"states": 16, "slice_resolution": 3, "dt_grid": (0.05,)}

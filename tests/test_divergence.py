@@ -11,10 +11,11 @@ import pytest
 import torch
 
 from hjbcheck import cli, tasks
-from hjbcheck.config import RunConfig, TrainConfig
-from hjbcheck.run import get_algorithm, load_run, read_run_file
-from hjbcheck.train import EXIT_DIVERGED, TrainingDiverged, _non_finite_tensor, train
-from hjbcheck.vip import VIP
+from hjbcheck.algorithms.registry import get_algorithm
+from hjbcheck.algorithms.vip import VIP
+from hjbcheck.support.config import RunConfig, TrainConfig
+from hjbcheck.training.loop import EXIT_DIVERGED, TrainingDiverged, _non_finite_tensor, train
+from hjbcheck.training.runfile import load_run, read_run_file
 
 # Tiny networks; one minibatch after 2 steps (n_envs 8), so the first update is at step 2.
 SETS = {"algo.batch_size": 16, "algo.replay_size": 200, "algo.critic_hidden": "[8]",

@@ -1,4 +1,4 @@
-"""DPI and IPI (hjbcheck.baselines.dpi, .ipi): their defining properties.
+"""DPI and IPI (hjbcheck.algorithms.baselines.dpi, .ipi): their defining properties.
 
 Quadratic features on linear-quadratic tasks: each step is Kleinman's closed form, and from a
 stabilising gain both converge to the CARE solution of the shifted pair (A - rho/2 I, B), IPI
@@ -17,14 +17,14 @@ import torch
 from analytic import lqr
 from analytic.problem import LinearQuadraticProblem
 from hjbcheck import tasks
-from hjbcheck.baselines.dpi import DPI, DPIConfig, dpi_lq
-from hjbcheck.baselines.ipi import IPI, IPIConfig, closed_loop_segments, ipi_lq
-from hjbcheck.baselines.policy_iteration import kleinman_step
-from hjbcheck.baselines.rollouts import rollout_successors, segments
-from hjbcheck.config import RunConfig, TrainConfig
-from hjbcheck.errors import UserError
-from hjbcheck.run import load_run
-from hjbcheck.train import train
+from hjbcheck.algorithms.baselines.dpi import DPI, DPIConfig, dpi_lq
+from hjbcheck.algorithms.baselines.ipi import IPI, IPIConfig, closed_loop_segments, ipi_lq
+from hjbcheck.algorithms.baselines.policy_iteration import kleinman_step
+from hjbcheck.algorithms.baselines.rollouts import rollout_successors, segments
+from hjbcheck.support.config import RunConfig, TrainConfig
+from hjbcheck.support.errors import UserError
+from hjbcheck.training.loop import train
+from hjbcheck.training.runfile import load_run
 
 torch.set_num_threads(1)
 

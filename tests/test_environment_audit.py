@@ -12,6 +12,7 @@ import torch
 
 from analytic import lqr
 from analytic.closed_form import CoupledDuffing
+from hjbcheck.algorithms.networks import TrueModel
 from hjbcheck.audit import contraction as vgi
 from hjbcheck.audit import dt_sweep
 from hjbcheck.audit.environment_audit import (
@@ -28,8 +29,7 @@ from hjbcheck.audit.environment_fd import (
     simulator_drift,
     simulator_jacobian,
 )
-from hjbcheck.errors import UserError
-from hjbcheck.models import TrueModel
+from hjbcheck.support.errors import UserError
 from hjbcheck.tasks import AsEnvironment, Oscillator
 
 GROUPS = {"positions": [0, 2], "velocities": [1, 3]}
@@ -263,9 +263,9 @@ def test_a_mujoco_task_steps_in_whole_frames():
 
 def _tiny_environment_run(tmp_path):
     from hjbcheck import tasks
-    from hjbcheck.config import RunConfig, TrainConfig
-    from hjbcheck.run import ALGORITHMS
-    from hjbcheck.train import train
+    from hjbcheck.algorithms.registry import ALGORITHMS
+    from hjbcheck.support.config import RunConfig, TrainConfig
+    from hjbcheck.training.loop import train
 
     small = {"critic_hidden": (8, 8), "actor_hidden": (8,), "batch_size": 16,
              "replay_size": 200, "model_hidden": (8,), "actor_delay_steps": 0}
@@ -310,9 +310,9 @@ def test_hjbcheck_audit_writes_the_sections_figures_and_one_line_errors(tmp_path
 
 def test_the_environment_knobs_are_refused_for_an_analytic_run(tmp_path, capsys):
     from hjbcheck import cli, tasks
-    from hjbcheck.config import RunConfig, TrainConfig
-    from hjbcheck.run import ALGORITHMS
-    from hjbcheck.train import train
+    from hjbcheck.algorithms.registry import ALGORITHMS
+    from hjbcheck.support.config import RunConfig, TrainConfig
+    from hjbcheck.training.loop import train
 
     config = RunConfig(train=TrainConfig(n_envs=2, log_every=5, checkpoint_every=7,
                                          probe_states=8),
@@ -331,9 +331,9 @@ def test_the_environment_knobs_are_refused_for_an_analytic_run(tmp_path, capsys)
 def test_audit_environment_of_a_trained_mpe_run(tmp_path):
     pytest.importorskip("mpe2")
     from hjbcheck import tasks
-    from hjbcheck.config import RunConfig, TrainConfig
-    from hjbcheck.train import train
-    from hjbcheck.vip import VIPConfig
+    from hjbcheck.algorithms.vip import VIPConfig
+    from hjbcheck.support.config import RunConfig, TrainConfig
+    from hjbcheck.training.loop import train
 
     config = RunConfig(train=TrainConfig(n_envs=2, log_every=5, checkpoint_every=10),
                        algo=VIPConfig(critic_hidden=(8,), model_hidden=(8,), actor_hidden=(8,),

@@ -1,4 +1,4 @@
-"""hjbcheck.exploration: the one schedule that every algorithm's acting uses."""
+"""hjbcheck.algorithms.exploration: the one schedule that every algorithm's acting uses."""
 
 import itertools
 import math
@@ -7,10 +7,10 @@ import pytest
 import torch
 
 from hjbcheck import tasks
-from hjbcheck.baselines.maddpg import MADDPG, MADDPGConfig
-from hjbcheck.errors import UserError
-from hjbcheck.exploration import exploration_std
-from hjbcheck.vip import VIP, VIPConfig
+from hjbcheck.algorithms.baselines.maddpg import MADDPG, MADDPGConfig
+from hjbcheck.algorithms.exploration import exploration_std
+from hjbcheck.algorithms.vip import VIP, VIPConfig
+from hjbcheck.support.errors import UserError
 
 torch.set_num_threads(1)
 

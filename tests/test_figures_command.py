@@ -14,13 +14,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hjbcheck import cli, figure_inputs, figures, paper_figures, study_figures
+from hjbcheck import cli
 from hjbcheck import study as hstudy
-from hjbcheck.config import RunConfig, TrainConfig
-from hjbcheck.errors import UserError
-from hjbcheck.run import get_algorithm, load_run
+from hjbcheck.algorithms.registry import get_algorithm
+from hjbcheck.figures import inputs as figure_inputs
+from hjbcheck.figures import plot
+from hjbcheck.figures import run as run_figures
+from hjbcheck.figures import study as study_figures
+from hjbcheck.support.config import RunConfig, TrainConfig
+from hjbcheck.support.errors import UserError
 from hjbcheck.tasks import make
-from hjbcheck.train import train
+from hjbcheck.training.loop import train
+from hjbcheck.training.runfile import load_run
 
 PNG = b"\x89PNG\r\n\x1a\n"
 TASK = {"episode_steps": 10}
@@ -113,7 +118,7 @@ def assert_written(out: Path, name: str) -> None:
 
 
 def listing(out: Path) -> dict:
-    doc = json.loads((out / "figures.json").read_text())
+    doc = json.loads((out / "plot.json").read_text())
     assert doc["schema"] == "hjbcheck.figures/1"
     return {f["name"]: f for f in doc["figures"]} | {"_skipped": doc["skipped"]}
 
@@ -132,13 +137,13 @@ def test_every_run_figure_from_run_files(runs, tmp_path, capsys):
     assert all(f"wrote {name}.{{png,pdf}}" in printed for name in names)
     # The slice's errors are the critics' against LQR over the valid states, as drawn.
     task = make("oscillator", **TASK)
-    _, X = paper_figures.slice_states(task, (0, 2), 7)
-    value, grad, _, valid = paper_figures.truth_at(task, X, "lqr")
+    _, X = run_figures.slice_states(task, (0, 2), 7)
+    value, grad, _, valid = run_figures.truth_at(task, X, "lqr")
     assert 0 < valid.sum() < len(X)  # the bound is active in corners: blank there
     contours = listed["value_contours"]
     assert contours["inputs"] == [str(runs["vip"]), str(runs["vip-novgi"])]
     for algo, path in runs.items():
-        v, g = paper_figures.critic_on(load_run(path), X)
+        v, g = run_figures.critic_on(load_run(path), X)
         errors = contours["numbers"]["errors"][algo]
         want = np.linalg.norm(v[valid] - value[valid]) / np.linalg.norm(value[valid])
         assert errors["value_rel_l2"] == pytest.approx(want, rel=1e-9)
@@ -155,16 +160,16 @@ def test_every_run_figure_from_run_files(runs, tmp_path, capsys):
 
 def test_the_panels_share_colour_limits_and_the_methods_their_colours(runs):
     loaded = {"vip": load_run(runs["vip"]), "vip-novgi": load_run(runs["vip-novgi"])}
-    data = paper_figures.contour_data(loaded, 7, ground_truth="lqr")
-    colours = figures.method_colours({k: k for k in loaded})
-    fig = paper_figures.value_contours_figure(data, colours)
+    data = run_figures.contour_data(loaded, 7, ground_truth="lqr")
+    colours = plot.method_colours({k: k for k in loaded})
+    fig = run_figures.value_contours_figure(data, colours)
     axes = [ax for ax in fig.axes if ax.get_label() != "<colorbar>"]
     for row in (axes[:3], axes[3:]):
         levels = [ax.collections[0].levels for ax in row]
         assert all(np.array_equal(levels[0], lv) for lv in levels)  # one scale per row
-    assert [ax.title.get_color() for ax in axes[1:3]] == [figures.ALGORITHM_COLOURS["vip"],
-                                                          figures.ALGORITHM_COLOURS["vip-novgi"]]
-    fig = paper_figures.difference_figure(data, colours)
+    assert [ax.title.get_color() for ax in axes[1:3]] == [plot.ALGORITHM_COLOURS["vip"],
+                                                          plot.ALGORITHM_COLOURS["vip-novgi"]]
+    fig = run_figures.difference_figure(data, colours)
     meshes = [ax.collections[0] for ax in fig.axes if ax.get_label() != "<colorbar>"]
     assert meshes[0].norm.vmax == meshes[1].norm.vmax  # V - V*, both runs
     assert meshes[2].norm.vmax == meshes[3].norm.vmax  # |grad V - grad V*|
@@ -279,13 +284,13 @@ def test_study_dt_sweep_is_the_mean_of_the_audits(study_dir):
 
     data = study_figures.study_data(figure_inputs.read(str(study_dir)))
     fig = study_figures.dt_sweep_figure(
-        data, figures.method_colours({"vip": "vip", "novgi": "vip-novgi"}))
+        data, plot.method_colours({"vip": "vip", "novgi": "vip-novgi"}))
     line = next(ln for ln in fig.axes[0].get_lines() if ln.get_label().startswith("vip"))
     returns = [json.loads((study_dir / "runs" / "vip" / f"seed-{s}" / "run-audit" /
                            "audit.json").read_text())["dt_sweep"]["policies"][AUDITED]
                ["mean_return"] for s in (1, 2)]
     np.testing.assert_allclose(line.get_ydata(), np.mean(returns, axis=0), rtol=1e-12)
-    assert line.get_color() == figures.ALGORITHM_COLOURS["vip"]
+    assert line.get_color() == plot.ALGORITHM_COLOURS["vip"]
     # the optimal law's own gap under the same hold, which every policy's gap includes
     law = next(ln for ln in fig.axes[1].get_lines() if ln.get_label().startswith("LQR law"))
     audit = json.loads((study_dir / "runs" / "vip" / "seed-1" / "run-audit" /
@@ -398,30 +403,30 @@ def test_labels_name_algorithms_as_words():
 
 
 def test_one_colour_per_method_in_every_figure():
-    first = figures.method_colours({"vip": "vip", "novgi": "vip-novgi", "maddpg": "maddpg"})
-    assert first == {"vip": figures.ALGORITHM_COLOURS["vip"],
-                     "novgi": figures.ALGORITHM_COLOURS["vip-novgi"],
-                     "maddpg": figures.ALGORITHM_COLOURS["maddpg"]}
+    first = plot.method_colours({"vip": "vip", "novgi": "vip-novgi", "maddpg": "maddpg"})
+    assert first == {"vip": plot.ALGORITHM_COLOURS["vip"],
+                     "novgi": plot.ALGORITHM_COLOURS["vip-novgi"],
+                     "maddpg": plot.ALGORITHM_COLOURS["maddpg"]}
     # variants of one algorithm: distinct colours, none an algorithm's, the same every time
     variants = {"tanh": "vip", "relu": "vip", "tanh_everywhere": "vip", "dpi": "dpi"}
-    colours = figures.method_colours(variants)
-    assert len(set(colours.values())) == 4 and colours["dpi"] == figures.ALGORITHM_COLOURS["dpi"]
+    colours = plot.method_colours(variants)
+    assert len(set(colours.values())) == 4 and colours["dpi"] == plot.ALGORITHM_COLOURS["dpi"]
     assert not {colours[k] for k in ("tanh", "relu", "tanh_everywhere")} & set(
-        figures.ALGORITHM_COLOURS.values())
-    assert figures.method_colours(dict(reversed(variants.items()))) == colours
+        plot.ALGORITHM_COLOURS.values())
+    assert plot.method_colours(dict(reversed(variants.items()))) == colours
     # and none so near another in use that a legend confuses them (osc_loss_terms: two
     # vip-novgi variants beside vip; osc_baselines: every registered algorithm)
     for labels in ({"residual": "vip-novgi", "residual-anchor": "vip-novgi",
                     "residual-anchor-vgi": "vip"},
-                   {a: a for a in figures.ALGORITHM_COLOURS},
+                   {a: a for a in plot.ALGORITHM_COLOURS},
                    {f"v{k}": "vip" for k in range(6)}):
-        used = list(figures.method_colours(labels).values())
-        assert min(figures._rgb_distance(a, b) for i, a in enumerate(used)
-                   for b in used[i + 1:]) >= figures._DISTINCT, labels
+        used = list(plot.method_colours(labels).values())
+        assert min(plot._rgb_distance(a, b) for i, a in enumerate(used)
+                   for b in used[i + 1:]) >= plot._DISTINCT, labels
 
 
 def test_study_learning_curves_are_the_mean_of_the_runs_curves(study_dir, tmp_path):
-    from hjbcheck.run import read_run_file
+    from hjbcheck.training.runfile import read_run_file
 
     out = tmp_path / "figs"
     assert figures_main(study_dir, "--out", out) == 0
@@ -451,10 +456,10 @@ def test_study_learning_curves_are_the_mean_of_the_runs_curves(study_dir, tmp_pa
         assert curve["training_dt"] is None
     # The figure draws those numbers, each variant in its colour.
     data = study_figures.study_data(figure_inputs.read(str(study_dir)))
-    colours = figures.method_colours({"vip": "vip", "novgi": "vip-novgi"})
+    colours = plot.method_colours({"vip": "vip", "novgi": "vip-novgi"})
     fig = study_figures.learning_curves_figure(data, colours)
     line = next(ln for ln in fig.axes[0].get_lines() if ln.get_label().startswith("vip ("))
-    assert line.get_color() == figures.ALGORITHM_COLOURS["vip"]
+    assert line.get_color() == plot.ALGORITHM_COLOURS["vip"]
     mean = [np.nan if m is None else m for m in shown["numbers"]["curves"]["vip"]["mean"]]
     np.testing.assert_allclose(line.get_ydata(), mean, rtol=1e-12)
     # The run files gone: their run.csv give the same curve (its dt unknown); no curves at all:
@@ -553,7 +558,7 @@ def test_an_environment_study_draws_its_own_metrics(mpe_study, tmp_path):
     assert list(listed["study-mpe_paired"]["numbers"]["paired"]["maddpg"]) == MONTE_CARLO
     # Every panel shows each variant's seed: none is empty.
     data = study_figures.study_data(figure_inputs.read(str(mpe_study)))
-    colours = figures.method_colours({"vip": "vip", "maddpg": "maddpg"})
+    colours = plot.method_colours({"vip": "vip", "maddpg": "maddpg"})
     for fig in (study_figures.metrics_figure(data, colours),
                 study_figures.paired_figure(data, colours)):
         assert len(fig.axes) == len(MONTE_CARLO)

@@ -39,9 +39,9 @@ from test_fuzz_runfile import (
 )
 
 from hjbcheck import cli, tasks
-from hjbcheck.config import RunConfig, TrainConfig
-from hjbcheck.run import get_algorithm
-from hjbcheck.train import train
+from hjbcheck.algorithms.registry import get_algorithm
+from hjbcheck.support.config import RunConfig, TrainConfig
+from hjbcheck.training.loop import train
 
 # The fixtures of tests/test_fuzz_runfile.py: its real run.pt and audit.json, the marker file.
 marker = test_fuzz_runfile.marker
@@ -149,13 +149,13 @@ class Unrendered:
 def check_figures(inputs: list, out: Path, *options: str) -> str:
     """`hjbcheck figures INPUTS --out OUT` in this process: "drawn" (exit 0, figures.json
     written) or the one-line message (exit 2, nothing in OUT); anything else fails the test."""
-    import hjbcheck.figures
+    import hjbcheck.figures.plot
 
     err = io.StringIO()
     render = Unrendered()
     with pytest.MonkeyPatch.context() as mp, hang_guard(), contextlib.redirect_stderr(err), \
             contextlib.redirect_stdout(io.StringIO()):
-        mp.setattr(hjbcheck.figures, "render", render)
+        mp.setattr(hjbcheck.figures.plot, "render", render)
         try:
             status = cli.main(["figures", *map(str, inputs), "--out", str(out), *CHEAP,
                                *options])
@@ -322,7 +322,7 @@ def test_figures_of_a_broken_study_directory_long(study_dir, data, tmp_path_fact
 
 AUDIT = "runs/vip/seed-1/run-audit/audit.json"
 # (file of the study directory, entry, value, refused): each raised a traceback before its fix
-# (hjbcheck/figure_inputs.py, study_figures.py, paper_figures.py), the others are neighbours.
+# (hjbcheck/figures/inputs.py, study_figures.py, paper_figures.py), the others are neighbours.
 STUDY_ENTRIES = [
     ("results.json", ("runs", 0, "seed"), float("inf"), True),  # OverflowError
     ("results.json", ("runs", 0, "seed"), 1e300, True),  # OSError: file name too long

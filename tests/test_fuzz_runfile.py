@@ -29,10 +29,11 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from hjbcheck import cli, tasks
-from hjbcheck.config import RunConfig, TrainConfig
-from hjbcheck.errors import UserError
-from hjbcheck.run import FORMAT, Run, get_algorithm, load_run, read_run_file
-from hjbcheck.train import train
+from hjbcheck.algorithms.registry import get_algorithm
+from hjbcheck.support.config import RunConfig, TrainConfig
+from hjbcheck.support.errors import UserError
+from hjbcheck.training.loop import train
+from hjbcheck.training.runfile import FORMAT, Run, load_run, read_run_file
 
 ROOT = Path(__file__).resolve().parents[1]
 HANG_GUARD_S = 120  # per case; a case that takes this long is a hang
@@ -127,9 +128,9 @@ def check_audit(path: Path, out: Path) -> None:
 
     err = io.StringIO()
     with pytest.MonkeyPatch.context() as mp, hang_guard(), contextlib.redirect_stderr(err):
-        import hjbcheck.audit.command
+        import hjbcheck.commands.audit
 
-        mp.setattr(hjbcheck.audit.command, "audit_critic", reached)
+        mp.setattr(hjbcheck.commands.audit, "audit_critic", reached)
         try:
             status = cli.main(["audit", str(path), "--out", str(out), "--no-cache"])
         except Reached:

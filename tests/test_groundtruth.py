@@ -12,7 +12,7 @@ from analytic import lqr
 from analytic.closed_form import CoupledDuffing
 from hjbcheck import groundtruth
 from hjbcheck.cli import main
-from hjbcheck.errors import UserError
+from hjbcheck.support.errors import UserError
 from hjbcheck.tasks import make
 
 

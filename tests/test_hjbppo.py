@@ -1,4 +1,4 @@
-"""HJBPPO (hjbcheck.baselines.hjbppo): the clipped objective, the PINN residual, GAE chains and
+"""HJBPPO (hjbcheck.algorithms.baselines.hjbppo): the clipped objective, the PINN residual, GAE chains and
 a tiny on-policy run through the trainer."""
 
 import numpy as np
@@ -6,18 +6,18 @@ import pytest
 import torch
 
 from hjbcheck import tasks
-from hjbcheck.baselines.hjbppo import (
+from hjbcheck.algorithms.baselines.hjbppo import (
     HJBPPO,
     HJBPPOConfig,
     generalised_advantages,
     ppo_clip_objective,
 )
-from hjbcheck.baselines.rollouts import rollout_successors
-from hjbcheck.config import RunConfig, TrainConfig
-from hjbcheck.exploration import exploration_std
-from hjbcheck.models import TrueModel
-from hjbcheck.train import train
-from hjbcheck.vip import hjb_residual
+from hjbcheck.algorithms.baselines.rollouts import rollout_successors
+from hjbcheck.algorithms.exploration import exploration_std
+from hjbcheck.algorithms.hjb import hjb_residual
+from hjbcheck.algorithms.networks import TrueModel
+from hjbcheck.support.config import RunConfig, TrainConfig
+from hjbcheck.training.loop import train
 
 torch.set_num_threads(1)
 

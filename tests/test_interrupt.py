@@ -17,9 +17,10 @@ import pytest
 import torch
 
 from hjbcheck import cli, tasks
-from hjbcheck.config import RunConfig, TrainConfig
-from hjbcheck.run import get_algorithm, load_run
-from hjbcheck.train import train
+from hjbcheck.algorithms.registry import get_algorithm
+from hjbcheck.support.config import RunConfig, TrainConfig
+from hjbcheck.training.loop import train
+from hjbcheck.training.runfile import load_run
 
 ROOT = Path(__file__).resolve().parents[1]
 STEPS = 40
@@ -128,7 +129,7 @@ def test_interrupt_checkpoints_the_step_and_resumes_bit_for_bit(interrupted, uni
 
 
 def test_resume_command_drops_force_and_adds_resume_once(monkeypatch):
-    from hjbcheck.train import _resume_command
+    from hjbcheck.commands.train import _resume_command
 
     monkeypatch.setattr(sys, "argv", ["/venv/bin/hjbcheck"])
     assert _resume_command(["train", "x", "--out", "a b/run.pt", "--forc"]) == \

@@ -20,10 +20,11 @@ import numpy as np
 import pytest
 
 from hjbcheck import cli, tasks
-from hjbcheck.config import RunConfig, TrainConfig
-from hjbcheck.errors import UserError
-from hjbcheck.run import get_algorithm, load_run, read_run_file
-from hjbcheck.train import train
+from hjbcheck.algorithms.registry import get_algorithm
+from hjbcheck.support.config import RunConfig, TrainConfig
+from hjbcheck.support.errors import UserError
+from hjbcheck.training.loop import train
+from hjbcheck.training.runfile import load_run, read_run_file
 
 ROOT = Path(__file__).resolve().parents[1]
 STEPS = 30

@@ -1,5 +1,5 @@
 """MADDPG at a fixed dt: the discrete-time Bellman target, decentralised dt-blind actors, the
-shared interface, training through hjbcheck.train and the run-file round trip."""
+shared interface, training through hjbcheck.training.loop and the run-file round trip."""
 
 from __future__ import annotations
 
@@ -11,11 +11,11 @@ import torch
 
 from analytic.problem import LinearQuadraticProblem
 from hjbcheck import tasks
-from hjbcheck.baselines import MADDPG, MADDPGConfig
-from hjbcheck.config import RunConfig, TrainConfig
-from hjbcheck.errors import UserError
-from hjbcheck.run import load_run
-from hjbcheck.train import train
+from hjbcheck.algorithms.baselines import MADDPG, MADDPGConfig
+from hjbcheck.support.config import RunConfig, TrainConfig
+from hjbcheck.support.errors import UserError
+from hjbcheck.training.loop import train
+from hjbcheck.training.runfile import load_run
 
 torch.set_num_threads(1)
 

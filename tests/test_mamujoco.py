@@ -190,9 +190,9 @@ def test_the_terminal_frame_does_not_depend_on_how_frames_are_grouped(name):
 def test_the_trainer_restarts_only_the_copy_that_reached_a_terminal_state(tmp_path):
     import torch
 
-    from hjbcheck.config import RunConfig, TrainConfig
-    from hjbcheck.run import get_algorithm
-    from hjbcheck.train import _Trainer
+    from hjbcheck.algorithms.registry import get_algorithm
+    from hjbcheck.support.config import RunConfig, TrainConfig
+    from hjbcheck.training.loop import _Trainer
 
     task = tasks.make("mamujoco-ant-2x4", episode_steps=10)
     spec = get_algorithm("maddpg")
@@ -234,7 +234,7 @@ def test_training_resumes_bit_identically(tmp_path, name, algo):
     import torch
 
     from hjbcheck import cli
-    from hjbcheck.run import load_run
+    from hjbcheck.training.runfile import load_run
 
     hidden = ["algo.critic_hidden=[8]", "algo.actor_hidden=[8]", "algo.observation='local'"]
     if algo != "maddpg":
@@ -278,7 +278,7 @@ def test_every_algorithm_trains_and_audits_on_a_marl_task(tmp_path, capsys, name
     import math
 
     from hjbcheck import cli
-    from hjbcheck.run import ALGORITHMS
+    from hjbcheck.algorithms.registry import ALGORITHMS
 
     if name.startswith("mpe"):
         pytest.importorskip("mpe2")

@@ -1,4 +1,4 @@
-"""hjbcheck.models: seeded initialisation, the rate parametrisation, normalisation, TrueModel."""
+"""hjbcheck.algorithms.networks: seeded initialisation, the rate parametrisation, normalisation, TrueModel."""
 
 import numpy as np
 import pytest
@@ -8,7 +8,14 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hjbcheck import tasks
-from hjbcheck.models import DynamicsModel, RewardModel, Standardiser, TrueModel, ValueNetwork, mlp
+from hjbcheck.algorithms.networks import (
+    DynamicsModel,
+    RewardModel,
+    Standardiser,
+    TrueModel,
+    ValueNetwork,
+    mlp,
+)
 
 torch.set_num_threads(1)
 DT = torch.float64
@@ -185,7 +192,7 @@ def _fitted_model_derivative_errors(activation: str) -> tuple[float, float]:
 
 def test_smooth_models_have_far_more_accurate_derivatives_than_relu_ones():
     # Why VIPConfig.model_activation defaults to silu: the VGI target is built from dx'/dx and
-    # grad_x r, and a ReLU network's derivatives are piecewise constant (hjbcheck/vip.py).
+    # grad_x r, and a ReLU network's derivatives are piecewise constant (hjbcheck/algorithms/vip.py).
     relu, silu = _fitted_model_derivative_errors("relu"), _fitted_model_derivative_errors("silu")
     assert silu[0] < 0.5 * relu[0] and silu[1] < 0.5 * relu[1], (relu, silu)
     assert silu[0] < 0.15 and silu[1] < 0.1, silu

@@ -12,7 +12,7 @@ from hjbcheck.audit.monte_carlo import (
     monte_carlo_value,
     sample_states,
 )
-from hjbcheck.errors import UserError
+from hjbcheck.support.errors import UserError
 from hjbcheck.tasks import AsEnvironment, Oscillator
 
 
@@ -151,10 +151,10 @@ def test_audit_run_passes_the_truth_and_flags_a_wrong_critic(oscillator):
 def test_audit_run_on_a_trained_mpe_run(tmp_path):
     pytest.importorskip("mpe2")
     from hjbcheck import tasks
+    from hjbcheck.algorithms.vip import VIPConfig
     from hjbcheck.audit.monte_carlo import audit_run
-    from hjbcheck.config import RunConfig, TrainConfig
-    from hjbcheck.train import train
-    from hjbcheck.vip import VIPConfig
+    from hjbcheck.support.config import RunConfig, TrainConfig
+    from hjbcheck.training.loop import train
 
     config = RunConfig(train=TrainConfig(n_envs=2, log_every=5, checkpoint_every=10),
                        algo=VIPConfig(critic_hidden=(8,), model_hidden=(8,), actor_hidden=(8,),

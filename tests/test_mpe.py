@@ -282,7 +282,7 @@ def _train(out, name, algo, steps, *extra):
 def test_training_saves_loads_and_resumes_bit_identically(tmp_path, name, algo):
     import torch
 
-    from hjbcheck.run import load_run
+    from hjbcheck.training.runfile import load_run
 
     assert _train(tmp_path / "full.pt", name, algo, 10) == 0
     assert _train(tmp_path / "part.pt", name, algo, 5) == 0  # mid-episode, off the grid

@@ -14,11 +14,11 @@ import scipy.linalg
 import torch
 
 from analytic import lqr
-from hjbcheck import paper_figures
-from hjbcheck.config import RunConfig, TrainConfig
-from hjbcheck.run import get_algorithm
+from hjbcheck.algorithms.registry import get_algorithm
+from hjbcheck.figures import run as run_figures
+from hjbcheck.support.config import RunConfig, TrainConfig
 from hjbcheck.tasks import Simulator, make
-from hjbcheck.train import train
+from hjbcheck.training.loop import train
 
 FIGS = Path(__file__).resolve().parents[1] / "paper_figs"
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -81,11 +81,11 @@ def test_value_contours_with_trajectory_optimisation_where_the_bound_is_active(s
 
 def test_slice_is_the_d1_d2_frame_and_lqr_is_blank_where_the_bound_is_active():
     task = make("oscillator")
-    axes, X = paper_figures.slice_states(task, task.position_dims[:2], 5)
+    axes, X = run_figures.slice_states(task, task.position_dims[:2], 5)
     assert task.position_dims[:2] == (0, 2)
     np.testing.assert_array_equal(X[:, [1, 3]], 0.0)
     np.testing.assert_array_equal(X[1 * 5 + 3, [0, 2]], [axes[0][1], axes[1][3]])
-    value, grad, _, valid = paper_figures.truth_at(task, X, "lqr")
+    value, grad, _, valid = run_figures.truth_at(task, X, "lqr")
     assert 0 < valid.mean() < 1  # u_max = 10 is active on part of [-1, 1]^2
     assert np.all(np.isnan(value[~valid])) and np.all(np.isfinite(grad[valid]))
     sol = lqr.solve_problem(task)
@@ -103,7 +103,7 @@ def test_gradient_surface(scripts, runs, tmp_path, capsys):
 
 def test_optimal_trajectory_follows_the_lqr_closed_loop():
     task = make("oscillator")
-    X, grad = paper_figures.optimal_trajectory(task, seed=3, steps=5, ground_truth="lqr")
+    X, grad = run_figures.optimal_trajectory(task, seed=3, steps=5, ground_truth="lqr")
     assert X.shape == grad.shape == (5, 4)
     np.testing.assert_allclose(grad, lqr.solve_problem(task).grad(X), rtol=1e-12)
     assert np.all((X[0, 0::2] >= 0.9) & (X[0, 0::2] <= 1.1)) and np.all(X[0, 1::2] == 0)
@@ -128,7 +128,7 @@ def test_dt_sensitivity_from_runs(scripts, runs, tmp_path, capsys):
     assert "VIP: mean return dt 0.05:" in printed and "MADDPG: mean return" in printed
     # the LQR law under the same hold: near the optimum at a small dt, lower at a large one
     loaded = scripts["_common"].load_runs({"VIP": runs["vip"]})
-    sweep = paper_figures.dt_sweep_from_runs(loaded, [0.01, 0.3], 4, 0)
+    sweep = run_figures.dt_sweep_from_runs(loaded, [0.01, 0.3], 4, 0)
     (law,) = sweep.reference.values()
     assert abs(law[0] - sweep.optimal) < 0.005 * abs(sweep.optimal)
     assert law[1] < law[0]
@@ -153,7 +153,7 @@ def test_dt_sensitivity_from_audit_json(scripts, tmp_path):
     assert scripts["_common"].run_main(scripts["fig_dt_sensitivity"].main, argv) == 0
     assert_png(out)
     paths = {"a": tmp_path / "vip.json"}
-    sweep = paper_figures.dt_sweep_from_audits(scripts["_common"].load_audits(paths), paths)
+    sweep = run_figures.dt_sweep_from_audits(scripts["_common"].load_audits(paths), paths)
     assert sweep.returns == {"a": [-0.08, -0.09]} and sweep.optimal == -0.07
     assert sweep.random_dt == {"a": -0.08} and sweep.dt_range == (0.01, 0.1)
     assert sweep.reference is None  # a /1 file of main has no LQR law curve

@@ -10,19 +10,13 @@ import pytest
 import torch
 
 from hjbcheck import cli, tasks
-from hjbcheck.config import PRESETS, RunConfig, TrainConfig, field_keys, to_toml
-from hjbcheck.errors import UserError
-from hjbcheck.run import load_run, save_run
+from hjbcheck.algorithms.hjb import instantaneous_advantage, value_and_grad
+from hjbcheck.algorithms.vip import VIP, DefectsConfig, VIPConfig, critic_loss
+from hjbcheck.support.config import PRESETS, RunConfig, TrainConfig, field_keys, to_toml
+from hjbcheck.support.errors import UserError
 from hjbcheck.tasks import Simulator, make
-from hjbcheck.train import build_config, train
-from hjbcheck.vip import (
-    VIP,
-    DefectsConfig,
-    VIPConfig,
-    critic_loss,
-    instantaneous_advantage,
-    value_and_grad,
-)
+from hjbcheck.training.loop import build_config, train
+from hjbcheck.training.runfile import load_run, save_run
 
 torch.set_num_threads(1)
 

@@ -19,13 +19,13 @@ import torch
 
 from analytic import lqr
 from hjbcheck import audit_critic, groundtruth, tasks
+from hjbcheck.algorithms.registry import ALGORITHMS
 from hjbcheck.audit import core, report, trajectories
 from hjbcheck.audit.sections import Skipped, read_audit
 from hjbcheck.audit.trajectories import optimal_trajectories
-from hjbcheck.config import RunConfig, TrainConfig
-from hjbcheck.run import ALGORITHMS
+from hjbcheck.support.config import RunConfig, TrainConfig
 from hjbcheck.tasks.oscillator import Oscillator
-from hjbcheck.train import train
+from hjbcheck.training.loop import train
 
 torch.set_num_threads(1)
 

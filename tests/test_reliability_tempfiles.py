@@ -1,5 +1,5 @@
 """Temporaries that a SIGKILL during an atomic write leaves behind (.NAME.XXXXXXXX.tmp beside
-NAME, hjbcheck.io.atomic_path) are removed by the next holder of the lock that guards NAME
+NAME, hjbcheck.support.files.atomic_path) are removed by the next holder of the lock that guards NAME
 (the run file's lock in `hjbcheck train`, the study directory's in `hjbcheck study`), and by
 nobody else: not while their writer may live, never another file's."""
 
@@ -13,20 +13,21 @@ from pathlib import Path
 
 import pytest
 
-from hjbcheck import io as hio
 from hjbcheck import study as hstudy
 from hjbcheck import tasks
-from hjbcheck.config import RunConfig, TrainConfig
-from hjbcheck.errors import UserError
-from hjbcheck.run import ALGORITHMS, load_run
-from hjbcheck.train import train
+from hjbcheck.algorithms.registry import ALGORITHMS
+from hjbcheck.support import files, locks
+from hjbcheck.support.config import RunConfig, TrainConfig
+from hjbcheck.support.errors import UserError
+from hjbcheck.training.loop import train
+from hjbcheck.training.runfile import load_run
 
 ROOT = Path(__file__).resolve().parents[1]
 
 # A process that starts an atomic write of each path given and is SIGKILLed inside it.
 KILLED_WRITE = """
 import contextlib, os, signal, sys
-from hjbcheck.io import atomic_path
+from hjbcheck.support.files import atomic_path
 with contextlib.ExitStack() as stack:
     for name in sys.argv[1:]:
         tmp = stack.enter_context(atomic_path(name))
@@ -40,7 +41,7 @@ def _killed_write(*paths: Path) -> list[Path]:
     proc = subprocess.run([sys.executable, "-c", KILLED_WRITE, *map(str, paths)],
                           env=dict(os.environ, PYTHONPATH=str(ROOT)), check=False)
     assert proc.returncode == -signal.SIGKILL
-    left = [t for p in paths for t in hio.temporaries(p)]
+    left = [t for p in paths for t in files.temporaries(p)]
     assert len(left) == len(paths), left
     return left
 
@@ -52,23 +53,23 @@ def test_temporaries_match_only_the_atomic_writes_of_that_name(tmp_path):
              ".run.pt.lock", ".run.pt.abcdefgh.tmpx", "run.pt"]
     for n in names:
         (tmp_path / n).write_text("x")
-    assert [p.name for p in hio.temporaries(tmp_path / "run.pt")] == names[:2]
-    assert hio.temporaries(tmp_path / "missing" / "run.pt") == []
+    assert [p.name for p in files.temporaries(tmp_path / "run.pt")] == names[:2]
+    assert files.temporaries(tmp_path / "missing" / "run.pt") == []
     # atomic_path's own temporaries are of that pattern
-    with hio.atomic_path(tmp_path / "run.pt") as tmp:
-        assert tmp in hio.temporaries(tmp_path / "run.pt")
+    with files.atomic_path(tmp_path / "run.pt") as tmp:
+        assert tmp in files.temporaries(tmp_path / "run.pt")
 
 
 def test_the_next_lock_holder_removes_a_killed_writers_temporaries(tmp_path):
     guarded, other = tmp_path / "results.json", tmp_path / "other.json"
     left = _killed_write(guarded, other)
     lock = tmp_path / ".x.lock"
-    with hio.exclusive_lock(lock, "busy", guards=[guarded]):
-        assert hio.temporaries(guarded) == []
-        assert hio.temporaries(other) == [left[1]]  # not guarded by this lock: kept
+    with locks.exclusive_lock(lock, "busy", guards=[guarded]):
+        assert files.temporaries(guarded) == []
+        assert files.temporaries(other) == [left[1]]  # not guarded by this lock: kept
         # a writer under the lock keeps its temporary while a second process is refused
-        with hio.atomic_path(guarded) as tmp:
-            second = ("import sys; from pathlib import Path; from hjbcheck.io import "
+        with files.atomic_path(guarded) as tmp:
+            second = ("import sys; from pathlib import Path; from hjbcheck.support.locks import "
                       "exclusive_lock\ntry:\n"
                       f"    with exclusive_lock(Path({str(lock)!r}), 'busy', "
                       f"guards=[Path({str(guarded)!r})]): sys.exit(0)\n"
@@ -79,7 +80,7 @@ def test_the_next_lock_holder_removes_a_killed_writers_temporaries(tmp_path):
                 check=False)
             assert probe.returncode == 1 and probe.stderr.strip() == "busy", probe
             assert tmp.exists()
-        assert hio.temporaries(guarded) == []
+        assert files.temporaries(guarded) == []
 
 
 @pytest.fixture()
@@ -100,8 +101,8 @@ def test_a_resumed_training_removes_the_killed_checkpoints_temporaries(tiny_run)
     neighbour = out.with_name("run2.pt")
     _killed_write(out, csv, neighbour)
     train(task, "vip", config, seed=1, steps=9, out=out, resume=True, progress=False)
-    assert hio.temporaries(out) == [] and hio.temporaries(csv) == []
-    assert len(hio.temporaries(neighbour)) == 1  # another run's: its own lock's business
+    assert files.temporaries(out) == [] and files.temporaries(csv) == []
+    assert len(files.temporaries(neighbour)) == 1  # another run's: its own lock's business
     assert load_run(out).steps == 9
 
 
@@ -110,10 +111,10 @@ def test_a_study_removes_the_killed_results_temporaries(tmp_path):
     out.mkdir()
     results = [out / f"results.{ext}" for ext in ("csv", "json", "md")]
     _killed_write(*results)
-    with hstudy._exclusive(out):
-        assert [t for p in results for t in hio.temporaries(p)] == []
+    with hstudy.study_lock(out):
+        assert [t for p in results for t in files.temporaries(p)] == []
     # the lock is the study's: a second holder is refused
-    with pytest.raises(UserError), hstudy._exclusive(out), hstudy._exclusive(out):
+    with pytest.raises(UserError), hstudy.study_lock(out), hstudy.study_lock(out):
         pass
 
 
@@ -121,7 +122,7 @@ def test_a_guarded_directory_covers_every_file_in_it(tmp_path):
     audit_dir = tmp_path / "run-audit"
     inside = [audit_dir / "audit.json", audit_dir / "residual_map.png"]
     left = _killed_write(*inside, tmp_path / "run.pt")
-    assert hio.temporaries(audit_dir) == sorted(left[:2])
-    with hio.exclusive_lock(tmp_path / ".run-audit.lock", "busy", guards=[audit_dir]):
-        assert hio.temporaries(audit_dir) == []
-        assert hio.temporaries(tmp_path / "run.pt") == [left[2]]
+    assert files.temporaries(audit_dir) == sorted(left[:2])
+    with locks.exclusive_lock(tmp_path / ".run-audit.lock", "busy", guards=[audit_dir]):
+        assert files.temporaries(audit_dir) == []
+        assert files.temporaries(tmp_path / "run.pt") == [left[2]]

@@ -12,11 +12,12 @@ import pytest
 import torch
 
 from hjbcheck import cli, tasks
-from hjbcheck.baselines import MADDPG, MADDPGConfig
-from hjbcheck.config import RunConfig, TrainConfig
-from hjbcheck.errors import UserError
-from hjbcheck.run import ALGORITHMS, FORMAT, load_run, read_run_file, save_run
-from hjbcheck.vip import VIP, VIPConfig
+from hjbcheck.algorithms.baselines import MADDPG, MADDPGConfig
+from hjbcheck.algorithms.registry import ALGORITHMS
+from hjbcheck.algorithms.vip import VIP, VIPConfig
+from hjbcheck.support.config import RunConfig, TrainConfig
+from hjbcheck.support.errors import UserError
+from hjbcheck.training.runfile import FORMAT, load_run, read_run_file, save_run
 
 torch.set_num_threads(1)
 

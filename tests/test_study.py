@@ -9,9 +9,9 @@ import pathlib
 import pytest
 
 from hjbcheck import cli
-from hjbcheck import config as hconfig
 from hjbcheck import study as hstudy
-from hjbcheck.errors import UserError
+from hjbcheck.support import config as hconfig
+from hjbcheck.support.errors import UserError
 
 STUDIES = pathlib.Path(__file__).resolve().parent.parent / "studies"
 
@@ -79,7 +79,7 @@ def _run(path, out, seeds=None, steps=None, reuse=()):
     jobs = hstudy.expand(study, out, seeds=seeds, steps=steps)
     executor = Serial()
     if reuse:
-        records = hstudy._run_study(study, pathlib.Path(out), executor, jobs, "laptop", False,
+        records = hstudy.run_jobs(study, pathlib.Path(out), executor, jobs, "laptop", False,
                                     [pathlib.Path(d) for d in reuse])
     else:
         records = hstudy.run_study(study, out, executor, jobs, progress=False)
@@ -174,7 +174,7 @@ def test_bad_options_exit_2_without_running(tmp_path, capsys):
 def test_the_progress_line_counts_runs_and_shows_the_eta(capsys, monkeypatch):
     clock = iter([0.0, 60.0, 90.0])
     monkeypatch.setattr(hstudy.time, "monotonic", lambda: next(clock))
-    bar = hstudy._Progress(total=4, skipped=1, enabled=True)
+    bar = hstudy.RunProgress(total=4, skipped=1, enabled=True)
     bar.update({"variant": "vip", "seed": 1, "status": "ok", "error": None})
     bar.update({"variant": "relu", "seed": 1, "status": "failed", "error": "boom"})
     lines = capsys.readouterr().err.splitlines()

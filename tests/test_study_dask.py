@@ -43,7 +43,7 @@ from test_study_reliability import (  # the study, its reference and the helpers
 )
 
 from hjbcheck import study as hstudy
-from hjbcheck.run import read_run_file
+from hjbcheck.training.runfile import read_run_file
 
 __all__ = ["cache", "reference"]  # fixtures, imported for this module's tests
 

@@ -17,9 +17,9 @@ import pytest
 pytest.importorskip("mpe2")
 
 from hjbcheck import study as hstudy
-from hjbcheck.audit.command import MONTE_CARLO_SCHEMA
-from hjbcheck.errors import UserError
-from hjbcheck.sweep import make_executor
+from hjbcheck.audit.environment_audit import MONTE_CARLO_SCHEMA
+from hjbcheck.executors import make_executor
+from hjbcheck.support.errors import UserError
 
 pytestmark = pytest.mark.marl
 
@@ -91,7 +91,7 @@ def _policy_value(run_path: str, audit: dict) -> tuple[np.ndarray, np.ndarray]:
 
     from hjbcheck import tasks
     from hjbcheck.audit import monte_carlo
-    from hjbcheck.run import load_run
+    from hjbcheck.training.runfile import load_run
 
     s = audit["settings"]
     run = load_run(run_path)
@@ -109,7 +109,7 @@ def _episodes(run_path: str, count: int, seed: int) -> np.ndarray:
     task (as benchmarks/bench_marl_returns.py measures them)."""
     from hjbcheck import tasks
     from hjbcheck.audit.monte_carlo import policy_of
-    from hjbcheck.run import load_run
+    from hjbcheck.training.runfile import load_run
 
     run = load_run(run_path)
     env = tasks.environment(run.task, seed)
@@ -164,7 +164,7 @@ def test_each_run_gets_the_monte_carlo_audit_and_its_metrics(finished):
         assert m["eval_return"] == pytest.approx(float(np.mean(_episodes(r["run"], 6, 3))),
                                                  rel=1e-12)
         # The training's own return: the last logged mean of its finished episodes.
-        from hjbcheck.run import read_run_file
+        from hjbcheck.training.runfile import read_run_file
 
         curves = read_run_file(r["run"])["curves"]
         logged = [x for x in curves["return_discounted"] if math.isfinite(x)]

@@ -27,7 +27,7 @@ from test_study_reliability import Serial, _env, _gone, _numbers
 
 from hjbcheck import cli
 from hjbcheck import study as hstudy
-from hjbcheck.run import read_run_file
+from hjbcheck.training.runfile import read_run_file
 
 psutil = pytest.importorskip("psutil")
 

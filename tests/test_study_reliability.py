@@ -188,7 +188,7 @@ def test_a_killed_study_reruns_to_the_same_results(tmp_path, cache, reference, m
 
 def test_a_diverged_variant_is_recorded_and_the_others_go_on(tmp_path, cache, reference,
                                                              monkeypatch, capsys):
-    """A variant whose critic learning rate blows up (TrainingDiverged in hjbcheck.train) is a
+    """A variant whose critic learning rate blows up (TrainingDiverged in hjbcheck.training.loop) is a
     failed run with the one-line divergence message in results.json and results.md; the other
     variant's run ends with the reference's numbers; the study exits 1."""
     path = tmp_path / "s.toml"

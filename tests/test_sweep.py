@@ -1,4 +1,4 @@
-"""hjbcheck.sweep: local processes and Dask give the same study, run for run."""
+"""hjbcheck.executors: local processes and Dask give the same study, run for run."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ import os
 import pytest
 from test_study import TINY, _numbers
 
-from hjbcheck import cli, sweep
-from hjbcheck.errors import UserError
+from hjbcheck import cli, executors
+from hjbcheck.support.errors import UserError
 
 
 def _outcomes(executor, fn, items):
@@ -22,22 +22,22 @@ def _outcomes(executor, fn, items):
 
 def test_local_processes_run_every_job_in_one_thread(monkeypatch):
     monkeypatch.setenv("OMP_NUM_THREADS", "4")
-    got = _outcomes(sweep.LocalExecutor(workers=2), os.getenv,
+    got = _outcomes(executors.LocalExecutor(workers=2), os.getenv,
                     ["OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "HJBCHECK_NO_SUCH_VARIABLE"])
     assert got == {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
                    "HJBCHECK_NO_SUCH_VARIABLE": None}
     # An exception comes back as the job's outcome; the other jobs still finish.
-    got = _outcomes(sweep.LocalExecutor(workers=2), math.sqrt, [4.0, -1.0, 9.0])
+    got = _outcomes(executors.LocalExecutor(workers=2), math.sqrt, [4.0, -1.0, 9.0])
     assert got[4.0] == 2.0 and got[9.0] == 3.0 and isinstance(got[-1.0], ValueError)
 
 
 def test_executor_options_are_checked():
     with pytest.raises(UserError, match="--scheduler needs --executor dask"):
-        sweep.make_executor("local", scheduler="tcp://127.0.0.1:8786")
+        executors.make_executor("local", scheduler="tcp://127.0.0.1:8786")
     with pytest.raises(UserError, match="--workers must be a positive integer"):
-        sweep.make_executor("local", workers=0)
+        executors.make_executor("local", workers=0)
     with pytest.raises(UserError, match="unknown executor"):
-        sweep.make_executor("ray")
+        executors.make_executor("ray")
 
 
 @pytest.mark.dist
@@ -54,7 +54,7 @@ def test_dask_gives_the_local_executors_results_run_for_run(tmp_path, monkeypatc
         assert cli.main(["study", str(study), "--out", str(tmp_path / "dask"), "--executor",
                          "dask", "--scheduler", cluster.scheduler_address, "--quiet"]) == 0
         with pytest.raises(UserError, match="leave --workers out"):
-            sweep.make_executor("dask", workers=2, scheduler=cluster.scheduler_address)
+            executors.make_executor("dask", workers=2, scheduler=cluster.scheduler_address)
     capsys.readouterr()
     local = json.loads((tmp_path / "local" / "results.json").read_text())["runs"]
     dask = json.loads((tmp_path / "dask" / "results.json").read_text())["runs"]
@@ -67,7 +67,7 @@ def test_dask_gives_the_local_executors_results_run_for_run(tmp_path, monkeypatc
 @pytest.mark.dist
 def test_dask_local_cluster_of_the_executor():
     pytest.importorskip("dask.distributed")
-    got = _outcomes(sweep.make_executor("dask", workers=1), math.sqrt, [4.0, -1.0])
+    got = _outcomes(executors.make_executor("dask", workers=1), math.sqrt, [4.0, -1.0])
     assert got[4.0] == 2.0 and isinstance(got[-1.0], ValueError)
-    got = _outcomes(sweep.make_executor("dask", workers=1), os.getenv, ["OMP_NUM_THREADS"])
+    got = _outcomes(executors.make_executor("dask", workers=1), os.getenv, ["OMP_NUM_THREADS"])
     assert got == {"OMP_NUM_THREADS": "1"}

@@ -13,13 +13,14 @@ import torch
 from analytic.capabilities import Capabilities
 from analytic.problem import Problem
 from hjbcheck import cli, tasks
+from hjbcheck.algorithms.registry import ALGORITHMS
+from hjbcheck.algorithms.vip import VIP, VIPConfig
 from hjbcheck.audit import audit_critic
-from hjbcheck.config import RunConfig, TrainConfig
-from hjbcheck.errors import UserError
-from hjbcheck.run import ALGORITHMS, load_run
+from hjbcheck.support.config import RunConfig, TrainConfig
+from hjbcheck.support.errors import UserError
 from hjbcheck.tasks import AsEnvironment, EnvironmentTask, Task
-from hjbcheck.train import train
-from hjbcheck.vip import VIP, VIPConfig
+from hjbcheck.training.loop import train
+from hjbcheck.training.runfile import load_run
 
 torch.set_num_threads(1)
 

@@ -15,13 +15,13 @@ import torch
 
 from analytic.capabilities import Capabilities
 from hjbcheck import tasks
-from hjbcheck.algorithm import Requirements, check_requirements, complete_batch
-from hjbcheck.baselines import ctmbrl as ctmbrl_module
-from hjbcheck.baselines import hjbppo as hjbppo_module
-from hjbcheck.errors import UserError
-from hjbcheck.run import ALGORITHMS
-from hjbcheck.train import ReplayBuffer
-from hjbcheck.vip import anchor_target, critic_loss
+from hjbcheck.algorithms.baselines import ctmbrl as ctmbrl_module
+from hjbcheck.algorithms.baselines import hjbppo as hjbppo_module
+from hjbcheck.algorithms.protocol import Requirements, check_requirements, complete_batch
+from hjbcheck.algorithms.registry import ALGORITHMS
+from hjbcheck.algorithms.vip import anchor_target, critic_loss
+from hjbcheck.support.errors import UserError
+from hjbcheck.training.loop import ReplayBuffer
 
 torch.set_num_threads(1)
 

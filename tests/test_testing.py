@@ -15,8 +15,8 @@ import hjbcheck.testing as ht
 from analytic import lqr
 from analytic.closed_form import CoupledDuffing
 from hjbcheck import groundtruth
-from hjbcheck.errors import UserError
-from hjbcheck.models import TrueModel
+from hjbcheck.algorithms.networks import TrueModel
+from hjbcheck.support.errors import UserError
 from hjbcheck.tasks import LinearQuadraticTask, Oscillator, make
 from hjbcheck.testing import (
     actions,

@@ -22,21 +22,22 @@ pytest.importorskip("torchrl", reason="needs the baselines extra: pip install "
                     "'hjbcheck[baselines]'")
 
 from hjbcheck import cli, tasks
-from hjbcheck.baselines.hjbppo import generalised_advantages
-from hjbcheck.baselines.maddpg import MADDPG, MADDPGConfig
-from hjbcheck.baselines.rollouts import rollout_successors
-from hjbcheck.baselines.torchrl_common import transitions
-from hjbcheck.baselines.torchrl_ddpg import (
+from hjbcheck.algorithms.baselines.hjbppo import generalised_advantages
+from hjbcheck.algorithms.baselines.maddpg import MADDPG, MADDPGConfig
+from hjbcheck.algorithms.baselines.rollouts import rollout_successors
+from hjbcheck.algorithms.baselines.torchrl_common import transitions
+from hjbcheck.algorithms.baselines.torchrl_ddpg import (
     MATD3,
     MATD3Config,
     TorchRLMADDPG,
     TorchRLMADDPGConfig,
 )
-from hjbcheck.baselines.torchrl_mappo import MAPPO, MAPPOConfig, chain_order
-from hjbcheck.config import RunConfig, TrainConfig
-from hjbcheck.errors import UserError
-from hjbcheck.run import ALGORITHMS, load_run
-from hjbcheck.train import train
+from hjbcheck.algorithms.baselines.torchrl_mappo import MAPPO, MAPPOConfig, chain_order
+from hjbcheck.algorithms.registry import ALGORITHMS
+from hjbcheck.support.config import RunConfig, TrainConfig
+from hjbcheck.support.errors import UserError
+from hjbcheck.training.loop import train
+from hjbcheck.training.runfile import load_run
 
 torch.set_num_threads(1)
 

@@ -12,8 +12,9 @@ import pytest
 import torch
 
 from hjbcheck import cli, tasks
-from hjbcheck.algorithm import Requirements
-from hjbcheck.config import (
+from hjbcheck.algorithms.protocol import Requirements
+from hjbcheck.algorithms.registry import ALGORITHMS, AlgoSpec
+from hjbcheck.support.config import (
     RunConfig,
     TrainConfig,
     apply_overrides,
@@ -24,9 +25,9 @@ from hjbcheck.config import (
     read_toml,
     to_toml,
 )
-from hjbcheck.errors import UserError
-from hjbcheck.run import ALGORITHMS, AlgoSpec, load_run
-from hjbcheck.train import ReplayBuffer, build_config, curves_path, lqr_probe, train
+from hjbcheck.support.errors import UserError
+from hjbcheck.training.loop import ReplayBuffer, build_config, curves_path, lqr_probe, train
+from hjbcheck.training.runfile import load_run
 
 torch.set_num_threads(1)
 STUDY = Path(__file__).resolve().parents[1] / "studies" / "oscillator_vip.toml"

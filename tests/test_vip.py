@@ -1,4 +1,4 @@
-"""hjbcheck.vip: every loss against a per-sample reference, the LQR fixed points, the interface."""
+"""hjbcheck.algorithms.vip: every loss against a per-sample reference, the LQR fixed points, the interface."""
 
 import io
 import itertools
@@ -12,21 +12,19 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hjbcheck import tasks
-from hjbcheck.errors import UserError
-from hjbcheck.exploration import exploration_std
-from hjbcheck.models import DynamicsModel, RewardModel, TrueModel, ValueNetwork
-from hjbcheck.vip import (
+from hjbcheck.algorithms.exploration import exploration_std
+from hjbcheck.algorithms.hjb import hjb_residual, instantaneous_advantage, value_and_grad
+from hjbcheck.algorithms.networks import DynamicsModel, RewardModel, TrueModel, ValueNetwork
+from hjbcheck.algorithms.vip import (
     VIP,
     GaussianActor,
     VIPConfig,
     anchor_target,
     critic_loss,
-    hjb_residual,
-    instantaneous_advantage,
     learning_rate_factor,
-    value_and_grad,
     vgi_target,
 )
+from hjbcheck.support.errors import UserError
 
 torch.set_num_threads(1)
 F64 = torch.float64
@@ -193,7 +191,7 @@ def test_critic_loss_matches_its_terms(oscillator):
 
 
 def test_novgi_computes_no_vgi_target(oscillator, monkeypatch):
-    from hjbcheck import vip
+    from hjbcheck.algorithms import vip
 
     def refuse(*args, **kwargs):
         raise AssertionError("vip-novgi computed a VGI target")
@@ -287,7 +285,7 @@ def test_config_defaults_follow_the_paper_and_bad_values_are_user_errors():
 
 
 def test_config_reads_from_a_dict_with_the_project_loader():
-    from hjbcheck.config import from_dict, to_dict
+    from hjbcheck.support.config import from_dict, to_dict
 
     c = from_dict(VIPConfig, {"critic_hidden": [64, 64], "activation": "relu", "lambda_g": 300},
                   "algo")

@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hjbcheck import io as hio
+from hjbcheck.support import files
 
 __all__ = ["REFERENCE_FORMAT", "cache_key", "cache_root", "load", "save"]
 
@@ -113,6 +113,6 @@ def save(root, key: str, arrays: dict, meta: dict) -> Path:
     meta = {**meta, "key": key, "format": REFERENCE_FORMAT}
     npz.parent.mkdir(parents=True, exist_ok=True)
     with _locked(npz, exclusive=True):
-        hio.write_bytes(npz, buf.getvalue())
-        hio.write_json(meta_path, {**meta, "sha256": _digest(buf.getvalue(), meta)})
+        files.write_bytes(npz, buf.getvalue())
+        files.write_json(meta_path, {**meta, "sha256": _digest(buf.getvalue(), meta)})
     return npz

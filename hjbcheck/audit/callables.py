@@ -23,7 +23,7 @@ import inspect
 
 import numpy as np
 
-from hjbcheck.errors import UserError
+from hjbcheck.support.errors import UserError
 
 __all__ = ["FD_STEP", "BatchFunction", "accepts_dt", "check_rows", "require_finite"]
 

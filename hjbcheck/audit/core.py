@@ -14,7 +14,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from analytic.problem import LinearQuadraticProblem, Problem, ProblemError
-from hjbcheck import groundtruth, provenance, tasks
+from hjbcheck import groundtruth, tasks
 from hjbcheck.audit import contraction as vgi
 from hjbcheck.audit import dt_sweep, metrics
 from hjbcheck.audit.callables import BatchFunction, accepts_dt, require_finite
@@ -64,8 +64,9 @@ from hjbcheck.audit.sections import (
     coordinate_names,
 )
 from hjbcheck.audit.verdict import evaluate, resolve_thresholds
-from hjbcheck.errors import UserError
 from hjbcheck.groundtruth import GroundTruth
+from hjbcheck.support import provenance
+from hjbcheck.support.errors import UserError
 
 __all__ = ["DEFAULT_DT_GRID", "audit_critic"]
 
@@ -502,7 +503,7 @@ def _version() -> str:
 
 
 def _true_model(task):
-    from hjbcheck.models import TrueModel
+    from hjbcheck.algorithms.networks import TrueModel
 
     return TrueModel(task, substeps=16)
 

@@ -53,10 +53,11 @@ from hjbcheck.audit.monte_carlo import (
     rollout_returns,
     sample_states,
 )
-from hjbcheck.errors import UserError
+from hjbcheck.support.errors import UserError
 from hjbcheck.tasks.protocol import EnvironmentTask
 
 __all__ = [
+    "MONTE_CARLO_SCHEMA",
     "LearnedModels",
     "audit_environment",
     "contraction_section",
@@ -67,6 +68,10 @@ __all__ = [
     "residual_section",
     "residual_statistics",
 ]
+
+# audit.json of an environment task: the Monte-Carlo sections instead of the analytic ones.
+MONTE_CARLO_SCHEMA = "hjbcheck.audit.monte_carlo/1"
+
 
 Groups = Mapping[str, Sequence[int]]
 QUANTILES = (5, 25, 50, 75, 95)
@@ -382,7 +387,7 @@ def audit_environment(run, *, count: int = 32, dt: float = 0.01, seed: int = 0,
     Parameters
     ----------
     run : Run
-        hjbcheck.run.Run (an analytic task is stepped through its adapter).
+        hjbcheck.training.runfile.Run (an analytic task is stepped through its adapter).
     count, dt, seed, gradient
         As monte_carlo.audit_run.
     model_dts, sweep_dts : sequence of float, optional

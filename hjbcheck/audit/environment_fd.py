@@ -35,7 +35,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hjbcheck.errors import UserError
+from hjbcheck.support.errors import UserError
 from hjbcheck.tasks.mamujoco import MaMuJoCoTask
 from hjbcheck.tasks.protocol import EnvironmentTask
 

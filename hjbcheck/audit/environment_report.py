@@ -3,14 +3,14 @@
 Each function reads the sections as written to audit.json (plain JSON: None for a number that
 was not finite; {"skipped": reason} for a part that was not measured), so that a report can
 be rebuilt from the file alone. The figures are the analytic audit's kinds
-(hjbcheck.figures.contraction_figure, dt_sweep_figure).
+(hjbcheck.figures.plot.contraction_figure, dt_sweep_figure).
 """
 
 from __future__ import annotations
 
 from matplotlib.figure import Figure
 
-from hjbcheck import figures as figs
+from hjbcheck.figures import plot as figs
 
 __all__ = ["figures", "report_lines"]
 

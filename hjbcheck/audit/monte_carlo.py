@@ -43,7 +43,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hjbcheck.errors import UserError
+from hjbcheck.support.errors import UserError
 from hjbcheck.tasks.protocol import EnvironmentTask
 
 __all__ = [
@@ -65,7 +65,7 @@ Policy = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 
 def policy_of(algo) -> Policy:
-    """The deterministic policy of a trained algorithm (hjbcheck.algorithm.Algorithm) as a
+    """The deterministic policy of a trained algorithm (hjbcheck.algorithms.protocol.Algorithm) as a
     numpy function (x (M, n), dt (M,)) -> u (M, m)."""
     import torch
 
@@ -379,7 +379,7 @@ def audit_run(run, count: int = 32, dt: float = 0.01, seed: int = 0, repeats: in
               gradient: bool = True, step: float = 1e-3, states: np.ndarray | None = None
               ) -> dict:
     """The Monte-Carlo value and finite-difference gradient audit of a trained run
-    (hjbcheck.run.Run, any task: an analytic task is stepped through its adapter).
+    (hjbcheck.training.runfile.Run, any task: an analytic task is stepped through its adapter).
 
     Parameters
     ----------

@@ -5,10 +5,10 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from hjbcheck import io as hio
 from hjbcheck.audit.sections import SCHEMA, Audit, DtSweepSection, SliceMaps, SweepCurve
+from hjbcheck.support import files
 
-__all__ = ["FIGURES", "SCHEMA", "AuditResult"]
+__all__ = ["FIGURES", "SCHEMA", "AuditResult", "default_out_dir"]
 
 # figure name -> file written by AuditResult.write (the names of schema /1: the gradient error
 # map now has the value error map beside it)
@@ -18,6 +18,12 @@ FIGURES = {
     "contraction": "contraction.png",
     "dt_sweep": "dt_sweep.png",
 }
+
+
+def default_out_dir(run_path) -> Path:
+    """RUN.pt's audit directory, next to it: <dir>/<stem>-audit."""
+    run_path = Path(run_path)
+    return run_path.parent / f"{run_path.stem}-audit"
 
 
 class AuditResult:
@@ -55,7 +61,7 @@ class AuditResult:
 
     def figures(self) -> dict:
         """{name: matplotlib Figure} of the figures this audit has data for."""
-        from hjbcheck import figures as figs
+        from hjbcheck.figures import plot as figs
 
         a, m = self.audit, self.maps
         title = f"{a.critic.source} · task {a.task.name}"
@@ -93,7 +99,7 @@ class AuditResult:
         is added to the timings (when the audit records timings) before audit.json is written.
         """
         from hjbcheck.audit.report import report_markdown
-        from hjbcheck.figures import save_png
+        from hjbcheck.figures.plot import save_png
 
         out_dir = Path(out_dir)
         t0 = time.perf_counter()
@@ -110,6 +116,6 @@ class AuditResult:
         report = report_markdown(self.audit)
         written["report"] = out_dir / "report.md"
         written["audit"] = out_dir / "audit.json"
-        hio.write_text(written["report"], report)
-        hio.write_json(written["audit"], self.audit.to_json())
+        files.write_text(written["report"], report)
+        files.write_json(written["audit"], self.audit.to_json())
         return written

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
-from hjbcheck.errors import UserError
+from hjbcheck.support.errors import UserError
 
 __all__ = [
     "AUDITED",
@@ -333,7 +333,7 @@ class RunSource:
 
     @classmethod
     def of(cls, path, run) -> RunSource:
-        """The source of a loaded run file (hjbcheck.run.Run) read from `path`."""
+        """The source of a loaded run file (hjbcheck.training.runfile.Run) read from `path`."""
         return cls(run=str(path), algorithm=run.algo_name, seed=int(run.seed),
                    steps=int(run.steps), critic=getattr(run.algo, "critic_description", None))
 

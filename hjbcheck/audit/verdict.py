@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from hjbcheck.audit.sections import PRIMARY, Audit, CheckOutcome, Skipped, Verdict
-from hjbcheck.errors import UserError
+from hjbcheck.support.errors import UserError
 
 __all__ = [
     "CHECKS",

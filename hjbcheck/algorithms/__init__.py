@@ -1,0 +1,1 @@
+"""The algorithms: VIP, its baselines, their shared parts and the registry."""

@@ -1,0 +1,442 @@
+"""CT-MBRL (ODE): continuous-time model-based actor-critic with a neural-ODE model (the paper's
+reference "oderl").
+
+C. Yildiz, M. Heinonen and H. Lahdesmaki, "Continuous-time model-based reinforcement
+learning", ICML 2021, arXiv:2102.04764: learn the vector field x' = f(x, u) with an ensemble
+of neural ODEs, then train a policy and a value function on trajectories imagined by solving
+the learned ODE under the policy in continuous time. What is implemented here:
+
+    model       f_k(x, u), k = 1..E, one network each; x(t + dt) = ODESolve(f_k, x, u held
+                over dt) by RK4 with `model_substeps` steps; each member fitted to the
+                transitions: mean ||(ODESolve(f_k, x, u, dt) - x') / (dt sigma)||^2 (sigma the
+                rates' std per coordinate); the reward rate r(x, u) learned (VIP's
+                RewardModel, algo.reward "learned", so that it trains on every task) or the
+                task's ("exact": the paper takes the reward function as given)
+    imagine     from replay states x_0, one member k per trajectory (drawn uniformly), the
+                closed loop x' = f_k(x, pi(x)) with the policy re-evaluated at every RK4 stage,
+                over H = horizon_steps * imagination_dt, with the discounted reward integral
+                J = integral_0^H e^{-rho s} r(x(s), pi(x(s))) ds integrated alongside
+    critic      y = J + e^{-rho H} V_target(x_H) (no gradient), L_V = mean (V(x_0) - y)^2 / s^2,
+                s = J / (1 - e^{-rho H}); V_target the soft-updated copy (rate tau)
+    actor       L_pi = -mean [J + e^{-rho H} V(x_H)], back-propagated through the ODE solver
+                and the model into every agent's deterministic policy pi_i(o_i), from environment step
+                actor_delay_steps on (the model first fits the data)
+
+Reduced from the paper, and why: the paper's Bayesian ensemble (a weight posterior per member,
+sampled by variational inference) is replaced by a deterministic ensemble of E independently
+initialised networks trained on the same batches (a deep ensemble): each imagined trajectory
+still follows one member, which is how the paper propagates model uncertainty into the
+returns, but no posterior over weights is fitted (no library for it here, and its variational
+training is out of this budget). The ODE solver is a fixed-step RK4 (the paper uses adaptive
+solvers), so that the cost of an update is fixed. The paper's exploration and optimism
+schedules are replaced by the shared exploration schedule (hjbcheck.algorithms.exploration) like every
+method here; its time-dependent policy and value (finite-horizon episodes) by time-invariant
+ones (the tasks here are discounted infinite-horizon problems).
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from functools import partial
+from typing import Any, Literal, cast
+
+import numpy as np
+import torch
+from torch import nn
+
+from analytic.problem import Problem
+from hjbcheck.algorithms.baselines.policy_iteration import relative_square
+from hjbcheck.algorithms.exploration import check_exploration, exploration_std
+from hjbcheck.algorithms.hjb import value_and_grad
+from hjbcheck.algorithms.networks import RewardModel, Standardiser, TrueModel, ValueNetwork, mlp
+from hjbcheck.algorithms.protocol import (
+    Requirements,
+    check_requirements,
+    complete_batch,
+    observation_indices,
+)
+from hjbcheck.support.errors import UserError
+from hjbcheck.tasks.protocol import Task
+
+__all__ = ["CTMBRL", "CTMBRLConfig", "NeuralODEEnsemble", "imagine", "rk4"]
+
+Rate = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+def rk4(rate: Callable[[torch.Tensor], torch.Tensor], z: torch.Tensor, h: torch.Tensor,
+        steps: int) -> torch.Tensor:
+    """`steps` classical RK4 steps of z' = rate(z) over a total time h per row (h (M,))."""
+    k = (h / steps)[:, None]
+    for _ in range(steps):
+        k1 = rate(z)
+        k2 = rate(z + 0.5 * k * k1)
+        k3 = rate(z + 0.5 * k * k2)
+        k4 = rate(z + k * k3)
+        z = z + k / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return z
+
+
+class NeuralODEEnsemble(nn.Module):
+    """E neural vector fields f_k(x, u) (standardised inputs and outputs) and their ODE flows.
+
+    Behind the learned models' interface (hjbcheck.algorithms.networks): `rate(x, u, dt)` is the ensemble
+    mean of f_k (an ODE's rate does not depend on dt), `next_state(x, u, dt)` the flow of that
+    mean over dt with u held.
+    """
+
+    def __init__(self, state_dim: int, action_dim: int, members: int, hidden: Sequence[int],
+                 activation: str, substeps: int, generator=None, device=None):
+        super().__init__()
+        self.state_dim, self.action_dim, self.substeps = state_dim, action_dim, int(substeps)
+        self.members = nn.ModuleList(mlp(state_dim + action_dim, hidden, state_dim, activation,
+                                         generator, device) for _ in range(members))
+        self.input_norm = Standardiser(state_dim + action_dim, device)
+        self.rate_norm = Standardiser(state_dim, device)
+
+    @property
+    def fitted(self) -> bool:
+        return bool(self.input_norm.fitted)
+
+    def fit_normalisation(self, x, u, dt, x_next) -> None:
+        self.input_norm.fit(torch.cat([x, u], dim=1))
+        self.rate_norm.fit((x_next - x) / dt[:, None])
+
+    def member_rate(self, k: int, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """f_k(x, u): (M, n)."""
+        return self.rate_norm.inverse(self.members[k](self.input_norm(torch.cat([x, u], dim=1))))
+
+    def member_rates(self, x, u) -> torch.Tensor:
+        """f_k(x, u) for every member: (E, M, n)."""
+        z = self.input_norm(torch.cat([x, u], dim=1))
+        return torch.stack([self.rate_norm.inverse(net(z)) for net in self.members])
+
+    def rate(self, x, u, dt=None) -> torch.Tensor:
+        """The ensemble's mean vector field: (M, n)."""
+        return self.member_rates(x, u).mean(dim=0)
+
+    def next_state(self, x, u, dt) -> torch.Tensor:
+        """The mean field's flow over dt with u held (RK4, `substeps` steps): (M, n)."""
+        return rk4(lambda z: self.rate(z, u), x, dt, self.substeps)
+
+    def loss(self, x, u, dt, x_next) -> torch.Tensor:
+        """Sum over members of mean ||(flow_k(x, u, dt) - x') / (dt sigma)||^2."""
+        total = x.new_zeros(())
+        scale = dt[:, None] * self.rate_norm.std
+        for k in range(len(self.members)):
+            pred = rk4(partial(self.member_rate, k, u=u), x, dt, self.substeps)
+            total = total + (((pred - x_next) / scale) ** 2).sum(dim=1).mean()
+        return total
+
+
+def imagine(x0: torch.Tensor, policy: Callable[[torch.Tensor], torch.Tensor],
+            field: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+            reward: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], rho: float,
+            horizon: float, steps: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The closed loop x' = field(x, policy(x)) from x0 over `horizon`, in `steps` RK4 steps,
+    with J' = e^{-rho s} r(x, policy(x)) alongside: (J (M,), x_H (M, n)), differentiable."""
+    n = x0.shape[1]
+
+    def augmented(z):  # z = (x, J, s)
+        x, s = z[:, :n], z[:, n + 1]
+        u = policy(x)
+        return torch.cat([field(x, u), (torch.exp(-rho * s) * reward(x, u))[:, None],
+                          torch.ones_like(s)[:, None]], dim=1)
+
+    z0 = torch.cat([x0, x0.new_zeros(len(x0), 2)], dim=1)
+    z = rk4(augmented, z0, x0.new_full((len(x0),), float(horizon)), steps)
+    return z[:, n], z[:, :n]
+
+
+@dataclass
+class CTMBRLConfig:
+    """Settings of CT-MBRL (ODE)."""
+
+    ensemble_size: int = 3
+    """Neural-ODE members E (a deterministic ensemble; see the module docstring)."""
+
+    model_hidden: tuple[int, ...] = (128, 128)
+    """Hidden widths of each member's vector field and of the reward network."""
+
+    model_activation: Literal["relu", "tanh", "silu"] = "silu"
+    """Activation of the model networks (smooth: the actor differentiates through them)."""
+
+    reward: Literal["learned", "exact"] = "learned"
+    """The reward rate of the imagination: "learned", VIP's reward network fitted to the
+    observed rates (every task; the actor climbs a learned reward, which it can exploit where
+    the data are thin); "exact", the task's r(x, u), as the paper takes the reward function
+    as given (analytic tasks only)."""
+
+    actor_delay_steps: int = 500
+    """Environment steps before the first actor update (VIP's default: 500): the policy acts
+    on a model that has seen data."""
+
+    model_substeps: int = 2
+    """RK4 steps per transition when a member is fitted to the data."""
+
+    critic_hidden: tuple[int, ...] = (128, 128)
+    """Hidden widths of the value network (VIP's critic)."""
+
+    activation: Literal["tanh", "relu"] = "tanh"
+    """Activation of the value network."""
+
+    actor_hidden: tuple[int, ...] = (128, 128, 64)
+    """Hidden widths of each agent's policy network."""
+
+    actor_activation: Literal["relu", "tanh"] = "relu"
+    """Activation of the policy networks."""
+
+    horizon_steps: int = 10
+    """RK4 steps of each imagined trajectory."""
+
+    imagination_dt: float = 0.05
+    """Step of the imagined trajectories; the horizon is horizon_steps * imagination_dt."""
+
+    lr_model: float = 1e-3
+    """Adam learning rate of the ensemble and the reward network."""
+
+    lr_critic: float = 1e-3
+    """Adam learning rate of the value network."""
+
+    lr_actor: float = 1e-4
+    """Adam learning rate of the policies."""
+
+    tau: float = 0.005
+    """Soft update rate of the target value network."""
+
+    batch_size: int = 256
+    """Replay transitions per update (the model's data and the imagination's start states)."""
+
+    replay_size: int = 10_000
+    """Replay buffer capacity in transitions."""
+
+    exploration_steps: int = 1000
+    """Environment steps during which the exploration noise stays at exploration_std (the
+    schedule every algorithm shares, hjbcheck.algorithms.exploration)."""
+
+    exploration_std: float = 0.3
+    """Std of the Gaussian exploration noise, fraction of u_max, during exploration_steps."""
+
+    exploration_std_final: float = 0.05
+    """The level the noise std decays to, same units."""
+
+    exploration_decay_steps: float = 2000.0
+    """Time constant (environment steps) of the exponential decay after exploration_steps."""
+
+    observation: Literal["full", "local"] = "full"
+    """What each actor sees: "full", the whole state; "local", the task's local observation."""
+
+    def __post_init__(self):
+        for name in ("model_hidden", "critic_hidden", "actor_hidden"):
+            setattr(self, name, tuple(int(h) for h in getattr(self, name)))
+            if not getattr(self, name) or min(getattr(self, name)) < 1:
+                raise UserError(f"algo.{name} needs at least one positive width")
+        if self.actor_delay_steps < 0:
+            raise UserError(f"algo.actor_delay_steps must be >= 0, got {self.actor_delay_steps}")
+        choices = {"reward": ("learned", "exact"),
+                   "model_activation": ("relu", "tanh", "silu"), "activation": ("tanh", "relu"),
+                   "actor_activation": ("relu", "tanh"), "observation": ("full", "local")}
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise UserError(f"algo.{name} must be one of {', '.join(allowed)}, "
+                                f"got {getattr(self, name)!r}")
+        for name in ("ensemble_size", "model_substeps", "horizon_steps", "batch_size",
+                     "replay_size"):
+            if getattr(self, name) < 1:
+                raise UserError(f"algo.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("imagination_dt", "lr_model", "lr_critic", "lr_actor"):
+            if not getattr(self, name) > 0:
+                raise UserError(f"algo.{name} must be > 0, got {getattr(self, name)}")
+        if not 0 < self.tau <= 1:
+            raise UserError(f"algo.tau must be in (0, 1], got {self.tau}")
+        check_exploration(self)
+
+
+class CTMBRL:
+    """CT-MBRL (ODE) on a task; implements hjbcheck.algorithms.protocol.Algorithm.
+
+    Parameters
+    ----------
+    task : Task
+    config : CTMBRLConfig
+    seed : int
+        Seeds the one generator of all its randomness (weights, exploration, members drawn).
+    device : str or torch.device
+    """
+
+    name = "ctmbrl"
+
+    def __init__(self, task: Task, config: CTMBRLConfig, seed: int = 0, device="cpu"):
+        self.task, self.config = task, config
+        self.requirements = Requirements(analytic_dynamics=config.reward == "exact",
+                                         local_observations=config.observation == "local",
+                                         terminations=True)
+        check_requirements(self.name, self.requirements, task)
+        self.device = torch.device(device)
+        self.rho = float(task.rho)
+        self.dtype = torch.get_default_dtype()
+        n, m = task.state_dim, task.action_dim
+        self.generator = torch.Generator(device=self.device)
+        self.generator.manual_seed(int(seed))
+        g, dev = self.generator, self.device
+        self.ensemble = NeuralODEEnsemble(n, m, config.ensemble_size, config.model_hidden,
+                                          config.model_activation, config.model_substeps, g, dev)
+        # The reward: the task's (its exact model, used for r only) or a learned network.
+        self.reward_model: TrueModel | RewardModel
+        self._learned_reward: RewardModel | None = None
+        if config.reward == "exact":
+            assert isinstance(task, Problem)  # check_requirements: an analytic task
+            self.reward_model = TrueModel(task)
+        else:
+            self._learned_reward = RewardModel(n, m, config.model_hidden,
+                                               config.model_activation, g, dev)
+            self.reward_model = self._learned_reward
+        self.critic = ValueNetwork(n, config.critic_hidden, config.activation, g, dev)
+        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        self.observations = observation_indices(task, config.observation)
+        self._obs_index = [torch.tensor(o, device=dev) for o in self.observations]
+        self._act_index = [torch.tensor(a, device=dev) for a in task.agent_actions]
+        self.actors = nn.ModuleList(
+            mlp(len(o), config.actor_hidden, len(a), config.actor_activation, g, dev)
+            for o, a in zip(self.observations, task.agent_actions)
+        )
+        with torch.no_grad():  # a near-zero initial policy, as VIP's
+            for actor in self.actors:
+                last = cast(nn.Sequential, actor)[-1]
+                assert isinstance(last, nn.Linear)
+                last.weight.mul_(0.01)
+                last.bias.zero_()
+        self.bounded = task.u_max is not None
+        self.u_scale = torch.as_tensor(np.ones(m) if task.u_max is None else task.u_max,
+                                       dtype=self.dtype, device=dev)
+        learned = [*self.ensemble.parameters()]
+        if self._learned_reward is not None:
+            learned += [*self._learned_reward.parameters()]
+        self.model_optim = torch.optim.Adam(learned, lr=config.lr_model)
+        self.critic_optim = torch.optim.Adam(self.critic.parameters(), lr=config.lr_critic)
+        self.actor_optim = torch.optim.Adam(self.actors.parameters(), lr=config.lr_actor)
+        self.updates = 0
+
+    # -- the interface ------------------------------------------------------------------------
+    @property
+    def models(self):
+        return self.ensemble, self.reward_model
+
+    def _tensor(self, v) -> torch.Tensor:
+        return torch.as_tensor(v, dtype=self.dtype, device=self.device)
+
+    def _policy(self, x: torch.Tensor) -> torch.Tensor:
+        u = x.new_zeros(x.shape[0], self.task.action_dim)
+        for actor, obs, acts in zip(self.actors, self._obs_index, self._act_index):
+            a = actor(x.index_select(1, obs))
+            u = u.index_copy(1, acts, self.u_scale[acts] * torch.tanh(a) if self.bounded else a)
+        return u
+
+    def value(self, x) -> torch.Tensor:
+        """V(x): (M,), differentiable with respect to a tensor x that requires grad."""
+        return self.critic(self._tensor(x))
+
+    def value_grad(self, x) -> torch.Tensor:
+        """grad V(x): (M, n), detached."""
+        return value_and_grad(self.critic, self._tensor(x))[1]
+
+    @torch.no_grad()
+    def policy(self, x, dt=None) -> torch.Tensor:
+        """pi(x): (M, m). dt is not an input: the policy is a state feedback."""
+        return self._policy(self._tensor(x))
+
+    @torch.no_grad()
+    def act(self, x, dt, step: int, explore: bool) -> torch.Tensor:
+        """pi(x), plus Gaussian noise of the shared schedule at `step` if exploring, clipped."""
+        u = self._policy(self._tensor(x))
+        if explore:
+            eps = torch.randn(u.shape, generator=self.generator, device=self.device, dtype=u.dtype)
+            u = u + exploration_std(self.config, int(step)) * self.u_scale * eps
+        return self.task.clip_action(u)
+
+    # -- learning -----------------------------------------------------------------------------
+    def _sampled_field(self, count: int) -> Rate:
+        """A vector field that follows one uniformly drawn member per trajectory."""
+        member = torch.randint(self.config.ensemble_size, (count,), generator=self.generator,
+                               device=self.device)
+        rows = torch.arange(count, device=self.device)
+        return lambda x, u: self.ensemble.member_rates(x, u)[member, rows]
+
+    def update(self, batch: Mapping[str, Any], step: int) -> dict[str, float]:
+        """One model step, one critic step on imagined returns, one actor step through the
+        imagined trajectories (from environment step actor_delay_steps on), then the soft
+        target update."""
+        data = {k: self._tensor(v) for k, v in complete_batch(batch).items()}
+        x, u, r, x_next, dt = (data[k] for k in ("x", "u", "r", "x_next", "dt"))
+        terminal = data["terminal"]
+        c = self.config
+        if not self.ensemble.fitted:
+            self.ensemble.fit_normalisation(x, u, dt, x_next)
+            if self._learned_reward is not None:
+                self._learned_reward.fit_normalisation(x, u, r)
+        model_losses = {"model_dynamics": self.ensemble.loss(x, u, dt, x_next)}
+        if self._learned_reward is not None:
+            model_losses["model_reward"] = self._learned_reward.loss(x, u, r)
+        self.model_optim.zero_grad(set_to_none=True)
+        cast(torch.Tensor, sum(model_losses.values())).backward()
+        self.model_optim.step()
+
+        horizon = c.horizon_steps * c.imagination_dt
+        discount = float(np.exp(-self.rho * horizon))
+        # Model and reward parameters receive gradients below but are stepped only by their
+        # own loss: the optimisers of critic and actor hold their own parameters only.
+        field = self._sampled_field(len(x))
+        J, x_H = imagine(x, self._policy, field, self.reward_model.reward, self.rho, horizon,
+                         c.horizon_steps)
+        y = (J + discount * self.critic_target(x_H)).detach()
+        # The learned ODE knows no terminal states: a row whose observed transition ended in
+        # one takes its observed return R (the value after it is 0) instead.
+        y = torch.where(terminal > 0, data["R"], y)
+        critic_loss = relative_square(self.critic(x) - y, J / (1.0 - discount))
+        self.critic_optim.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        self.critic_optim.step()
+
+        out = {k: v.item() for k, v in model_losses.items()}
+        out["critic"] = critic_loss.item()
+        if int(step) >= c.actor_delay_steps:
+            # Not through imagined trajectories that run past an observed terminal state.
+            alive = 1.0 - terminal
+            actor_loss = -(alive * (J + discount * self.critic(x_H))).sum() / \
+                alive.sum().clamp_min(1.0)
+            self.actor_optim.zero_grad(set_to_none=True)
+            actor_loss.backward()
+            self.actor_optim.step()
+            out["actor"] = actor_loss.item()
+        with torch.no_grad():
+            for p, q in zip(self.critic.parameters(), self.critic_target.parameters()):
+                q.lerp_(p, c.tau)
+        self.updates += 1
+        return out
+
+    # -- persistence --------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        """Everything an exact resume needs, as tensors and plain python."""
+        return {
+            "ensemble": self.ensemble.state_dict(),
+            "reward": None if self._learned_reward is None else self._learned_reward.state_dict(),
+            "critic": self.critic.state_dict(), "critic_target": self.critic_target.state_dict(),
+            "actors": self.actors.state_dict(), "model_optim": self.model_optim.state_dict(),
+            "critic_optim": self.critic_optim.state_dict(),
+            "actor_optim": self.actor_optim.state_dict(), "updates": self.updates,
+            "generator": self.generator.get_state(),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.ensemble.load_state_dict(state["ensemble"])
+        if self._learned_reward is not None:
+            self._learned_reward.load_state_dict(state["reward"])
+        self.critic.load_state_dict(state["critic"])
+        self.critic_target.load_state_dict(state["critic_target"])
+        self.actors.load_state_dict(state["actors"])
+        self.model_optim.load_state_dict(state["model_optim"])
+        self.critic_optim.load_state_dict(state["critic_optim"])
+        self.actor_optim.load_state_dict(state["actor_optim"])
+        self.updates = int(state["updates"])
+        self.generator.set_state(state["generator"].cpu())

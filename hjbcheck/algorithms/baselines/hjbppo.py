@@ -1,0 +1,349 @@
+"""HJBPPO: a PINN (HJB-residual) critic with a PPO-clip actor (the paper's reference "hjb1").
+
+A. Mukherjee and J. Liu, "Bridging physics-informed neural networks with reinforcement
+learning: Hamilton-Jacobi-Bellman proximal policy optimization (HJBPPO)", ICML 2023 workshop
+"New Frontiers in Learning, Control, and Dynamical Systems", arXiv:2302.00237. Its abstract
+describes PPO-Clip whose value network is trained as a PINN of the HJB equation, with the
+value's input derivatives computed exactly by autograd. What is implemented here, on the
+rollout the policy just collected (Requirements.on_policy; one `update` per rollout):
+
+    delta_t   = R_t + e^{-rho dt_t} V(x_{t+1}) - V(x_t)                  TD error over the step
+    A_t       = delta_t + e^{-rho dt_t} lambda A_{t+1}                     GAE(lambda), cut at
+                                                                          the episodes' ends
+    V_target  = V(x_t) + A_t                                               (at the rollout start)
+    res_t     = -rho V(x_t) + grad V(x_t)' (x_{t+1} - x_t)/dt_t + r_t      HJB residual
+    L_V       = mean (V - V_target)^2 / s_V^2 + lambda_hjb mean res^2 / s_r^2
+    ratio_i   = pi_i(u_i | o_i) / pi_i,old(u_i | o_i)                      per agent
+    L_pi      = -sum_i mean min(ratio_i A, clip(ratio_i, 1 - eps, 1 + eps) A)   PPO-clip
+
+with R_t the step's discounted reward integral, r_t the reward rate at the step's start, the
+advantages normalised over the rollout, s_V = R_t / (1 - e^{-rho dt_t}) (the step's reward
+held forever) and s_r = r_t, as mean squares (data only: the two critic terms dimensionless), `epochs` passes of minibatches of batch_size.
+The residual is VIP's hjb_residual with the observed mean rate (x' - x)/dt in place of f: a
+model-free PINN (HJBPPO's MuJoCo setting has no model), which differs from f(x, u) by O(dt).
+GAE runs along the rollout's chains (hjbcheck.algorithms.baselines.rollouts); a row without successor
+ends its chain and its advantage is its TD error (the time limit bootstraps from V(x'), it is
+not terminal). A transition that ended in a terminal state (batch "terminal") ends its chain
+too, with no bootstrap (delta = R - V(x)), and has no HJB residual term (the ODE ends inside
+its step; DESIGN.md, "Terminal states").
+
+Multi-agent: one Gaussian policy per agent, pi_i = N(mu_i(o_i), sigma^2), each agent's ratio
+clipped on its own with the shared advantage (as MAPPO does), one shared critic V(x).
+
+What could not be checked against the paper (only its abstract was available here): the
+weighting of the HJB term against the value regression (here lambda_hjb with relative scales),
+whether the residual used a model or the observed rate (here the observed rate), the norm of
+the residual (here squared) and its discounting, and PPO's std: here sigma follows the shared
+exploration schedule (hjbcheck.algorithms.exploration) like every method of hjbcheck, held constant over
+each rollout at its value at the update that began it, instead of PPO's learned log-std.
+Actions clipped to u_max by the environment are scored by the Gaussian density at the
+clipped value (old and new policy alike).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any, Literal, cast
+
+import numpy as np
+import torch
+from torch import nn
+
+from hjbcheck.algorithms.baselines.policy_iteration import relative_square
+from hjbcheck.algorithms.baselines.rollouts import rollout_successors
+from hjbcheck.algorithms.exploration import check_exploration, exploration_std
+from hjbcheck.algorithms.hjb import hjb_residual, value_and_grad
+from hjbcheck.algorithms.networks import ValueNetwork, mlp
+from hjbcheck.algorithms.protocol import (
+    Requirements,
+    check_requirements,
+    complete_batch,
+    observation_indices,
+)
+from hjbcheck.support.errors import UserError
+from hjbcheck.tasks.protocol import Task
+
+__all__ = ["HJBPPO", "HJBPPOConfig", "generalised_advantages", "ppo_clip_objective"]
+
+
+@dataclass
+class HJBPPOConfig:
+    """Settings of HJBPPO (PPO-Clip's usual values where the HJBPPO paper gives none here)."""
+
+    critic_hidden: tuple[int, ...] = (128, 128)
+    """Hidden widths of the value network (VIP's critic: FC 128 - FC 128 - FC 1)."""
+
+    activation: Literal["tanh", "relu"] = "tanh"
+    """Activation of the value network (tanh: a smooth grad V for the residual)."""
+
+    actor_hidden: tuple[int, ...] = (128, 128, 64)
+    """Hidden widths of each agent's policy mean."""
+
+    actor_activation: Literal["relu", "tanh"] = "relu"
+    """Activation of the policy networks."""
+
+    lr_critic: float = 1e-3
+    """Adam learning rate of the value network."""
+
+    lr_actor: float = 3e-4
+    """Adam learning rate of the policies (PPO's usual 3e-4)."""
+
+    clip: float = 0.2
+    """PPO's clip range eps: ratios outside [1 - eps, 1 + eps] give no gradient."""
+
+    gae_lambda: float = 0.95
+    """GAE's lambda per decision step (0: one-step TD advantages)."""
+
+    lambda_hjb: float = 1.0
+    """Weight of the HJB residual term in the critic loss (0: PPO's value regression only)."""
+
+    epochs: int = 10
+    """Passes over each rollout."""
+
+    batch_size: int = 100
+    """Minibatch size of each gradient step within an epoch."""
+
+    replay_size: int = 400
+    """Transitions per rollout, the data of one update (a multiple of train.n_envs; default
+    one 50-step episode of 8 parallel copies)."""
+
+    exploration_steps: int = 1000
+    """Environment steps during which the policies' std stays at exploration_std (the
+    schedule every algorithm shares, hjbcheck.algorithms.exploration)."""
+
+    exploration_std: float = 0.3
+    """The policies' std during the first exploration_steps, as a fraction of u_max (in action
+    units for unbounded inputs)."""
+
+    exploration_std_final: float = 0.05
+    """The level the std decays to, same units."""
+
+    exploration_decay_steps: float = 2000.0
+    """Time constant (environment steps) of the std's exponential decay."""
+
+    observation: Literal["full", "local"] = "full"
+    """What each actor sees: "full", the whole state; "local", the task's local observation."""
+
+    def __post_init__(self):
+        self.critic_hidden = tuple(int(h) for h in self.critic_hidden)
+        self.actor_hidden = tuple(int(h) for h in self.actor_hidden)
+        choices = {"activation": ("tanh", "relu"), "actor_activation": ("relu", "tanh"),
+                   "observation": ("full", "local")}
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise UserError(f"algo.{name} must be one of {', '.join(allowed)}, "
+                                f"got {getattr(self, name)!r}")
+        for name in ("lr_critic", "lr_actor", "clip"):
+            if not getattr(self, name) > 0:
+                raise UserError(f"algo.{name} must be > 0, got {getattr(self, name)}")
+        if not 0 <= self.gae_lambda <= 1:
+            raise UserError(f"algo.gae_lambda must be in [0, 1], got {self.gae_lambda}")
+        if not self.lambda_hjb >= 0:
+            raise UserError(f"algo.lambda_hjb must be >= 0, got {self.lambda_hjb}")
+        for name in ("epochs", "batch_size", "replay_size"):
+            if getattr(self, name) < 1:
+                raise UserError(f"algo.{name} must be >= 1, got {getattr(self, name)}")
+        check_exploration(self)
+        for name in ("critic_hidden", "actor_hidden"):
+            if not getattr(self, name) or min(getattr(self, name)) < 1:
+                raise UserError(f"algo.{name} needs at least one positive width")
+
+
+def ppo_clip_objective(logp, logp_old, advantage, clip: float) -> torch.Tensor:
+    """PPO-Clip's surrogate mean min(ratio A, clip(ratio, 1 - eps, 1 + eps) A), to maximise.
+
+    Where the ratio has left the clip range in the direction the advantage favours (ratio >
+    1 + eps with A > 0, ratio < 1 - eps with A < 0) the clipped term is the minimum and
+    constant: that sample gives no gradient.
+    """
+    ratio = torch.exp(logp - logp_old)
+    return torch.minimum(ratio * advantage,
+                         torch.clamp(ratio, 1.0 - clip, 1.0 + clip) * advantage).mean()
+
+
+def generalised_advantages(delta: torch.Tensor, discount: torch.Tensor, successors: np.ndarray,
+                           lam: float) -> torch.Tensor:
+    """GAE along the rollout's chains: A_i = delta_i + discount_i lam A_succ(i) (A = delta at
+    a chain's end). Rows are processed from the last, so successors (later rows) come first."""
+    A = torch.zeros_like(delta)
+    for i in range(len(delta) - 1, -1, -1):
+        j = int(successors[i])
+        A[i] = delta[i] + (discount[i] * lam * A[j] if j >= 0 else 0.0)
+    return A
+
+
+class HJBPPO:
+    """HJBPPO on a task; implements hjbcheck.algorithms.protocol.Algorithm (see the module docstring).
+
+    Parameters
+    ----------
+    task : Task
+    config : HJBPPOConfig
+    seed : int
+        Seeds the one generator of all its randomness (weights, exploration, minibatches).
+    device : str or torch.device
+    """
+
+    name = "hjbppo"
+    models = None  # model-free: the residual uses the observed rate
+
+    def __init__(self, task: Task, config: HJBPPOConfig, seed: int = 0, device="cpu"):
+        self.task, self.config = task, config
+        self.requirements = Requirements(local_observations=config.observation == "local",
+                                         on_policy=True, terminations=True)
+        check_requirements(self.name, self.requirements, task)
+        self.device = torch.device(device)
+        self.rho = float(task.rho)
+        self.dtype = torch.get_default_dtype()
+        n, m = task.state_dim, task.action_dim
+        self.generator = torch.Generator(device=self.device)
+        self.generator.manual_seed(int(seed))
+        g, dev = self.generator, self.device
+        self.critic = ValueNetwork(n, config.critic_hidden, config.activation, g, dev)
+        self.observations = observation_indices(task, config.observation)
+        self._obs_index = [torch.tensor(o, device=dev) for o in self.observations]
+        self._act_index = [torch.tensor(a, device=dev) for a in task.agent_actions]
+        self.actors = nn.ModuleList(
+            mlp(len(o), config.actor_hidden, len(a), config.actor_activation, g, dev)
+            for o, a in zip(self.observations, task.agent_actions)
+        )
+        with torch.no_grad():  # a near-zero initial mean, as VIP's actors
+            for actor in self.actors:
+                last = cast(nn.Sequential, actor)[-1]
+                assert isinstance(last, nn.Linear)
+                last.weight.mul_(0.01)
+                last.bias.zero_()
+        self.bounded = task.u_max is not None
+        self.u_scale = torch.as_tensor(np.ones(m) if task.u_max is None else task.u_max,
+                                       dtype=self.dtype, device=dev)
+        self.critic_optim = torch.optim.Adam(self.critic.parameters(), lr=config.lr_critic)
+        self.actor_optim = torch.optim.Adam(self.actors.parameters(), lr=config.lr_actor)
+        # The policies' std (fraction of u_max) over the rollout in progress: the schedule's
+        # value at the update that began it (PPO's behaviour policy is fixed over a rollout).
+        self.rollout_std = exploration_std(config, 0)
+        self.updates = 0
+
+    # -- policies -----------------------------------------------------------------------------
+    def _tensor(self, v) -> torch.Tensor:
+        return torch.as_tensor(v, dtype=self.dtype, device=self.device)
+
+    def _agent_mean(self, i: int, x: torch.Tensor) -> torch.Tensor:
+        a = self.actors[i](x.index_select(1, self._obs_index[i]))
+        return self.u_scale[self._act_index[i]] * torch.tanh(a) if self.bounded else a
+
+    def _mean(self, x: torch.Tensor) -> torch.Tensor:
+        u = x.new_zeros(x.shape[0], self.task.action_dim)
+        for i, acts in enumerate(self._act_index):
+            u = u.index_copy(1, acts, self._agent_mean(i, x))
+        return u
+
+    def log_probs(self, x: torch.Tensor, u: torch.Tensor, std: float) -> torch.Tensor:
+        """log pi_i(u_i | o_i) per agent: (agents, M), with the std fraction `std`."""
+        out = []
+        for i, acts in enumerate(self._act_index):
+            sigma = std * self.u_scale[acts]
+            z = (u.index_select(1, acts) - self._agent_mean(i, x)) / sigma
+            out.append((-0.5 * z ** 2 - torch.log(sigma) - 0.5 * math.log(2 * math.pi)).sum(1))
+        return torch.stack(out)
+
+    @torch.no_grad()
+    def policy(self, x, dt=None) -> torch.Tensor:
+        """The policies' means mu(x): (M, m). dt is not an input."""
+        return self._mean(self._tensor(x))
+
+    @torch.no_grad()
+    def act(self, x, dt, step: int, explore: bool) -> torch.Tensor:
+        """Exploring: a draw of the policies with the rollout's std (`rollout_std`, the shared
+        schedule held over the rollout); otherwise the mean; clipped to u_max."""
+        u = self._mean(self._tensor(x))
+        if explore:
+            eps = torch.randn(u.shape, generator=self.generator, device=self.device, dtype=u.dtype)
+            u = u + self.rollout_std * self.u_scale * eps
+        return self.task.clip_action(u)
+
+    # -- values -------------------------------------------------------------------------------
+    def value(self, x) -> torch.Tensor:
+        """V(x): (M,), differentiable with respect to a tensor x that requires grad."""
+        return self.critic(self._tensor(x))
+
+    def value_grad(self, x) -> torch.Tensor:
+        """grad V(x): (M, n), detached."""
+        return value_and_grad(self.critic, self._tensor(x))[1]
+
+    def hjb_residual(self, batch: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        """-rho V + grad V' (x' - x)/dt + r at the batch (M,): VIP's hjb_residual with the
+        observed mean rate for f, differentiable in the critic's weights."""
+        x, x_next, dt, r = batch["x"], batch["x_next"], batch["dt"], batch["r"]
+        return hjb_residual(self.critic, x, (x_next - x) / dt[:, None], r, self.rho)
+
+    # -- learning -----------------------------------------------------------------------------
+    def update(self, batch: Mapping[str, Any], step: int) -> dict[str, float]:
+        """One PPO update on the rollout `batch` (the transitions since the last update, in
+        order), then the std of the next rollout from the schedule at `step`."""
+        data = {k: self._tensor(v) for k, v in complete_batch(batch).items()}
+        x, u, R, x_next, dt = (data[k] for k in ("x", "u", "R", "x_next", "dt"))
+        alive = 1.0 - data["terminal"]  # a terminal state's value is 0: no bootstrap there
+        M, c = len(x), self.config
+        with torch.no_grad():
+            V, V_next = self.critic(x), self.critic(x_next)
+            discount = torch.exp(-self.rho * dt)
+            successors = rollout_successors(x, x_next)
+            successors[alive.cpu().numpy() == 0] = -1  # the chain ends at a terminal state
+            advantage = generalised_advantages(R + alive * discount * V_next - V, discount,
+                                               successors, c.gae_lambda)
+            target = V + advantage
+            scale = R / (1.0 - discount)  # the step's reward held forever: V's scale
+            adv = (advantage - advantage.mean()) / advantage.std(unbiased=False).clamp_min(1e-8)
+            logp_old = self.log_probs(x, u, self.rollout_std)
+        sums = {"critic_value": 0.0, "critic_hjb": 0.0, "actor": 0.0}
+        count = 0
+        for _ in range(c.epochs):
+            order = torch.randperm(M, generator=self.generator, device=self.device)
+            for start in range(0, M, c.batch_size):
+                idx = order[start:start + c.batch_size]
+                mb = {k: v[idx] for k, v in data.items()}
+                value_term = relative_square(self.critic(mb["x"]) - target[idx], scale[idx])
+                # Not on terminal transitions: the ODE ends inside their step.
+                hjb_term = relative_square(self.hjb_residual(mb), mb["r"], alive[idx])
+                critic_loss = value_term + c.lambda_hjb * hjb_term
+                self.critic_optim.zero_grad(set_to_none=True)
+                critic_loss.backward()
+                self.critic_optim.step()
+                logp = self.log_probs(mb["x"], mb["u"], self.rollout_std)
+                surrogate = sum(ppo_clip_objective(logp[i], logp_old[i, idx], adv[idx], c.clip)
+                                for i in range(len(self.actors)))
+                actor_loss = -cast(torch.Tensor, surrogate)
+                self.actor_optim.zero_grad(set_to_none=True)
+                actor_loss.backward()
+                self.actor_optim.step()
+                sums["critic_value"] += value_term.item()
+                sums["critic_hjb"] += hjb_term.item()
+                sums["actor"] += actor_loss.item()
+                count += 1
+        self.rollout_std = exploration_std(c, int(step))
+        self.updates += 1
+        out = {k: v / count for k, v in sums.items()}
+        out["exploration_std"] = self.rollout_std
+        return out
+
+    # -- persistence --------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        """Everything an exact resume needs, as tensors and plain python."""
+        return {
+            "critic": self.critic.state_dict(), "actors": self.actors.state_dict(),
+            "critic_optim": self.critic_optim.state_dict(),
+            "actor_optim": self.actor_optim.state_dict(),
+            "rollout_std": self.rollout_std, "updates": self.updates,
+            "generator": self.generator.get_state(),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.critic.load_state_dict(state["critic"])
+        self.actors.load_state_dict(state["actors"])
+        self.critic_optim.load_state_dict(state["critic_optim"])
+        self.actor_optim.load_state_dict(state["actor_optim"])
+        self.rollout_std = float(state["rollout_std"])
+        self.updates = int(state["updates"])
+        self.generator.set_state(state["generator"].cpu())

@@ -1,0 +1,270 @@
+"""`hjbcheck audit RUN.pt`: audit a run against ground truth; audit.json, report.md, figures.
+
+Exit status: 0 done; 1 done, but --strict and a threshold failed; 2 bad input (missing,
+truncated, foreign or unsafe run file, unknown task, bad option values), one line on stderr and
+nothing written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import math
+import sys
+from pathlib import Path
+
+from hjbcheck.audit.core import DEFAULT_DT_GRID, audit_critic
+from hjbcheck.audit.environment_audit import MONTE_CARLO_SCHEMA
+from hjbcheck.audit.result import default_out_dir
+from hjbcheck.audit.sections import ComparedRun, RunSource
+from hjbcheck.audit.verdict import DEFAULT_THRESHOLDS, parse_thresholds
+from hjbcheck.groundtruth import TRAJOPT_OPTIONS, check_options
+from hjbcheck.support import threads
+from hjbcheck.support.config import parse_device
+from hjbcheck.support.errors import UserError
+from hjbcheck.support.files import check_writable, write_json, write_text
+
+__all__ = ["add_arguments", "run"]
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("run", help="the run file (run.pt) to audit")
+    p.add_argument("--out", default=None,
+                   help="output directory (default: <run dir>/<run stem>-audit)")
+    p.add_argument("--strict", action="store_true",
+                   help="exit with status 1 when a threshold check fails")
+    p.add_argument("--compare", nargs="+", default=[], metavar="OTHER.pt",
+                   help="other runs of the same task: their policies join the dt sweep and "
+                        "their critics are audited on the same states")
+    p.add_argument("--states", type=int, default=512,
+                   help="states per distribution (trajectory, box); default 512")
+    p.add_argument("--seed", type=int, default=0, help="seed of the audit's draws (default 0)")
+    p.add_argument("--dt-grid", default=",".join(f"{d:g}" for d in DEFAULT_DT_GRID),
+                   help="comma-separated dt values of the contraction table and dt sweep")
+    p.add_argument("--slice", default=None, metavar="I,J",
+                   help="the two state coordinates of the maps (default: the first two "
+                        "positions, velocities at 0)")
+    p.add_argument("--slice-resolution", type=int, default=31,
+                   help="grid points per axis of the maps (default 31)")
+    p.add_argument("--threshold", action="append", default=[], metavar="KEY=VALUE",
+                   help="set a check's threshold (repeatable); defaults: "
+                        + ", ".join(f"{k}={v:g}" for k, v in DEFAULT_THRESHOLDS.items()))
+    p.add_argument("--cache-dir", default=None,
+                   help="ground-truth cache directory (default $HJBCHECK_CACHE or "
+                        "~/.cache/hjbcheck)")
+    p.add_argument("--no-cache", action="store_true",
+                   help="neither read nor write the ground-truth cache")
+    p.add_argument("--device", default="cpu", help="torch device of the networks (default cpu)")
+    threads.add_argument(p)
+    p.add_argument("--mc-states", type=int, default=32, metavar="N",
+                   help="environment tasks (no analytic truth): states of the Monte-Carlo audit "
+                        "(default 32)")
+    p.add_argument("--mc-dt", type=float, default=0.01, metavar="DT",
+                   help="environment tasks: decision interval of the Monte-Carlo rollouts, "
+                        "checked at 2 DT (default 0.01)")
+    p.add_argument("--model-dts", default=None, metavar="DT,...",
+                   help="environment tasks: comma-separated dt of the learned-model accuracy "
+                        "and VGI contraction sections (default: dt_min/2, dt_min, middle, "
+                        "dt_max, 1.5 and 2 dt_max of the task's range)")
+    p.add_argument("--sweep-dt", default=None, metavar="DT,...",
+                   help="environment tasks: comma-separated fixed dt of the return sweep "
+                        "(default as --model-dts)")
+    p.add_argument("--gt-set", action="append", default=[], metavar="KEY=VALUE", dest="gt_set",
+                   help="a trajectory-optimisation ground-truth option (repeatable), e.g. "
+                        "--gt-set horizon=20 --gt-set intervals=80; keys: "
+                        + ", ".join(TRAJOPT_OPTIONS))
+
+
+def _floats(text: str, option: str) -> list:
+    try:
+        values = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise UserError(f"{option} {text!r}: expected comma-separated numbers") from None
+    if not values:
+        raise UserError(f"{option} {text!r}: expected at least one number")
+    return values
+
+
+def _slice(text):
+    if text is None:
+        return None
+    try:
+        dims = [int(v) for v in text.split(",")]
+    except ValueError:
+        raise UserError(f"--slice {text!r}: expected two coordinates I,J") from None
+    if len(dims) != 2:
+        raise UserError(f"--slice {text!r}: expected two coordinates I,J")
+    return dims
+
+
+
+def _gt_options(items) -> dict:
+    """--gt-set KEY=VALUE items to checked ground-truth options (values read as JSON)."""
+    options = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise UserError(f"--gt-set {item!r}: expected KEY=VALUE, e.g. --gt-set horizon=20")
+        if key in options:
+            raise UserError(f"--gt-set {key} is given twice")
+        try:
+            options[key] = json.loads(text)
+        except json.JSONDecodeError:
+            options[key] = text
+    return check_options(options)
+
+
+def _policy_and_models(run):
+    return run.algo.policy, run.algo.models
+
+
+def _plain(x):
+    """JSON-able: numpy numbers as floats, non-finite numbers as None (audit.json has no NaN)."""
+    if isinstance(x, dict):
+        return {str(k): _plain(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_plain(v) for v in x]
+    if isinstance(x, bool | str) or x is None:
+        return x
+    try:
+        v = float(x)
+    except (TypeError, ValueError):
+        return str(x)
+    if not math.isfinite(v):
+        return None
+    return int(x) if isinstance(x, int) else v
+
+
+def _num(x) -> str:
+    return "-" if x is None else f"{x:.4g}"
+
+
+def _check_environment_dts(task, mc_dt: float, model_dts, sweep_dts) -> None:
+    """UserError for a dt the environment audit would step for hours: longer than its horizon
+    (a simulator steps a dt in frames; the return sees nothing past the horizon), or a
+    Monte-Carlo dt whose rollouts over the gradient's horizon exceed the sweep's step limit."""
+    from hjbcheck.audit.environment_audit import MAX_SWEEP_STEPS
+
+    horizon = math.log(1e3) / task.rho  # audit_environment's (tail_tolerance 1e-3)
+    for option, dts in (("--mc-dt", [mc_dt]), ("--model-dts", model_dts or []),
+                        ("--sweep-dt", sweep_dts or [])):
+        if max(dts, default=0.0) > horizon:
+            raise UserError(f"{option} {max(dts):g} is longer than the audit's horizon "
+                            f"({horizon:.3g} s = ln(1000) / rho); give dt values below it")
+    steps = 2 * horizon / mc_dt  # the gradient's rollouts: tail_tolerance 1e-6, twice as long
+    if steps > MAX_SWEEP_STEPS:
+        raise UserError(f"--mc-dt {mc_dt:g} takes {steps:.3g} steps per rollout over the "
+                        f"gradient's {2 * horizon:.3g} s horizon; the audit allows "
+                        f"{MAX_SWEEP_STEPS:g} (--mc-dt >= {2 * horizon / MAX_SWEEP_STEPS:.2g})")
+
+
+def _monte_carlo(args, run, out_dir: Path, model_dts, sweep_dts) -> int:
+    """An environment task: the Monte-Carlo audit of the run's own deterministic policy
+    (hjbcheck.audit.monte_carlo: value by rollouts with its uncertainty, gradient by checked
+    central differences) and the model-based sections (hjbcheck.audit.environment_audit:
+    HJB residual, learned-model accuracy, VGI contraction, dt sweep), written as audit.json
+    (schema MONTE_CARLO_SCHEMA), report.md and the contraction and dt-sweep figures."""
+    from hjbcheck.audit import environment_audit, environment_report
+    from hjbcheck.figures.plot import save_png
+
+    _check_environment_dts(run.task, args.mc_dt, model_dts, sweep_dts)
+    report = environment_audit.audit_environment(run, count=args.mc_states, dt=args.mc_dt,
+                                                 seed=args.seed, model_dts=model_dts,
+                                                 sweep_dts=sweep_dts)
+    source = RunSource.of(args.run, run)
+    doc = _plain({
+        # "source" as the /1 layout had it; "critic" as the analytic audit.json's critic section
+        "schema": MONTE_CARLO_SCHEMA, "task": run.task.params(), "source": source.line,
+        "critic": {"source": source.line, **source.keys()},
+        "settings": {"states": args.mc_states, "dt": args.mc_dt, "seed": args.seed,
+                     "model_dts": report["vgi_contraction"]["dt_grid"],
+                     "sweep_dts": report["dt_sweep"]["dt_grid"]},
+        **report,
+    })
+    value, grad = doc["value"], doc.get("gradient", {}).get("all", {})
+    lines = [f"# Monte-Carlo audit of {doc['source']}", "",
+             (f"Task {run.task.name}: no analytic ground truth, so the critic (trained by "
+              f"{source.algorithm}) is compared with the discounted return of the run's own "
+              f"deterministic policy from {args.mc_states} states (rollouts at dt "
+              f"{args.mc_dt:g}, checked at {2 * args.mc_dt:g}; hjbcheck.audit.monte_carlo)."), "",
+             "| quantity | relative L2 error | uncertainty |", "|---|---|---|",
+             f"| V | {_num(value.get('rel_l2'))} | {_num(value.get('uncertainty'))} |",
+             f"| grad V | {_num(grad.get('rel_l2'))} | {_num(grad.get('uncertainty'))} |", ""]
+    lines += environment_report.report_lines(doc)
+    shown = environment_report.figures(doc, run.algo_name, f"{doc['source']} · task "
+                                       f"{run.task.name}")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    write_json(out_dir / "audit.json", doc)
+    for name, fig in shown.items():
+        save_png(fig, out_dir / f"{name}.png")
+    write_text(out_dir / "report.md", "\n".join(lines))
+    print("\n".join(lines[4:8]))
+    print(f"wrote {out_dir / 'audit.json'}, {out_dir / 'report.md'} and {len(shown)} figures")
+    return 0
+
+
+def run(args) -> int:
+    # Every option is checked and every file loaded before anything is computed or written.
+    from hjbcheck.training.runfile import load_run
+
+    threads.set_threads(args.threads)
+    if args.seed < 0:  # numpy's generators take non-negative seeds only
+        raise UserError(f"--seed must be >= 0, got {args.seed}")
+    dt_grid = _floats(args.dt_grid, "--dt-grid")
+    slice_dims = _slice(args.slice)
+    thresholds = parse_thresholds(args.threshold)
+    gt_options = _gt_options(args.gt_set)
+    device = parse_device(args.device)
+    out_dir = check_writable(args.out or default_out_dir(args.run), kind="dir")
+    if args.mc_states < 1 or not (math.isfinite(args.mc_dt) and args.mc_dt > 0):
+        raise UserError(f"--mc-states must be >= 1 and --mc-dt positive, got {args.mc_states} "
+                        f"and {args.mc_dt}")
+    model_dts = None if args.model_dts is None else _floats(args.model_dts, "--model-dts")
+    sweep_dts = None if args.sweep_dt is None else _floats(args.sweep_dt, "--sweep-dt")
+    main = load_run(args.run, device=device)
+    if not main.task.capabilities.analytic_dynamics:
+        if args.compare or args.strict or args.threshold:
+            raise UserError(f"{args.run}: task {main.task.name!r} has no analytic ground truth; "
+                            "its Monte-Carlo audit takes no --compare, --strict or --threshold")
+        return _monte_carlo(args, main, out_dir, model_dts, sweep_dts)
+    if args.model_dts is not None or args.sweep_dt is not None:
+        raise UserError(f"--model-dts and --sweep-dt apply to environment tasks; "
+                        f"{main.task.name!r} has analytic ground truth (use --dt-grid)")
+    others = {}
+    for path in args.compare:
+        other = load_run(path, device=device)
+        if other.task.params() != main.task.params():
+            raise UserError(f"{path}: a run of another task (or other task parameters) than "
+                            f"{args.run}; --compare needs runs of the same task")
+        label = f"{other.algo_name} ({Path(path).name})"
+        if label in others:
+            label = f"{other.algo_name} ({path})"
+        others[label] = (path, other)
+    policy, models = _policy_and_models(main)
+    audit = functools.partial(
+        audit_critic, states=args.states, seed=args.seed, thresholds=thresholds,
+        dt_grid=dt_grid, slice_dims=slice_dims, slice_resolution=args.slice_resolution,
+        cache_dir=args.cache_dir, cache=not args.no_cache, device=str(device),
+        ground_truth_options=gt_options)
+    result = audit(main.critic, main.task, policy, models, source=RunSource.of(args.run, main),
+                   compare={label: _policy_and_models(o)[0] for label, (_, o) in others.items()})
+    # Each compared run's own critic, policy and models on the same states and ground truth
+    # (the cache entry the first audit wrote), under the same thresholds.
+    compared = {}
+    for label, (path, other) in others.items():
+        o_policy, o_models = _policy_and_models(other)
+        o_result = audit(other.critic, main.task, o_policy, o_models, timings=False,
+                         source=RunSource.of(path, other))
+        compared[label] = ComparedRun.of(o_result.audit)
+    if compared:
+        result.audit.compared = compared
+    written = result.write(out_dir)
+    print(result.summary_table())
+    print(f"\nwrote {written['audit']}, {written['report']} and "
+          f"{len(written) - 2} figures in {out_dir}")
+    if args.strict and not result.passed:
+        sys.stderr.write("hjbcheck audit: --strict: failed " + ", ".join(result.failed_checks)
+                         + "\n")
+        return 1
+    return 0

@@ -1,0 +1,1 @@
+"""Training: the loop, the replay buffer, curves and the run file."""
