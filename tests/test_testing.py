@@ -30,6 +30,7 @@ from hjbcheck.testing import (
     dt_values,
     lq_problems,
     oscillator_chains,
+    quantities,
     states,
 )
 
@@ -343,7 +344,7 @@ def test_vgi_target_matches_a_per_state_reference():
     u = rng.uniform(-1, 1, (5, 3))
     dt = rng.uniform(0.01, 0.1, 5)
     critic = QuadraticCritic(1.3 * sol.P)
-    fast = ht._true_vgi_target(critic, task, x, u, dt, "cpu")
+    fast = quantities._true_vgi_target(critic, task, x, u, dt, "cpu")
     n = task.state_dim
     for k in range(5):
         # x' from the augmented exponential of (x, u)' = ([A B; 0 0] (x, u), 0).
