@@ -153,7 +153,21 @@ def assert_gradient_close(critic, task: Problem, states, rtol: float = 0.05, gro
 
 def assert_value_close(critic, task: Problem, states, rtol: float = 0.05, ground_truth=None,
                        atol: float = 1e-8, device="cpu") -> float:
-    """Assert ||V - V*|| <= rtol ||V*|| + atol sqrt(M) over the batch (see assert_gradient_close).
+    """Assert ||V - V*|| <= rtol ||V*|| + atol sqrt(M) over the batch.
+
+    Parameters
+    ----------
+    critic : torch module or callable, (M, n) -> (M,)
+    task : Problem
+    states : array (M, n)
+    rtol : float
+        Allowed relative L2 error over the batch.
+    ground_truth : record or dict with value, grad (and optionally valid, method), optional
+        Default as in `assert_gradient_close`.
+    atol : float
+        Absolute floor per state, for batches whose true value is ~0.
+    device : str
+        Where a parameter-free torch critic is evaluated.
 
     Returns
     -------
@@ -201,7 +215,22 @@ def assert_hjb_residual_small(critic, task: Problem, states, policy=None, tol: f
 
 def assert_vgi_contraction(task: Problem, dt, states, actions=None, model=None,
                            device="cpu", one_step="exact") -> float:
-    """Assert e^{-rho dt} ||dx'/dx||_2 < 1 at every state (arguments of `contraction_modulus`).
+    """Assert e^{-rho dt} ||dx'/dx||_2 < 1 at every state (see `contraction_modulus`).
+
+    Parameters
+    ----------
+    task : Problem
+    dt : float or array (M,)
+    states : array (M, n)
+    actions : array (M, m), optional
+        The held actions; default u = 0.
+    model : hjbcheck.algorithms.networks.DynamicsModel or callable, optional
+        A learned one-step model (next_state(x, u, dt), or (x, u, dt) -> x'); default the
+        task's true map.
+    device : str
+        Where the model's tensors go when the model has no parameters.
+    one_step : {"exact", "euler"}
+        The true one-step map, or its first-order (Euler) version I + dt f_x.
 
     Returns
     -------
@@ -245,7 +274,9 @@ def assert_model_derivatives_close(task: Problem, states, dt, dynamics=None, rew
     actions : array (M, m), optional
         The held actions; default u = 0.
     rtol : float
+        Allowed relative L2 error of each derivative.
     device : str
+        Where the tensors of parameter-free torch models go.
 
     Returns
     -------
@@ -286,6 +317,9 @@ def assert_vgi_fixed_point(task: Problem, critic, states, dt, actions=None, rtol
     one varies): on the paper's oscillator 2.8e-4 at dt = 0.01 and 2.6e-2 at dt = 0.1, against
     2.3e-3 and 4.1e-2 for a critic with a 5% error. Set rtol for the dt you test at.
 
+    The target is hjbcheck.algorithms.vip.vgi_target with the task's exact model, so the critic
+    must be a torch function (a numpy critic is refused with UserError).
+
     Parameters
     ----------
     task : Problem
@@ -295,11 +329,10 @@ def assert_vgi_fixed_point(task: Problem, critic, states, dt, actions=None, rtol
     actions : array (M, m), optional
         The held actions; default, for linear-quadratic tasks, the Hamiltonian maximiser under
         the critic's gradient (u* = -Kx for the exact value).
-
-    The target is hjbcheck.algorithms.vip.vgi_target with the task's exact model, so the critic must be a
-    torch function (a numpy critic is refused with UserError).
     rtol : float
+        Allowed relative L2 mismatch.
     device : str
+        Where a parameter-free torch critic is evaluated.
 
     Returns
     -------

@@ -37,6 +37,18 @@ def critic_value_grad(critic, x, device="cpu") -> tuple[np.ndarray, np.ndarray]:
     Torch modules and callables that take tensors are differentiated by autograd (a module in
     its parameters' dtype and device, a callable in float64, else float32, on `device`); other
     callables get numpy arrays and central differences (hjbcheck.audit.callables).
+
+    Parameters
+    ----------
+    critic : torch module or callable, (M, n) -> (M,) or (M, 1)
+    x : array (M, n)
+    device : str
+        Where a parameter-free torch critic is evaluated.
+
+    Returns
+    -------
+    (array (M,), array (M, n))
+        V and grad V.
     """
     x = np.asarray(x, dtype=float)
     fn = BatchFunction(critic, "critic", (x[:1],), device)
@@ -58,6 +70,13 @@ def hamiltonian_maximiser(task: Problem, grad: np.ndarray) -> np.ndarray:
     The Hamiltonian is separable in u when R is diagonal, so clipping is then the exact
     maximiser over the input box; for a non-diagonal R with bounds it is not, and a policy must
     be given instead.
+
+    Parameters
+    ----------
+    task : LinearQuadraticTask
+        Other tasks are refused with UserError (pass a policy to `hjb_residual` instead).
+    grad : array (M, n)
+        The critic's grad V at the states.
     """
     if not isinstance(task, LinearQuadraticTask):
         raise UserError(
@@ -88,6 +107,17 @@ def hjb_residual(critic, task: Problem, states, policy=None, device="cpu") -> np
     u = policy(x), clipped to the input box, or, for linear-quadratic tasks without a policy,
     the maximiser of the Hamiltonian under the critic's own gradient (then R = 0 is the HJB
     equation itself).
+
+    Parameters
+    ----------
+    critic : torch module or callable, (M, n) -> (M,)
+    task : Problem
+    states : array (M, n)
+    policy : callable, (M, n) -> (M, m), optional
+        The actions in the residual; default, for linear-quadratic tasks, the Hamiltonian
+        maximiser under the critic's gradient.
+    device : str
+        Where a parameter-free torch critic or policy is evaluated.
     """
     x = _as_batch(states, task)
     value, grad = critic_value_grad(critic, x, device)

@@ -195,7 +195,16 @@ def states(draw, task: Problem, distribution: str = "box", min_size: int = 1, ma
 
 
 def dt_values(task: Problem) -> st.SearchStrategy:
-    """Decision intervals dt, floats in task.dt_range (both ends included)."""
+    """Decision intervals dt, floats in task.dt_range (both ends included).
+
+    Parameters
+    ----------
+    task : Problem
+
+    Returns
+    -------
+    hypothesis strategy of floats
+    """
     low, high = task.dt_range
     return st.floats(low, high)
 
