@@ -3,8 +3,8 @@
 Trains a default VIP run on the oscillator (or takes --run), then runs the command twice as a
 user would, in a fresh process each time, with an empty ground-truth cache and then with the
 cache the first run wrote: wall time of the whole command (start-up, run loading, figures
-included) and the time of each part from audit.json. Writes the section "Audit" of
-benchmarks/RESULTS.md (the other sections are left as they are).
+included) and the time of each part from audit.json. Writes the section "Audit"
+(benchmarks/results/audit.md).
 """
 
 from __future__ import annotations

@@ -4,8 +4,8 @@ Runs the Makefile's own demo recipe (train, then audit) with the virtual environ
 installed (`make -o .venv/.installed`), into a fresh run directory and a fresh, empty
 ground-truth cache each time (what a first `make demo` on a clean clone meets): once alone, once
 while one other process spins on a CPU. Prints both wall times and their ratio and writes the
-section "make demo" of RESULTS.md. Targets (issue 9): at most 150 s idle on the 2-core machine,
-and at most 1.5x that with the other process running.
+section "make demo" (benchmarks/results/make-demo.md). Targets (issue 9): at most 150 s idle
+on the 2-core machine, and at most 1.5x that with the other process running.
 
 Run it on an otherwise idle machine (the load average is recorded beside the times):
 
@@ -55,7 +55,7 @@ def main(argv=None) -> int:
     p.add_argument("--bin", default=str(Path(sys.executable).parent),
                    help="the virtual environment's bin directory, with hjbcheck in it "
                         "(default: this python's)")
-    p.add_argument("--no-write", action="store_true", help="print only; leave RESULTS.md")
+    p.add_argument("--no-write", action="store_true", help="print only; write no results file")
     args = p.parse_args(argv)
     bin_dir = Path(args.bin).resolve()
     if not (bin_dir / "hjbcheck").exists():

@@ -11,8 +11,8 @@ audit's dt sweep rolls every policy out from the same 64 initial states with the
 V*(x0)| against the continuous-time optimum. The LQR law's gap is what holding the optimal
 feedback over dt costs by itself.
 
-Prints the table and writes the section "VIP and fixed-dt MADDPG across dt" of
-benchmarks/RESULTS.md.
+Prints the table and writes the section "VIP and fixed-dt MADDPG across dt"
+(benchmarks/results/vip-and-fixed-dt-maddpg-across-dt.md).
 
     .venv/bin/python benchmarks/bench_dt_robustness.py [--seeds 111,112,113] [--steps 5000] \
         [--maddpg-steps 20000] [--jobs 2] [--out-dir runs/bench_dt_robustness]
@@ -79,7 +79,7 @@ def main(argv=None) -> int:
     parser.add_argument("--out-dir", default="runs/bench_dt_robustness",
                         help="where the runs go; a complete run there is not trained again")
     parser.add_argument("--jobs", type=int, default=1, help="runs trained in parallel (default 1)")
-    parser.add_argument("--no-write", action="store_true", help="print only, leave RESULTS.md")
+    parser.add_argument("--no-write", action="store_true", help="print only, write no results file")
     args = parser.parse_args(argv)
     try:
         seeds = [int(s) for s in args.seeds.split(",")]

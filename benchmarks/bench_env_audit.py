@@ -1,7 +1,7 @@
 """The time of an environment task's default audit, part by part: the Monte-Carlo value and
 gradient (the reference) against the model-based sections (hjbcheck.audit.environment_audit).
 Trains a short seeded run per task first (not timed). Writes the section "Environment audit
-time" of benchmarks/RESULTS.md.
+time" (benchmarks/results/environment-audit-time.md).
 
     .venv/bin/python benchmarks/bench_env_audit.py [--tasks mpe-spread,mamujoco-swimmer-2x1]
         [--algo vip] [--steps 300] [--states 32]

@@ -4,7 +4,7 @@ For N = 2, 4, 8, 16, 32 (state dimension 2N, N inputs, rho 0.95, u_max 10) it ti
 analytic.lqr.solve (input checks, PBH test, CARE, residuals; scipy's bare
 solve_continuous_are beside it) and analytic.lqr.bound_validity on states from the initial
 distribution and uniform in the box, and prints the results and writes them as the section
-"LQR scaling" of benchmarks/RESULTS.md (the other sections are left as they are).
+"LQR scaling" (benchmarks/results/lqr-scaling.md).
 
     .venv/bin/python benchmarks/bench_lqr.py [--states 1000] [--seed 0]
 

@@ -4,7 +4,7 @@ For each task and copy count, transitions per second (CPU time) of `env.step` at
 own step (frame_skip frames, so both do the same physics), against the same number of raw
 Gymnasium MuJoCo environments (the robot mamujoco_v1 wraps) stepped in a Python loop, the
 reference. The target of issue 10 is an overhead of at most 10% (ratio >= 0.9). Writes the
-section "MaMuJoCo overhead" of benchmarks/RESULTS.md.
+section "MaMuJoCo overhead" (benchmarks/results/mamujoco-overhead.md).
 
     .venv/bin/python benchmarks/bench_mamujoco.py [--steps 200] [--counts 1 16]
 """

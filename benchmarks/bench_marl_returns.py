@@ -5,8 +5,8 @@ Every policy is rolled out over the same episodes (the task's initial states and
 seed 123, episode_steps steps, discounted from each episode's start): each run file given
 (all on the task with its default parameters), the zero action, and on mpe-spread a
 hand-written fixed-assignment PD law (agent i heads for landmark i,
-u = clip(3 (landmark - p) - v)). Writes the section "Returns on TASK" of
-benchmarks/RESULTS.md. The runs come from, e.g.,
+u = clip(3 (landmark - p) - v)). Writes the section "Returns on TASK"
+(benchmarks/results/returns-on-TASK.md, TASK in lower case). The runs come from, e.g.,
 
     hjbcheck train mpe-spread --algo vip --seed 0 --steps 3000 --out runs/spread-vip.pt \\
         --set algo.observation='"local"' --set train.log_every=250 --threads 1

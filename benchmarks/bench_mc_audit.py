@@ -1,6 +1,6 @@
 """The Monte-Carlo value and finite-difference gradient audit of run files
 (hjbcheck.audit.monte_carlo.audit_run), one row per run. Writes the section "Monte-Carlo audit"
-of benchmarks/RESULTS.md.
+(benchmarks/results/monte-carlo-audit.md).
 
     .venv/bin/python benchmarks/bench_mc_audit.py RUN.pt ... [--count 8] [--dt 0.01]
 """

@@ -8,7 +8,7 @@ fresh process, `hjbcheck groundtruth oscillator --states N --dist box --task-set
 comes from os.wait4 (the kernel's ru_maxrss of that child alone). With --baseline COMMIT the
 same commands also run on that commit's package sources (`git archive`, put first on
 PYTHONPATH), in the same session on the same machine, and the table gives the ratios. Writes
-the section "Memory" of benchmarks/RESULTS.md.
+the section "Memory" (benchmarks/results/memory.md).
 """
 
 from __future__ import annotations
@@ -49,7 +49,7 @@ def main(argv=None) -> int:
                         help="comma-separated state counts (default 1024,100000)")
     parser.add_argument("--baseline", default=None,
                         help="a commit whose sources run the same commands (e.g. main~3)")
-    parser.add_argument("--no-write", action="store_true", help="print, leave RESULTS.md")
+    parser.add_argument("--no-write", action="store_true", help="print, write no results file")
     args = parser.parse_args(argv)
     counts = [int(s) for s in args.states.split(",")]
 

@@ -4,8 +4,8 @@ For each task (mpe-spread, mpe-tag) and each copy count, transitions per second 
 `env.step` with a dt drawn per copy from the task's law (U(0.05, 0.15); the batch takes
 ceil(max dt / 0.025) = 6 RK4 substeps, each with four evaluations of the contact forces), against the same number of raw
 mpe2 parallel environments (continuous actions, upstream's one Euler step of 0.1 s) stepped one
-after another in a Python loop, the reference. Writes the section "MPE throughput" of
-benchmarks/RESULTS.md.
+after another in a Python loop, the reference. Writes the section "MPE throughput"
+(benchmarks/results/mpe-throughput.md).
 
     .venv/bin/python benchmarks/bench_mpe.py [--steps 50] [--counts 1 8 64 256]
 """

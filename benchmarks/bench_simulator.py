@@ -7,7 +7,7 @@ against two references run in the same process: the same simulator stepping one 
 (the per-state loop), and the Van Loan block exponential of each state's dt one state at a time
 (the form the simulator used before, kept as its reference and fallback). Each rate is the best
 of --repeats runs (CPU time), so that other jobs on the machine disturb it less. Writes the
-section "Simulator throughput" of benchmarks/RESULTS.md.
+section "Simulator throughput" (benchmarks/results/simulator-throughput.md).
 
     .venv/bin/python benchmarks/bench_simulator.py [--batch 256] [--steps 20] [--repeats 3]
 """
@@ -79,7 +79,7 @@ def main(argv=None) -> int:
     parser.add_argument("--batch", type=int, default=256)
     parser.add_argument("--steps", type=int, default=20)
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--no-write", action="store_true", help="print only, leave RESULTS.md")
+    parser.add_argument("--no-write", action="store_true", help="print only, write no results file")
     args = parser.parse_args(argv)
     load = os.getloadavg()[0]
     rows = []

@@ -22,8 +22,8 @@ trainer's own time_s (environment steps and updates; not the logging, the checkp
 chunks' reloads), for the fit the update loop. Each method stops when the smallest threshold
 is reached or its training time exceeds --budget-s.
 
-Prints the table and writes the section "VIP time to accuracy" of benchmarks/RESULTS.md (the
-other sections are left as they are).
+Prints the table and writes the section "VIP time to accuracy"
+(benchmarks/results/vip-time-to-accuracy.md).
 
     .venv/bin/python benchmarks/bench_time_to_accuracy.py [--seed 111] [--budget-s 300] \
         [--steps-max 100000] [--threads 1]
@@ -119,7 +119,7 @@ def supervised_fit(task, solution, probe: LQRProbe, sampler, seed: int, budget_s
     """Fit VIP's value network to V* and grad V* on batches from `sampler()` (numpy (B, n)).
 
     Returns the progress on the probe states and, when `box_states` are given, the same
-    gradient error on them (against the unconstrained -2Px: DESIGN.md's measure).
+    gradient error on them (against the unconstrained -2Px, a measure of the fit's own accuracy).
     """
     cfg = VIPConfig()
     generator = torch.Generator().manual_seed(seed)
@@ -218,7 +218,7 @@ def main(argv=None) -> int:
                         help="supervised updates between evaluations (default 50)")
     parser.add_argument("--eval-states", type=int, default=1024,
                         help="optimal trajectories of the evaluation set (default 1024)")
-    parser.add_argument("--no-write", action="store_true", help="print only, leave RESULTS.md")
+    parser.add_argument("--no-write", action="store_true", help="print only, write no results file")
     args = parser.parse_args(argv)
     for name in ("budget_s", "steps_max", "threads", "eval_every", "fit_eval_every",
                  "eval_states"):
@@ -301,7 +301,7 @@ def _section(command, args, load, probe, scales, fits, box_eval, vips, wall) -> 
         f"(8 envs, 1 update per step) resumed every {args.eval_every} steps."), "",
         (f"rms |grad V*| is {scales[0]:.3g} on the evaluation states and {scales[1]:.3g} on the "
          "box: the same absolute error is a larger relative error here than on the box, where "
-         "DESIGN.md's reference probe measured its fit."), "",
+         "the last fit row measures it."), "",
         f"| method | {heads} | best error |",
         "|---|" + "---|" * len(THRESHOLDS) + "---|",
     ]
@@ -309,7 +309,7 @@ def _section(command, args, load, probe, scales, fits, box_eval, vips, wall) -> 
         cells = " | ".join(_time_cell(p, lv, "updates") for lv in THRESHOLDS)
         lines.append(f"| fit, {label} | {cells} | {p.best[0]:.4f} |")
     cells = " | ".join(_time_cell(box_eval, lv, "updates") for lv in THRESHOLDS)
-    lines.append(f"| fit on the box, error on 4096 box states (DESIGN.md's measure; not the "
+    lines.append(f"| fit on the box, error on 4096 box states (the fit's own measure; not the "
                  f"evaluation set) | {cells} | {box_eval.best[0]:.4f} |")
     for label, (p, _) in vips.items():
         cells = " | ".join(_time_cell(p, lv, "steps") for lv in THRESHOLDS)

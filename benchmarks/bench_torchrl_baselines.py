@@ -1,6 +1,7 @@
 """Benchmark: the torchrl baselines (MAPPO, MATD3, a library MADDPG) against the hand-written MADDPG.
 
-Two sections of benchmarks/RESULTS.md (the baselines extra must be installed):
+Two results files, benchmarks/results/torchrl-baselines-throughput.md and
+library-maddpg-against-the-hand-written-one.md (the baselines extra must be installed):
 
 - "torchrl baselines throughput": in one process and one torch thread, each method trains
   `--throughput-steps` environment steps on the oscillator with its default settings
@@ -169,7 +170,7 @@ def main(argv=None) -> int:
                         help="the throughput section only")
     parser.add_argument("--skip-throughput", action="store_true",
                         help="the seeds section only")
-    parser.add_argument("--no-write", action="store_true", help="print only, leave RESULTS.md")
+    parser.add_argument("--no-write", action="store_true", help="print only, write no results file")
     args = parser.parse_args(argv)
     seeds = [int(s) for s in args.seeds.split(",")]
     algos = args.algos.split(",")

@@ -1,17 +1,17 @@
 """Benchmark: the training cost of every registered algorithm on the oscillator, in one process.
 
-Section "Training cost per method" of benchmarks/RESULTS.md. Every algorithm of
-hjbcheck.algorithms.registry.ALGORITHMS (one whose optional extra is missing is skipped, with the reason)
-trains `--steps` environment steps on the oscillator through hjbcheck.training.loop.train with the
-settings that the study file `--study` (default studies/osc_baselines.toml) gives its variant
-(VIP and vip-novgi with studies/oscillator_vip.toml, the baselines with their defaults), one
-torch thread. The methods take turns, round-robin, `--rounds` times (every second round in
-reverse order), so that a change of the machine's load falls on all of them; reported per
-method is the least time per environment step over the rounds (the trainer's time_s: acting,
-environment and updates, not logging or checkpoints), its ratio to VIP's of the same process,
-where in the window the first update and the first actor update fall (from the configs), and
-the full-budget estimate beside the training time the study's runs measured
-(`--study-results`, the "Runs" table of its results.md).
+Section "Training cost per method" (benchmarks/results/training-cost-per-method.md). Every algorithm
+of hjbcheck.algorithms.registry.ALGORITHMS (one whose optional extra is missing is skipped, with the
+reason) trains `--steps` environment steps on the oscillator through hjbcheck.training.loop.train
+with the settings that the study file `--study` (default studies/osc_baselines.toml) gives its
+variant (VIP and vip-novgi with studies/oscillator_vip.toml, the baselines with their defaults), one
+torch thread. The methods take turns, round-robin, `--rounds` times (every second round in reverse
+order), so that a change of the machine's load falls on all of them; reported per method is the
+least time per environment step over the rounds (the trainer's time_s: acting, environment and
+updates, not logging or checkpoints), its ratio to VIP's of the same process, where in the window
+the first update and the first actor update fall (from the configs), and the full-budget estimate
+beside the training time the study's runs measured (`--study-results`, the "Runs" table of its
+results.md).
 
     .venv/bin/python benchmarks/bench_training_cost.py [--steps 1000] [--rounds 2] \
         [--steps-for ctmbrl=500] [--algos vip,maddpg] [--seed 111] \
@@ -301,7 +301,7 @@ def main(argv=None) -> int:
     parser.add_argument("--study", type=Path, default=Path("studies/osc_baselines.toml"))
     parser.add_argument("--study-results", type=Path,
                         default=Path("paper_figs/osc_baselines/results.md"))
-    parser.add_argument("--no-write", action="store_true", help="print only, leave RESULTS.md")
+    parser.add_argument("--no-write", action="store_true", help="print only, write no results file")
     args = parser.parse_args(argv)
     names = args.algos.split(",")
     unknown = [n for n in names if n not in ALGORITHMS]

@@ -13,8 +13,8 @@
    (read from git) against the working tree's, on the same states in the same process,
    alternating, best of --repeats.
 
-Prints the results and writes them as the section "Trajectory optimisation" of
-benchmarks/RESULTS.md (the other sections are left as they are).
+Prints the results and writes them as the section "Trajectory optimisation"
+(benchmarks/results/trajectory-optimisation.md).
 """
 
 from __future__ import annotations
@@ -287,7 +287,7 @@ def main(argv=None) -> int:
     parser.add_argument("--baseline", default=BASELINE,
                         help="the commit of analytic/trajopt.py to compare against")
     parser.add_argument("--repeats", type=int, default=2)
-    parser.add_argument("--no-write", action="store_true", help="print only, leave RESULTS.md")
+    parser.add_argument("--no-write", action="store_true", help="print only, write no results file")
     args = parser.parse_args(argv)
     lines = [
         f"## {SECTION}",

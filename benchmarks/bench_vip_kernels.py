@@ -11,7 +11,7 @@ network 128-128 tanh, dynamics and reward models 128-128 ReLU, normalisation fit
   loop, for the values alone and for a training step (create_graph, L1 loss, backward);
 
 checks that the fast and slow results agree, prints a table and writes it as the section
-"Batched VGI target and HJB residual" of benchmarks/RESULTS.md (other sections are left alone).
+"Batched VGI target and HJB residual" (benchmarks/results/batched-vgi-target-and-hjb-residual.md).
 
     .venv/bin/python benchmarks/bench_vip_kernels.py [--batch 1024] [--threads 1]
 """

@@ -10,7 +10,8 @@ the fixed point of the VGI target with the exact model along the same trajectori
 backwards from the exact gradient at the last state), which differs from -2Px by O(dt) because
 the action is held over each step.
 
-Prints a table and writes it as the section "VIP critic loss scaling" of benchmarks/RESULTS.md.
+Prints a table and writes it as the section "VIP critic loss scaling"
+(benchmarks/results/vip-critic-loss-scaling.md).
 
     .venv/bin/python benchmarks/bench_vip_loss_scale.py [--updates 8000] [--seeds 2] [--workers 2]
 """

@@ -11,8 +11,8 @@ times with one torch thread (CPU time, best of --repeats):
 - the three parts (`update_models`, `update_critic`, `update_actor`) and, inside the critic
   step, the VGI target alone (`vgi_target` with the policy), to show where the time goes.
 
-Prints the table and writes the section "VIP update cost against state dimension" of
-benchmarks/RESULTS.md.
+Prints the table and writes the section "VIP update cost against state dimension"
+(benchmarks/results/vip-update-cost-against-state-dimension.md).
 
     .venv/bin/python benchmarks/bench_vip_scaling.py [--batch 256] [--updates 20] [--repeats 3]
 """
@@ -89,7 +89,7 @@ def main(argv=None) -> int:
     parser.add_argument("--batch", type=int, default=256)
     parser.add_argument("--updates", type=int, default=20, help="calls per timed run")
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--no-write", action="store_true", help="print only, leave RESULTS.md")
+    parser.add_argument("--no-write", action="store_true", help="print only, write no results file")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     load = os.getloadavg()[0]

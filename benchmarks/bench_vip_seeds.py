@@ -19,8 +19,8 @@ fewer steps (an interrupted run) is resumed; one trained with other settings tha
 is refused (runs are matched by settings, not by code: use a fresh OUT_DIR after a change).
 Runs can train in parallel (--jobs); the audits run one after the other.
 
-Prints the table and writes the section "VIP and VIP w/o VGI over seeds" of
-benchmarks/RESULTS.md (the other sections are left as they are).
+Prints the table and writes the section "VIP and VIP w/o VGI over seeds"
+(benchmarks/results/vip-and-vip-w-o-vgi-over-seeds.md).
 
     .venv/bin/python benchmarks/bench_vip_seeds.py [--seeds 111,112,113,114,115] \
         [--steps 5000] [--out-dir runs/bench_vip_seeds] [--jobs 1] [--threads 1]
@@ -153,7 +153,7 @@ def main(argv=None) -> int:
                         help="runs trained in parallel (default 1: the machine is shared)")
     parser.add_argument("--threads", type=int, default=1,
                         help="torch threads per training process (default 1)")
-    parser.add_argument("--no-write", action="store_true", help="print only, leave RESULTS.md")
+    parser.add_argument("--no-write", action="store_true", help="print only, write no results file")
     args = parser.parse_args(argv)
     try:
         seeds = [int(s) for s in args.seeds.split(",")]

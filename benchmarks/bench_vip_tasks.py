@@ -15,7 +15,8 @@ value, gradient and policy relative L2 errors on those states, the return gap to
 mean V*(x0) and the ground-truth methods used. A complete run already in OUT_DIR is audited
 without training again.
 
-Prints the table and writes the section "VIP across tasks" of benchmarks/RESULTS.md.
+Prints the table and writes the section "VIP across tasks"
+(benchmarks/results/vip-across-tasks.md).
 
     .venv/bin/python benchmarks/bench_vip_tasks.py [--seed 111] [--steps 5000] [--jobs 2] \
         [--out-dir runs/bench_vip_tasks]
@@ -92,7 +93,7 @@ def main(argv=None) -> int:
     parser.add_argument("--out-dir", default="runs/bench_vip_tasks",
                         help="where the runs go (default runs/bench_vip_tasks)")
     parser.add_argument("--jobs", type=int, default=1, help="runs trained in parallel (default 1)")
-    parser.add_argument("--no-write", action="store_true", help="print only, leave RESULTS.md")
+    parser.add_argument("--no-write", action="store_true", help="print only, write no results file")
     args = parser.parse_args(argv)
     if args.steps < 1 or args.jobs < 1:
         parser.error("--steps and --jobs must be >= 1")

@@ -1,5 +1,6 @@
-"""Shared by the benchmarks: the RESULTS.md section writer (each benchmark owns one "## SECTION"
-and replaces only that one), the code version a result was measured on, and the job runner."""
+"""Shared by the benchmarks: the results writer (each benchmark owns one section, written as its
+own file benchmarks/results/SLUG.md, and leaves every other file alone), the code version a
+result was measured on, and the job runner."""
 
 from __future__ import annotations
 
@@ -12,25 +13,24 @@ from pathlib import Path
 
 from hjbcheck.support.files import write_text
 
-RESULTS = Path(__file__).with_name("RESULTS.md")
+RESULTS_DIR = Path(__file__).with_name("results")
+
+
+def results_file(section: str) -> Path:
+    """The file of a section: benchmarks/results/ and the section's title in lower case, each
+    run of other characters one hyphen ("VIP time to accuracy" -> vip-time-to-accuracy.md)."""
+    return RESULTS_DIR / (re.sub(r"[^a-z0-9]+", "-", section.lower()).strip("-") + ".md")
 
 
 def write_section(section: str, text: str) -> None:
-    """Replace (or append) the section headed `## {section}` of RESULTS.md with `text`.
+    """Write `text` (headed `## {section}`) as the section's own results file, atomically,
+    replacing what that file held; the other benchmarks' files are left alone.
 
-    Sections are separated by one blank line whatever blank lines `text` ends with.
+    The file ends in exactly one newline whatever blank lines `text` ends with.
     """
-    old = RESULTS.read_text() if RESULTS.exists() else "# Benchmark results\n"
-    pattern = re.compile(rf"^## {re.escape(section)}\n.*?(?=^## |\Z)", re.MULTILINE | re.DOTALL)
-    body = text.rstrip("\n") + "\n"
-    match = pattern.search(old)
-    if match:
-        after = old[match.end():]
-        new = old[:match.start()] + body + ("\n" if after else "") + after
-    else:
-        new = old.rstrip("\n") + "\n\n" + body
-    write_text(RESULTS, new)
-    print(f"wrote section {section!r} of {RESULTS}")
+    path = results_file(section)
+    write_text(path, text.rstrip("\n") + "\n")
+    print(f"wrote section {section!r} to {path}")
 
 
 def command_line(script: str, argv=None) -> str:
@@ -41,8 +41,8 @@ def command_line(script: str, argv=None) -> str:
 
 
 def publish(section: str, text: str, write: bool = True) -> None:
-    """Print a benchmark's section and, unless write is False (--no-write), put it into
-    RESULTS.md."""
+    """Print a benchmark's section and, unless write is False (--no-write), write its results
+    file."""
     print(text)
     if write:
         write_section(section, text)
