@@ -2,13 +2,15 @@
 
 benchmarks/README.md lists every benchmark script and every results file; every relative link
 (and its #anchor) in the top-level README, docs/, benchmarks/README.md and paper_figs/README.md
-points at a file (and a heading) that exists; docs/cli.md names every option of every
-subcommand; benchmarks/results.py writes each section as its own file.
+points at a file (and a heading) that exists; every dotted hjbcheck name they cite imports;
+docs/cli.md names every option of every subcommand; benchmarks/results.py writes each section as
+its own file.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import importlib.util
 import re
 from pathlib import Path
@@ -103,6 +105,37 @@ def test_the_link_check_finds_a_missing_file_and_a_missing_heading(tmp_path):
                    "# Top\n")
     assert broken_links(doc) == ["gone.md (no such file)",
                                  "there.md#no-such-section (no such heading)"]
+
+
+def missing_names(text: str) -> list[str]:
+    """The dotted names hjbcheck.X.Y in `text` that do not import (schema names like
+    hjbcheck.audit/1 are not module names)."""
+    missing = []
+    for name in sorted(set(re.findall(r"\bhjbcheck(?:\.[A-Za-z_]\w*)+\b(?!/)", text))):
+        parts = name.split(".")
+        for k in range(len(parts), 0, -1):
+            try:
+                obj = importlib.import_module(".".join(parts[:k]))
+            except ModuleNotFoundError:
+                continue
+            try:
+                for attr in parts[k:]:
+                    obj = getattr(obj, attr)
+            except AttributeError:
+                missing.append(name)
+            break
+    return missing
+
+
+@pytest.mark.parametrize("doc", LINKED, ids=lambda p: str(p.relative_to(ROOT)))
+def test_the_modules_and_names_the_docs_cite_exist(doc):
+    assert missing_names(doc.read_text()) == []
+
+
+def test_the_name_check_finds_a_moved_module_and_a_missing_name():
+    assert missing_names("hjbcheck.audit.read_audit, `hjbcheck.audit/1`, hjbcheck.tasks.") == []
+    assert missing_names("hjbcheck.nowhere.thing and hjbcheck.audit.no_such_name") == [
+        "hjbcheck.audit.no_such_name", "hjbcheck.nowhere.thing"]
 
 
 def test_no_document_cites_a_file_that_left_the_repository():
