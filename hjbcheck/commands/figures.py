@@ -81,17 +81,6 @@ def _slug(label: str) -> str:
     return re.sub(r"[^A-Za-z0-9._-]+", "-", label).strip("-") or "run"
 
 
-def _plain(x):
-    """JSON-able numbers: NaN and infinities as None."""
-    if isinstance(x, dict):
-        return {str(k): _plain(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_plain(v) for v in x]
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
-
-
 def _run_figures(runs: list, args, drawn: list, skipped: list) -> None:
     """The per-run figures of the run inputs (one task), into drawn / skipped."""
     from hjbcheck.figures import plot
@@ -204,7 +193,7 @@ def _study_figures(study, args, drawn: list, skipped: list) -> None:
 def run(args) -> int:
     from hjbcheck.figures import inputs as figure_inputs
     from hjbcheck.support.config import parse_device
-    from hjbcheck.support.files import check_writable, write_bytes, write_json
+    from hjbcheck.support.files import check_writable, jsonable, write_bytes, write_json
 
     threads.set_threads(args.threads)
     out = check_writable(args.out, kind="dir")
@@ -241,7 +230,7 @@ def run(args) -> int:
             write_bytes(path, data)
             files.append(str(path))
         listing.append({"name": d.name, "files": files, "inputs": d.inputs,
-                        "numbers": _plain(d.numbers)})
+                        "numbers": jsonable(d.numbers)})
         print(f"wrote {d.name}.{{{','.join(d.data)}}} from {', '.join(d.inputs[:3])}"
               + (f" and {len(d.inputs) - 3} more" if len(d.inputs) > 3 else ""))
     for s in skipped:

@@ -1,7 +1,8 @@
 """Atomic file writes: a reader never sees a half-written file, and a failed write loses nothing.
 
 And the check every command makes of its output path before it computes anything
-(`check_writable`): one line saying why the path cannot be written.
+(`check_writable`): one line saying why the path cannot be written; and `jsonable`, the one
+sanitiser of the data a command writes as JSON.
 """
 
 from __future__ import annotations
@@ -9,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import math
 import os
 import re
 import tempfile
@@ -51,6 +53,33 @@ def write_text(path, text: str) -> None:
 
 def write_json(path, obj) -> None:
     write_text(path, json.dumps(obj, indent=2, sort_keys=False, allow_nan=False) + "\n")
+
+
+def jsonable(x):
+    """`x` as plain JSON data that write_json takes (JSON has no NaN, no infinities).
+
+    Mappings get str keys; lists, tuples and numpy arrays become lists; bool, str, None and
+    Python int stay as they are (an int of any size), numpy integers and booleans become int
+    and bool; every other number (numpy floats, torch scalars) becomes a float, or None where
+    it is not finite; anything else becomes its str.
+    """
+    if isinstance(x, dict):
+        return {str(k): jsonable(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return jsonable(x.tolist())
+    if isinstance(x, bool | str | int) or x is None:
+        return x
+    if isinstance(x, np.bool_ | np.integer):
+        return x.item()
+    try:
+        v = float(x)
+    except OverflowError:  # a number beyond a float's range: not finite
+        return None
+    except (TypeError, ValueError):
+        return str(x)
+    return v if math.isfinite(v) else None
 
 
 def write_npz(path, **arrays) -> None:
