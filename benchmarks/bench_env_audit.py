@@ -1,5 +1,5 @@
 """The time of an environment task's default audit, part by part: the Monte-Carlo value and
-gradient (the reference) against the model-based sections (hjbcheck.audit.environment_audit).
+gradient (the reference) against the model-based sections (hjbcheck.audit.environment.model_sections).
 Trains a short seeded run per task first (not timed). Writes the section "Environment audit
 time" of benchmarks/RESULTS.md.
 
@@ -20,8 +20,8 @@ import torch
 from results import code_version, command_line, publish
 
 from hjbcheck import tasks
-from hjbcheck.audit import environment_audit as ea
-from hjbcheck.audit import monte_carlo as mc
+from hjbcheck.audit.environment import model_sections as ea
+from hjbcheck.audit.environment import monte_carlo as mc
 from hjbcheck.training.loop import train
 
 SECTION = "Environment audit time"

@@ -24,7 +24,7 @@ import torch
 from results import code_version, command_line, publish
 
 from hjbcheck import tasks
-from hjbcheck.audit.monte_carlo import policy_of
+from hjbcheck.audit.environment.monte_carlo import policy_of
 from hjbcheck.training.runfile import load_run
 
 

@@ -1,5 +1,5 @@
 """The Monte-Carlo value and finite-difference gradient audit of run files
-(hjbcheck.audit.monte_carlo.audit_run), one row per run. Writes the section "Monte-Carlo audit"
+(hjbcheck.audit.environment.monte_carlo.audit_run), one row per run. Writes the section "Monte-Carlo audit"
 of benchmarks/RESULTS.md.
 
     .venv/bin/python benchmarks/bench_mc_audit.py RUN.pt ... [--count 8] [--dt 0.01]
@@ -12,7 +12,7 @@ import argparse
 import torch
 from results import code_version, command_line, publish
 
-from hjbcheck.audit.monte_carlo import audit_run
+from hjbcheck.audit.environment.monte_carlo import audit_run
 from hjbcheck.training.runfile import load_run
 
 SECTION = "Monte-Carlo audit"

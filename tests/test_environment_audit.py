@@ -15,7 +15,13 @@ from analytic.closed_form import CoupledDuffing
 from hjbcheck.algorithms.networks import TrueModel
 from hjbcheck.audit import contraction as vgi
 from hjbcheck.audit import dt_sweep
-from hjbcheck.audit.environment_audit import (
+from hjbcheck.audit.environment import MonteCarloAudit
+from hjbcheck.audit.environment.finite_differences import (
+    check_dts,
+    simulator_drift,
+    simulator_jacobian,
+)
+from hjbcheck.audit.environment.model_sections import (
     LearnedModels,
     audit_environment,
     contraction_section,
@@ -24,11 +30,7 @@ from hjbcheck.audit.environment_audit import (
     model_section,
     residual_section,
 )
-from hjbcheck.audit.environment_fd import (
-    check_dts,
-    simulator_drift,
-    simulator_jacobian,
-)
+from hjbcheck.audit.environment.report import report_markdown
 from hjbcheck.support.errors import UserError
 from hjbcheck.tasks import AsEnvironment, Oscillator
 
@@ -90,14 +92,15 @@ def test_residual_with_the_exact_drift_vanishes_for_the_lqr_value(oscillator):
     env = AsEnvironment(task)
     V, G = solution.value(X), solution.grad(X)
     drift = simulator_drift(env, X, U)
-    out = residual_section(task.rho, V, G, X, U, drift, _learned(task, X, U), "", "u*")
+    out = residual_section(task.rho, V, G, X, U, drift, _learned(task, X, U), "", "u*").to_json()
     sim, learned = out["simulator"], out["learned_model"]
     assert out["method"] == "finite_difference"
     # Zero up to the drift's O(h^2), which its stated O(h) uncertainty covers.
     assert sim["rms"] <= sim["uncertainty_rms"] and sim["rel_max_abs"] < 1e-5
     assert learned["rel_max_abs"] < 1e-10  # the exact model: zero to rounding
     # A critic 10% off has a residual of 10% of rho |V| and more (the gradient's share too).
-    off = residual_section(task.rho, 1.1 * V, 1.1 * G, X, U, drift, None, "model-free", "u*")
+    off = residual_section(task.rho, 1.1 * V, 1.1 * G, X, U, drift, None, "model-free",
+                         "u*").to_json()
     assert off["simulator"]["rel_rms"] > 0.05
     assert off["learned_model"] == {"skipped": "model-free"}
 
@@ -107,7 +110,7 @@ def test_the_exact_model_is_accurate_and_a_wrong_one_is_not(oscillator):
     env = AsEnvironment(task)
     drift = simulator_drift(env, X, U)
     jacs = [simulator_jacobian(env, X, U, dt) for dt in (0.01, 0.1, 0.3)]
-    out = model_section(X, U, drift, jacs, _learned(task, X, U), GROUPS, "")
+    out = model_section(X, U, drift, jacs, _learned(task, X, U), GROUPS, "").to_json()
     assert [row["dt"] for row in out["by_dt"]] == [0.01, 0.1, 0.3]
     for row in out["by_dt"]:
         for group in ("all", "positions", "velocities"):
@@ -125,10 +128,10 @@ def test_the_exact_model_is_accurate_and_a_wrong_one_is_not(oscillator):
             return 0.8 * super().rate(x, u, dt)
 
     wrong = LearnedModels((Slow(task), TrueModel(task)), X[:2], U[:2], 0.05)
-    bad = model_section(X, U, drift, jacs, wrong, GROUPS, "")
+    bad = model_section(X, U, drift, jacs, wrong, GROUPS, "").to_json()
     assert abs(bad["dt_zero"]["all"]["rate_rel_l2"] - 0.2) < 1e-3
     assert all(abs(row["all"]["increment_rel_l2"] - 0.2) < 1e-9 for row in bad["by_dt"])
-    assert model_section(X, U, drift, jacs, None, GROUPS, "why") == {"skipped": "why"}
+    assert model_section(X, U, drift, jacs, None, GROUPS, "why").to_json() == {"skipped": "why"}
 
 
 def test_contraction_agrees_with_the_analytic_audits_math(oscillator):
@@ -136,7 +139,8 @@ def test_contraction_agrees_with_the_analytic_audits_math(oscillator):
     env = AsEnvironment(task)
     grid = [0.01, 0.1, 0.5, 2.0]
     jacs = [simulator_jacobian(env, X, U, dt) for dt in grid]
-    out = contraction_section(task.rho, jacs, _learned(task, X, U), X, U, task.dt_range, "")
+    out = contraction_section(task.rho, jacs, _learned(task, X, U), X, U, task.dt_range,
+                              "").to_json()
     for i, dt in enumerate(grid):
         exact = vgi.contraction_modulus(np.broadcast_to(scipy.linalg.expm(task.A * dt),
                                                         (len(X), 4, 4)), task.rho, dt)
@@ -149,7 +153,7 @@ def test_contraction_agrees_with_the_analytic_audits_math(oscillator):
         np.broadcast_to(scipy.linalg.expm(task.A * dt), (len(X), 4, 4)), task.rho, dt)
         for dt in grid])
     assert out["learned"]["largest_contracting_dt"] == summary["largest_contracting_dt"]
-    skipped = contraction_section(task.rho, jacs, None, X, U, task.dt_range, "why")
+    skipped = contraction_section(task.rho, jacs, None, X, U, task.dt_range, "why").to_json()
     assert skipped["learned"] == {"skipped": "why"} and skipped["simulator"] == out["simulator"]
 
 
@@ -159,7 +163,7 @@ def test_dt_sweep_matches_the_analytic_sweep_and_the_lqr_value(oscillator):
     x0 = task.sample_initial(np.random.default_rng(4), 8)
     law = lambda x, dt: solution.control(x)
     horizon = np.log(1e3) / task.rho
-    out = dt_sweep_section(env, law, x0, [0.01, 0.1, 0.3], horizon, seed=0)
+    out = dt_sweep_section(env, law, x0, [0.01, 0.1, 0.3], horizon, seed=0).to_json()
     assert out["method"] == "monte_carlo"
     for i, dt in enumerate(out["dt_grid"]):  # the analytic audit's rollout, a second code path
         ref = dt_sweep.policy_return(task, law, x0, horizon, dt)
@@ -196,7 +200,7 @@ def test_audit_environment_of_a_stand_in_run(oscillator):
     env = AsEnvironment(task)
     run = SimpleNamespace(task=env, algo=_LQRAlgo(task, solution), algo_name="lqr")
     out = audit_environment(run, count=4, gradient=False, model_dts=[0.05, 0.1],
-                            sweep_dts=[0.05])
+                            sweep_dts=[0.05]).to_json()
     assert set(out) == {"value", "hjb_residual", "model", "vgi_contraction", "dt_sweep"}
     for key in ("hjb_residual", "model", "vgi_contraction", "dt_sweep"):
         assert "method" in out[key] and "uncertainty" in out[key]
@@ -206,7 +210,8 @@ def test_audit_environment_of_a_stand_in_run(oscillator):
     assert out["vgi_contraction"]["dt_grid"] == [0.05, 0.1]
     free = SimpleNamespace(task=env, algo=_LQRAlgo(task, solution, models=False),
                            algo_name="maddpg")
-    out = audit_environment(run=free, count=4, gradient=False, model_dts=[0.1], sweep_dts=[0.1])
+    out = audit_environment(run=free, count=4, gradient=False, model_dts=[0.1],
+                            sweep_dts=[0.1]).to_json()
     assert "model-free" in out["model"]["skipped"]
     assert "skipped" in out["hjb_residual"]["learned_model"]
     assert out["hjb_residual"]["simulator"]["rel_max_abs"] < 1e-5
@@ -306,6 +311,12 @@ def test_hjbcheck_audit_writes_the_sections_figures_and_one_line_errors(tmp_path
         assert f"## {title}" in report
     for name in ("contraction.png", "dt_sweep.png"):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # The typed sections read back from the file: the same audit.json and report.md.
+    audit = MonteCarloAudit.from_json(doc)
+    assert audit.to_json() == doc
+    assert report_markdown(audit, "oscillator (environment)") == report
+    with pytest.raises(UserError, match="schema"):
+        MonteCarloAudit.from_json({**doc, "schema": "hjbcheck.audit/1"})
 
 
 def test_the_environment_knobs_are_refused_for_an_analytic_run(tmp_path, capsys):
@@ -341,7 +352,7 @@ def test_audit_environment_of_a_trained_mpe_run(tmp_path):
     run = train(tasks.make("mpe-spread", episode_steps=4), "vip", config, steps=6,
                 out=tmp_path / "run.pt", progress=False)
     out = audit_environment(run, count=3, gradient=False, model_dts=[0.05, 0.3],
-                            sweep_dts=[0.1])
+                            sweep_dts=[0.1]).to_json()
     model = out["model"]
     assert set(model["dt_zero"]) == {"all", "positions", "velocities"}
     assert [row["dt"] for row in model["by_dt"]] == [0.05, 0.3]

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from analytic import lqr
-from hjbcheck.audit.monte_carlo import (
+from hjbcheck.audit.environment.monte_carlo import (
     compare_gradient,
     compare_value,
     finite_difference_gradient,
@@ -134,7 +134,7 @@ class _LQRAlgo:
 def test_audit_run_passes_the_truth_and_flags_a_wrong_critic(oscillator):
     from types import SimpleNamespace
 
-    from hjbcheck.audit.monte_carlo import audit_run
+    from hjbcheck.audit.environment.monte_carlo import audit_run
 
     task, solution, _ = oscillator
     right = audit_run(SimpleNamespace(task=task, algo=_LQRAlgo(solution)), count=4)
@@ -152,7 +152,7 @@ def test_audit_run_on_a_trained_mpe_run(tmp_path):
     pytest.importorskip("mpe2")
     from hjbcheck import tasks
     from hjbcheck.algorithms.vip import VIPConfig
-    from hjbcheck.audit.monte_carlo import audit_run
+    from hjbcheck.audit.environment.monte_carlo import audit_run
     from hjbcheck.support.config import RunConfig, TrainConfig
     from hjbcheck.training.loop import train
 

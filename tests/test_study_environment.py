@@ -17,7 +17,7 @@ import pytest
 pytest.importorskip("mpe2")
 
 from hjbcheck import study as hstudy
-from hjbcheck.audit.environment_audit import MONTE_CARLO_SCHEMA
+from hjbcheck.audit.environment import MONTE_CARLO_SCHEMA
 from hjbcheck.executors import make_executor
 from hjbcheck.support.errors import UserError
 
@@ -86,11 +86,11 @@ def _numbers(records) -> dict:
 
 def _policy_value(run_path: str, audit: dict) -> tuple[np.ndarray, np.ndarray]:
     """The Monte-Carlo value of the run's policy and its critic's V at the audit's states,
-    computed here from hjbcheck.audit.monte_carlo's parts."""
+    computed here from hjbcheck.audit.environment.monte_carlo's parts."""
     import torch
 
     from hjbcheck import tasks
-    from hjbcheck.audit import monte_carlo
+    from hjbcheck.audit.environment import monte_carlo
     from hjbcheck.training.runfile import load_run
 
     s = audit["settings"]
@@ -108,7 +108,7 @@ def _episodes(run_path: str, count: int, seed: int) -> np.ndarray:
     """The run's deterministic policy's discounted returns over `count` seeded episodes of its
     task (as benchmarks/bench_marl_returns.py measures them)."""
     from hjbcheck import tasks
-    from hjbcheck.audit.monte_carlo import policy_of
+    from hjbcheck.audit.environment.monte_carlo import policy_of
     from hjbcheck.training.runfile import load_run
 
     run = load_run(run_path)

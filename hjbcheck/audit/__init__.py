@@ -19,6 +19,8 @@ One concept per module:
 - result.py        AuditResult: the typed audit, its slice maps, summary, files
 - report.py        the summary table and report.md
 - core.py          audit_critic, which runs all of it
+- environment/     the audit of environment tasks (no analytic truth): Monte-Carlo value and
+                   gradient, model-based sections, typed audit.json, report, write_audit
 - command.py       `hjbcheck audit RUN.pt`
 
 The Python entry point is `hjbcheck.audit_critic` (hjbcheck.audit.core.audit_critic).

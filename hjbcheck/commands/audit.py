@@ -10,12 +10,11 @@ from __future__ import annotations
 import argparse
 import functools
 import json
-import math
 import sys
 from pathlib import Path
 
 from hjbcheck.audit.core import DEFAULT_DT_GRID, audit_critic
-from hjbcheck.audit.environment_audit import MONTE_CARLO_SCHEMA
+from hjbcheck.audit.environment.writer import check_settings
 from hjbcheck.audit.result import default_out_dir
 from hjbcheck.audit.sections import ComparedRun, RunSource
 from hjbcheck.audit.verdict import DEFAULT_THRESHOLDS, parse_thresholds
@@ -23,7 +22,7 @@ from hjbcheck.groundtruth import TRAJOPT_OPTIONS, check_options
 from hjbcheck.support import threads
 from hjbcheck.support.config import parse_device
 from hjbcheck.support.errors import UserError
-from hjbcheck.support.files import check_writable, write_json, write_text
+from hjbcheck.support.files import check_writable
 
 __all__ = ["add_arguments", "run"]
 
@@ -119,88 +118,15 @@ def _policy_and_models(run):
     return run.algo.policy, run.algo.models
 
 
-def _plain(x):
-    """JSON-able: numpy numbers as floats, non-finite numbers as None (audit.json has no NaN)."""
-    if isinstance(x, dict):
-        return {str(k): _plain(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_plain(v) for v in x]
-    if isinstance(x, bool | str) or x is None:
-        return x
-    try:
-        v = float(x)
-    except (TypeError, ValueError):
-        return str(x)
-    if not math.isfinite(v):
-        return None
-    return int(x) if isinstance(x, int) else v
-
-
-def _num(x) -> str:
-    return "-" if x is None else f"{x:.4g}"
-
-
-def _check_environment_dts(task, mc_dt: float, model_dts, sweep_dts) -> None:
-    """UserError for a dt the environment audit would step for hours: longer than its horizon
-    (a simulator steps a dt in frames; the return sees nothing past the horizon), or a
-    Monte-Carlo dt whose rollouts over the gradient's horizon exceed the sweep's step limit."""
-    from hjbcheck.audit.environment_audit import MAX_SWEEP_STEPS
-
-    horizon = math.log(1e3) / task.rho  # audit_environment's (tail_tolerance 1e-3)
-    for option, dts in (("--mc-dt", [mc_dt]), ("--model-dts", model_dts or []),
-                        ("--sweep-dt", sweep_dts or [])):
-        if max(dts, default=0.0) > horizon:
-            raise UserError(f"{option} {max(dts):g} is longer than the audit's horizon "
-                            f"({horizon:.3g} s = ln(1000) / rho); give dt values below it")
-    steps = 2 * horizon / mc_dt  # the gradient's rollouts: tail_tolerance 1e-6, twice as long
-    if steps > MAX_SWEEP_STEPS:
-        raise UserError(f"--mc-dt {mc_dt:g} takes {steps:.3g} steps per rollout over the "
-                        f"gradient's {2 * horizon:.3g} s horizon; the audit allows "
-                        f"{MAX_SWEEP_STEPS:g} (--mc-dt >= {2 * horizon / MAX_SWEEP_STEPS:.2g})")
-
-
 def _monte_carlo(args, run, out_dir: Path, model_dts, sweep_dts) -> int:
-    """An environment task: the Monte-Carlo audit of the run's own deterministic policy
-    (hjbcheck.audit.monte_carlo: value by rollouts with its uncertainty, gradient by checked
-    central differences) and the model-based sections (hjbcheck.audit.environment_audit:
-    HJB residual, learned-model accuracy, VGI contraction, dt sweep), written as audit.json
-    (schema MONTE_CARLO_SCHEMA), report.md and the contraction and dt-sweep figures."""
-    from hjbcheck.audit import environment_audit, environment_report
-    from hjbcheck.figures.plot import save_png
+    """An environment task: its Monte-Carlo audit (hjbcheck.audit.environment.write_audit)."""
+    from hjbcheck.audit.environment import report, write_audit
 
-    _check_environment_dts(run.task, args.mc_dt, model_dts, sweep_dts)
-    report = environment_audit.audit_environment(run, count=args.mc_states, dt=args.mc_dt,
-                                                 seed=args.seed, model_dts=model_dts,
-                                                 sweep_dts=sweep_dts)
-    source = RunSource.of(args.run, run)
-    doc = _plain({
-        # "source" as the /1 layout had it; "critic" as the analytic audit.json's critic section
-        "schema": MONTE_CARLO_SCHEMA, "task": run.task.params(), "source": source.line,
-        "critic": {"source": source.line, **source.keys()},
-        "settings": {"states": args.mc_states, "dt": args.mc_dt, "seed": args.seed,
-                     "model_dts": report["vgi_contraction"]["dt_grid"],
-                     "sweep_dts": report["dt_sweep"]["dt_grid"]},
-        **report,
-    })
-    value, grad = doc["value"], doc.get("gradient", {}).get("all", {})
-    lines = [f"# Monte-Carlo audit of {doc['source']}", "",
-             (f"Task {run.task.name}: no analytic ground truth, so the critic (trained by "
-              f"{source.algorithm}) is compared with the discounted return of the run's own "
-              f"deterministic policy from {args.mc_states} states (rollouts at dt "
-              f"{args.mc_dt:g}, checked at {2 * args.mc_dt:g}; hjbcheck.audit.monte_carlo)."), "",
-             "| quantity | relative L2 error | uncertainty |", "|---|---|---|",
-             f"| V | {_num(value.get('rel_l2'))} | {_num(value.get('uncertainty'))} |",
-             f"| grad V | {_num(grad.get('rel_l2'))} | {_num(grad.get('uncertainty'))} |", ""]
-    lines += environment_report.report_lines(doc)
-    shown = environment_report.figures(doc, run.algo_name, f"{doc['source']} · task "
-                                       f"{run.task.name}")
-    out_dir.mkdir(parents=True, exist_ok=True)
-    write_json(out_dir / "audit.json", doc)
-    for name, fig in shown.items():
-        save_png(fig, out_dir / f"{name}.png")
-    write_text(out_dir / "report.md", "\n".join(lines))
-    print("\n".join(lines[4:8]))
-    print(f"wrote {out_dir / 'audit.json'}, {out_dir / 'report.md'} and {len(shown)} figures")
+    audit = write_audit(run, out_dir, states=args.mc_states, dt=args.mc_dt, seed=args.seed,
+                        model_dts=model_dts, sweep_dts=sweep_dts, source=args.run)
+    print(report.summary_table(audit))
+    print(f"wrote {out_dir / 'audit.json'}, {out_dir / 'report.md'} and {len(report.FIGURES)} "
+          "figures")
     return 0
 
 
@@ -217,9 +143,7 @@ def run(args) -> int:
     gt_options = _gt_options(args.gt_set)
     device = parse_device(args.device)
     out_dir = check_writable(args.out or default_out_dir(args.run), kind="dir")
-    if args.mc_states < 1 or not (math.isfinite(args.mc_dt) and args.mc_dt > 0):
-        raise UserError(f"--mc-states must be >= 1 and --mc-dt positive, got {args.mc_states} "
-                        f"and {args.mc_dt}")
+    check_settings(args.mc_states, args.mc_dt)
     model_dts = None if args.model_dts is None else _floats(args.model_dts, "--model-dts")
     sweep_dts = None if args.sweep_dt is None else _floats(args.sweep_dt, "--sweep-dt")
     main = load_run(args.run, device=device)

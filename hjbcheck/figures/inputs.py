@@ -198,7 +198,7 @@ def _monte_carlo_critic(audit: dict) -> Any:
 
 def _audit(path: Path):
     """The analytic Audit of an audit.json, or None for a Monte-Carlo one."""
-    from hjbcheck.audit.environment_audit import MONTE_CARLO_SCHEMA
+    from hjbcheck.audit.environment import MONTE_CARLO_SCHEMA
     from hjbcheck.audit.sections import read_audit
 
     d = _read_json(path)

@@ -439,7 +439,7 @@ def dt_sweep_from_runs(runs: dict, dt_grid, states: int, seed: int) -> DtSweep:
     """The sweep from the runs' policies ({label: Run}, one linear-quadratic task), rolled out
     from `states` initial states over the audit's horizon (hjbcheck.audit.dt_sweep)."""
     from hjbcheck.audit import dt_sweep
-    from hjbcheck.audit.environment_audit import MAX_SWEEP_STEPS
+    from hjbcheck.audit.environment.model_sections import MAX_SWEEP_STEPS
     from hjbcheck.audit.reference import episode_time
     from hjbcheck.audit.trajectories import tail_time
 

@@ -7,7 +7,7 @@ behind it are estimated from F alone, each with an error estimate from halving i
 - the drift f(x, u): the forward difference D(h) = (F(x, u, h) - x) / h = f + O(h); the
   estimate is the first-order Richardson extrapolation 2 D(h/2) - D(h) and its error
   |D(h) - D(h/2)| (the plain D(h/2)'s error to first order, so a conservative bound for small
-  h: the Monte-Carlo audit's convention, hjbcheck.audit.monte_carlo);
+  h: the Monte-Carlo audit's convention, hjbcheck.audit.environment.monte_carlo);
 - the one-step Jacobian dF/dx at (x, u, dt), u held: central differences
   (F(x + h_i e_i) - F(x - h_i e_i)) / (2 h_i), h_i = step max(1, |x_i|), at step and step / 2;
   the estimate at step / 2 and its error |J(step) - J(step / 2)| (O(h^2) for a smooth F).

@@ -1,10 +1,11 @@
 """The environment audit's model-based sections: HJB residual, model accuracy, VGI contraction, dt.
 
-Beside the Monte-Carlo value and gradient (hjbcheck.audit.monte_carlo), a run of a task without
-analytic truth is audited at the same states, those along its own deterministic policy's
-trajectories (monte_carlo.sample_states), with the actions u = clip(pi(x, dt_mid)) at the
-middle of the task's dt range. The reference is the simulator itself, differenced
-(hjbcheck.audit.environment_fd), and every number comes with the error of that estimate.
+Beside the Monte-Carlo value and gradient (hjbcheck.audit.environment.monte_carlo), a run of a
+task without analytic truth is audited at the same states, those along its own deterministic
+policy's trajectories (monte_carlo.sample_states), with the actions u = clip(pi(x, dt_mid)) at
+the middle of the task's dt range. The reference is the simulator itself, differenced
+(hjbcheck.audit.environment.finite_differences), and every number comes with the error of that
+estimate. Each section is a typed record (hjbcheck.audit.environment.sections).
 
 - `residual_section`: the HJB residual R = r(x, u) + grad V(x) . f(x, u) - rho V(x), once with
   the simulator's drift (finite differences, step checked by halving) and its reward rate, and
@@ -35,7 +36,7 @@ import numpy as np
 
 from hjbcheck.audit import contraction as vgi
 from hjbcheck.audit.callables import BatchFunction, require_finite
-from hjbcheck.audit.environment_fd import (
+from hjbcheck.audit.environment.finite_differences import (
     Drift,
     StepJacobian,
     check_dts,
@@ -43,8 +44,7 @@ from hjbcheck.audit.environment_fd import (
     simulator_jacobian,
     time_grid,
 )
-from hjbcheck.audit.metrics import finite_or_none, rel_l2
-from hjbcheck.audit.monte_carlo import (
+from hjbcheck.audit.environment.monte_carlo import (
     Policy,
     audit_run,
     coordinate_groups,
@@ -53,11 +53,30 @@ from hjbcheck.audit.monte_carlo import (
     rollout_returns,
     sample_states,
 )
+from hjbcheck.audit.environment.sections import (
+    Contraction,
+    ContractionCurve,
+    DtSweep,
+    EnvironmentSections,
+    GradientComparison,
+    HJBResidual,
+    LearnedResidual,
+    ModelAccuracy,
+    ModelRow,
+    RandomDtSweep,
+    RateError,
+    SimulatorContraction,
+    SimulatorResidual,
+    StepError,
+    ValueComparison,
+)
+from hjbcheck.audit.metrics import finite_or_none, rel_l2
+from hjbcheck.audit.sections import Skipped
 from hjbcheck.support.errors import UserError
 from hjbcheck.tasks.protocol import EnvironmentTask
 
 __all__ = [
-    "MONTE_CARLO_SCHEMA",
+    "MAX_SWEEP_STEPS",
     "LearnedModels",
     "audit_environment",
     "contraction_section",
@@ -69,10 +88,6 @@ __all__ = [
     "residual_statistics",
 ]
 
-# audit.json of an environment task: the Monte-Carlo sections instead of the analytic ones.
-MONTE_CARLO_SCHEMA = "hjbcheck.audit.monte_carlo/1"
-
-
 Groups = Mapping[str, Sequence[int]]
 QUANTILES = (5, 25, 50, 75, 95)
 # Steps per rollout of the dt sweep: beyond this a dt is a typo (1e-6 for 1e-2), not a study.
@@ -81,7 +96,13 @@ MAX_SWEEP_STEPS = 100_000
 
 def default_dts(env: EnvironmentTask) -> list[float]:
     """dt_min / 2, dt_min, the middle, dt_max, 1.5 dt_max and 2 dt_max of the task's range,
-    on its time grid (whole frames, at least one)."""
+    on its time grid (whole frames, at least one).
+
+    Parameters
+    ----------
+    env : EnvironmentTask
+        Its dt_range and time grid (`finite_differences.time_grid`).
+    """
     lo, hi = env.dt_range
     dts = [lo / 2, lo, (lo + hi) / 2, hi, 1.5 * hi, 2 * hi]
     grid = time_grid(env)
@@ -119,7 +140,15 @@ class LearnedModels:
 
 def residual_statistics(residual: np.ndarray, scale: float) -> dict:
     """mean, RMS, mean |R|, max |R| and the quantiles of R, each also divided by `scale`
-    (the rel_ keys)."""
+    (the rel_ keys; None where `scale` is not positive), as ResidualStatistics' fields.
+
+    Parameters
+    ----------
+    residual : ndarray (M,)
+        The residual per state.
+    scale : float
+        The normalisation (rho mean |V|).
+    """
     r = np.asarray(residual, dtype=float)
     stats = {"mean": float(np.mean(r)), "rms": float(np.sqrt(np.mean(r ** 2))),
              "mean_abs": float(np.mean(np.abs(r))), "max_abs": float(np.max(np.abs(r))),
@@ -135,10 +164,25 @@ def _hjb(rho, value, grad, rate, reward) -> np.ndarray:
 
 def residual_section(rho: float, value: np.ndarray, grad: np.ndarray, states: np.ndarray,
                      actions: np.ndarray, drift: Drift, learned: LearnedModels | None,
-                     no_models: str, action: str) -> dict:
-    """The HJB residual of the critic (value (M,), grad (M, n)) at states (M, n) and actions
-    (M, m), with the simulator's drift and with the learned models (see the module docstring).
+                     no_models: str, action: str) -> HJBResidual:
+    """The HJB residual of the critic with the simulator's drift and with the learned models
+    (see the module docstring).
 
+    Parameters
+    ----------
+    rho : float
+        The discount rate.
+    value : ndarray (M,)
+        The critic's V at the states.
+    grad : ndarray (M, n)
+        The critic's grad V at the states.
+    states : ndarray (M, n)
+    actions : ndarray (M, m)
+        The actions held at the states.
+    drift : Drift
+        The simulator's drift and reward rate there, with the drift's error.
+    learned : LearnedModels or None
+        The run's learned models; None for a model-free run.
     no_models : str
         Why there are no learned models, when `learned` is None.
     action : str
@@ -147,32 +191,33 @@ def residual_section(rho: float, value: np.ndarray, grad: np.ndarray, states: np
     scale = rho * float(np.mean(np.abs(value)))
     res_sim = _hjb(rho, value, grad, drift.value, drift.reward_rate)
     bound = np.sum(np.abs(grad) * drift.error, axis=1)  # per state, from the drift's error
-    simulator = {**residual_statistics(res_sim, scale),
-                 "uncertainty_rms": finite_or_none(np.sqrt(np.mean(bound ** 2))),
-                 "uncertainty_max": finite_or_none(np.max(bound)),
-                 "rel_uncertainty_rms": (finite_or_none(np.sqrt(np.mean(bound ** 2)) / scale)
-                                         if scale > 0 else None),
-                 "drift": (f"forward differences of the simulator at h = {drift.steps[0]:g} s "
-                           f"and h / 2, Richardson-extrapolated; error |D(h) - D(h/2)|"),
-                 "reward": "the simulator's reward rate at the step's start"}
-    out: dict = {"method": "finite_difference", "states": len(value), "action": action,
-                 "normalisation": "rho mean |V| over the states", "scale": finite_or_none(scale),
-                 "uncertainty": ("simulator: per state sum_i |dV/dx_i| err(f_i) from the drift's "
-                                 "halving; learned: none (the models are evaluated exactly)"),
-                 "simulator": simulator}
+    simulator = SimulatorResidual(
+        **residual_statistics(res_sim, scale),
+        uncertainty_rms=finite_or_none(np.sqrt(np.mean(bound ** 2))),
+        uncertainty_max=finite_or_none(np.max(bound)),
+        rel_uncertainty_rms=(finite_or_none(np.sqrt(np.mean(bound ** 2)) / scale)
+                             if scale > 0 else None),
+        drift=(f"forward differences of the simulator at h = {drift.steps[0]:g} s "
+               f"and h / 2, Richardson-extrapolated; error |D(h) - D(h/2)|"),
+        reward="the simulator's reward rate at the step's start")
+    learned_model: LearnedResidual | Skipped
     if learned is None:
-        out["learned_model"] = {"skipped": no_models}
+        learned_model = Skipped(no_models)
     else:
         zero = np.zeros(len(value))
         rate = learned.rate(states, actions, zero).reshape(states.shape)
         reward = learned.reward(states, actions).reshape(-1)
         require_finite(rate, "dynamics model rate", "audit states", states)
         require_finite(reward, "reward model", "audit states", states)
-        out["learned_model"] = {
+        learned_model = LearnedResidual(
             **residual_statistics(_hjb(rho, value, grad, rate, reward), scale),
-            "uncertainty_rms": 0.0,
-            "model": "learned rate f_hat(x, u, dt=0) and reward r_hat(x, u)"}
-    return out
+            uncertainty_rms=0.0, model="learned rate f_hat(x, u, dt=0) and reward r_hat(x, u)")
+    return HJBResidual(
+        method="finite_difference", states=len(value), action=action,
+        normalisation="rho mean |V| over the states", scale=finite_or_none(scale),
+        uncertainty=("simulator: per state sum_i |dV/dx_i| err(f_i) from the drift's "
+                     "halving; learned: none (the models are evaluated exactly)"),
+        simulator=simulator, learned_model=learned_model)
 
 
 def _group_rows(groups: Groups, n: int) -> dict[str, list[int]]:
@@ -185,11 +230,27 @@ def _ratio(num: float, den: float) -> float | None:
 
 def model_section(states: np.ndarray, actions: np.ndarray, drift: Drift,
                   jacobians: Sequence[StepJacobian], learned: LearnedModels | None,
-                  groups: Groups, no_models: str) -> dict:
-    """The learned model against the simulator at each dt of `jacobians` (the simulator's
-    steps and Jacobians at those dt) and at dt = 0 (the rate against the drift)."""
+                  groups: Groups, no_models: str) -> ModelAccuracy | Skipped:
+    """The learned model against the simulator at each dt of `jacobians` and at dt = 0 (the
+    rate against the drift); Skipped(no_models) without learned models.
+
+    Parameters
+    ----------
+    states : ndarray (M, n)
+    actions : ndarray (M, m)
+        The actions held at the states.
+    drift : Drift
+        The simulator's drift and reward rate at (states, actions).
+    jacobians : sequence of StepJacobian
+        The simulator's steps and Jacobians at each dt of the grid.
+    learned : LearnedModels or None
+    groups : mapping of str to sequence of int
+        Coordinate groups compared apart besides "all".
+    no_models : str
+        Why there are no learned models, when `learned` is None.
+    """
     if learned is None:
-        return {"skipped": no_models}
+        return Skipped(no_models)
     M, n = states.shape
     rows = _group_rows(groups, n)
     eye = np.eye(n)[None]
@@ -198,73 +259,90 @@ def model_section(states: np.ndarray, actions: np.ndarray, drift: Drift,
     for name, idx in rows.items():
         ref = drift.value[:, idx]
         norm = float(np.linalg.norm(ref))
-        at_zero[name] = {"rate_rel_l2": finite_or_none(rel_l2(rate[:, idx], ref)),
-                         "uncertainty": _ratio(float(np.linalg.norm(drift.error[:, idx])), norm)}
+        at_zero[name] = RateError(
+            rate_rel_l2=finite_or_none(rel_l2(rate[:, idx], ref)),
+            uncertainty=_ratio(float(np.linalg.norm(drift.error[:, idx])), norm))
     by_dt = []
     for jac in jacobians:
         dts = np.full(M, jac.dt)
         xn, J = learned.next_state.value_and_jacobian(states, actions, dts)
         require_finite(xn, "dynamics model", f"audit states at dt {jac.dt:g}", states)
-        row: dict = {"dt": jac.dt}
+        groups_at_dt = {}
         for name, idx in rows.items():
             inc_ref = (jac.next_state - states)[:, idx]
             j_ref = (jac.value - eye)[:, idx, :]
             j_norm = float(np.linalg.norm(j_ref))
-            row[name] = {
-                "increment_rel_l2": finite_or_none(rel_l2((xn - states)[:, idx], inc_ref)),
-                "jacobian_rel_l2": finite_or_none(rel_l2((J - eye)[:, idx, :], j_ref)),
-                "jacobian_uncertainty": _ratio(float(np.linalg.norm(jac.error[:, idx, :])),
-                                               j_norm)}
-        by_dt.append(row)
+            groups_at_dt[name] = StepError(
+                increment_rel_l2=finite_or_none(rel_l2((xn - states)[:, idx], inc_ref)),
+                jacobian_rel_l2=finite_or_none(rel_l2((J - eye)[:, idx, :], j_ref)),
+                jacobian_uncertainty=_ratio(float(np.linalg.norm(jac.error[:, idx, :])),
+                                            j_norm))
+        by_dt.append(ModelRow(dt=jac.dt, groups=groups_at_dt))
     reward = learned.reward(states, actions).reshape(-1)
-    return {
-        "method": "finite_difference", "states": M,
-        "reference": ("the simulator: its step x'(x, u, dt) (set_state, step), its Jacobian by "
-                      "central differences (steps checked by halving) and its drift"),
-        "uncertainty": ("Jacobian: ||err|| / ||J_sim - I|| from the halving; increment: none "
-                        "(the simulator's own step is the reference)"),
-        "errors": ("increment: ||dx_hat - dx|| / ||dx||, dx = x' - x; Jacobian: ||J_hat - J|| "
-                   "/ ||J - I||; rows of a coordinate group"),
-        "jacobian_step": jacobians[0].step if jacobians else None,
-        "dt_zero": at_zero, "by_dt": by_dt,
-        "reward_rel_l2": finite_or_none(rel_l2(reward, drift.reward_rate)),
-    }
+    return ModelAccuracy(
+        method="finite_difference", states=M,
+        reference=("the simulator: its step x'(x, u, dt) (set_state, step), its Jacobian by "
+                   "central differences (steps checked by halving) and its drift"),
+        uncertainty=("Jacobian: ||err|| / ||J_sim - I|| from the halving; increment: none "
+                     "(the simulator's own step is the reference)"),
+        errors=("increment: ||dx_hat - dx|| / ||dx||, dx = x' - x; Jacobian: ||J_hat - J|| "
+                "/ ||J - I||; rows of a coordinate group"),
+        jacobian_step=jacobians[0].step if jacobians else None,
+        dt_zero=at_zero, by_dt=by_dt,
+        reward_rel_l2=finite_or_none(rel_l2(reward, drift.reward_rate)))
 
 
 def contraction_section(rho: float, jacobians: Sequence[StepJacobian],
                         learned: LearnedModels | None, states: np.ndarray, actions: np.ndarray,
-                        dt_range, no_models: str) -> dict:
+                        dt_range, no_models: str) -> Contraction:
     """||A||_2 = e^{-rho dt} ||dx'/dx||_2 per dt with the simulator's and the learned Jacobian
-    (hjbcheck.audit.contraction), at the states and held actions."""
+    (hjbcheck.audit.contraction), at the states and held actions.
+
+    Parameters
+    ----------
+    rho : float
+        The discount rate.
+    jacobians : sequence of StepJacobian
+        The simulator's Jacobians at each dt of the grid.
+    learned : LearnedModels or None
+    states : ndarray (M, n)
+    actions : ndarray (M, m)
+        The actions held at the states.
+    dt_range : (float, float)
+        The task's dt range (the learned maximum inside it is reported).
+    no_models : str
+        Why there are no learned models, when `learned` is None.
+    """
     grid = [j.dt for j in jacobians]
     sim = [vgi.contraction_modulus(j.value, rho, j.dt) for j in jacobians]
     sim_err = [math.exp(-rho * j.dt) * np.linalg.norm(j.error, axis=(1, 2)) for j in jacobians]
 
-    def curve(moduli: list, label: str) -> dict:
-        return {**vgi.modulus_summary(grid, moduli), "map": label,
-                "fraction_below_1": [finite_or_none(np.mean(m < 1.0)) for m in moduli]}
+    def below_1(moduli: list) -> list[float | None]:
+        return [finite_or_none(np.mean(m < 1.0)) for m in moduli]
 
-    simulator = curve(sim, "simulator step (central differences)")
-    simulator["uncertainty_max"] = [finite_or_none(np.max(e)) for e in sim_err]
-    out: dict = {"method": "finite_difference", "states": len(states), "dt_grid": grid,
-                 "dt_range": list(dt_range),
-                 "modulus": "e^{-rho dt} ||dx'/dx||_2, spectral norm, actions held",
-                 "uncertainty": ("simulator: per state e^{-rho dt} ||err(J)||_F from the "
-                                 "Jacobian's halving (bounds the modulus's error); learned: none"),
-                 "simulator": simulator}
-    if learned is None:
-        out["learned"] = {"skipped": no_models}
-    else:
+    simulator = SimulatorContraction(
+        **vgi.modulus_summary(grid, sim), map="simulator step (central differences)",
+        fraction_below_1=below_1(sim),
+        uncertainty_max=[finite_or_none(np.max(e)) for e in sim_err])
+    out = Contraction(
+        method="finite_difference", states=len(states), dt_grid=grid, dt_range=list(dt_range),
+        modulus="e^{-rho dt} ||dx'/dx||_2, spectral norm, actions held",
+        uncertainty=("simulator: per state e^{-rho dt} ||err(J)||_F from the "
+                     "Jacobian's halving (bounds the modulus's error); learned: none"),
+        simulator=simulator, learned=Skipped(no_models))
+    if learned is not None:
         moduli = []
         for j in jacobians:
             J = learned.next_state.value_and_jacobian(states, actions,
                                                       np.full(len(states), j.dt))[1]
             moduli.append(vgi.contraction_modulus(J, rho, j.dt))
-        out["learned"] = curve(moduli, "learned next_state (autograd)")
+        out.learned = ContractionCurve(**vgi.modulus_summary(grid, moduli),
+                                       map="learned next_state (autograd)",
+                                       fraction_below_1=below_1(moduli))
         lo, hi = dt_range
-        inside = [m for dt, m in zip(grid, out["learned"]["max"]) if lo <= dt <= hi]
-        out["learned_max_in_dt_range"] = (None if not inside or None in inside
-                                          else max(inside))
+        inside = [m for dt, m in zip(grid, out.learned.max) if lo <= dt <= hi]
+        out.learned_max_in_dt_range = (None if not inside or None in inside
+                                       else max(inside))  # type: ignore[type-var]
     return out
 
 
@@ -292,10 +370,25 @@ def _check_sweep(dts: Sequence[float], horizon: float) -> None:
 
 
 def dt_sweep_section(env: EnvironmentTask, policy: Policy, initial: np.ndarray,
-                     dts: Sequence[float], horizon: float, seed: int) -> dict:
+                     dts: Sequence[float], horizon: float, seed: int) -> DtSweep:
     """The policy's discounted return from `initial` states at each fixed dt and under the
     task's random dt: the mean, its standard error over the states (None for one state) and
-    the truncation bound e^{-rho T} max |r| / rho."""
+    the truncation bound e^{-rho T} max |r| / rho.
+
+    Parameters
+    ----------
+    env : EnvironmentTask
+        Stepped in place; its state and seed are overwritten.
+    policy : callable (x (M, n), dt (M,)) -> u (M, m)
+    initial : ndarray (M, n)
+        The initial states, one rollout each.
+    dts : sequence of float
+        The fixed dt of the sweep.
+    horizon : float
+        Rollout length in time, T.
+    seed : int
+        Seeds every rollout alike.
+    """
     if not (math.isfinite(horizon) and horizon > 0):
         raise UserError(f"the dt sweep's horizon must be positive, got {horizon}")
     count = len(initial)
@@ -314,14 +407,15 @@ def dt_sweep_section(env: EnvironmentTask, policy: Policy, initial: np.ndarray,
         errors.append(se)
         truncation.append(finite_or_none(tail * np.max(reward_max)))
     random_mean, random_se = stats(_random_dt_returns(env, policy, initial, horizon, seed))
-    return {"method": "monte_carlo", "states": count, "horizon": horizon, "dt_grid": list(dts),
-            "initial_states": "the task's initial distribution (reset), one rollout per state",
-            "uncertainty": ("standard error of the mean over the states (2 of them and the "
-                            "truncation bound make the stated interval); the same states and "
-                            "seed at every dt, so differences between dt are sharper"),
-            "mean_return": means, "standard_error": errors, "truncation_bound": truncation,
-            "random_dt": {"mean_return": random_mean, "standard_error": random_se,
-                          "dt_range": list(env.dt_range)}}
+    return DtSweep(
+        method="monte_carlo", states=count, horizon=horizon, dt_grid=list(dts),
+        initial_states="the task's initial distribution (reset), one rollout per state",
+        uncertainty=("standard error of the mean over the states (2 of them and the "
+                     "truncation bound make the stated interval); the same states and "
+                     "seed at every dt, so differences between dt are sharper"),
+        mean_return=means, standard_error=errors, truncation_bound=truncation,
+        random_dt=RandomDtSweep(mean_return=random_mean, standard_error=random_se,
+                                dt_range=list(env.dt_range)))
 
 
 def model_based_sections(env: EnvironmentTask, policy: Policy, critic: Callable,
@@ -329,7 +423,8 @@ def model_based_sections(env: EnvironmentTask, policy: Policy, critic: Callable,
                          sweep_dts: Sequence[float], sweep_states: int, horizon: float,
                          groups: Groups, seed: int = 0, no_models: str = "no learned models",
                          device="cpu") -> dict:
-    """All four sections at `states` (M, n) of the environment `env`.
+    """All four sections at `states` (M, n) of the environment `env`, by their audit.json key
+    (hjb_residual, model, vgi_contraction, dt_sweep).
 
     Parameters
     ----------
@@ -379,7 +474,7 @@ def model_based_sections(env: EnvironmentTask, policy: Policy, critic: Callable,
 def audit_environment(run, *, count: int = 32, dt: float = 0.01, seed: int = 0,
                       gradient: bool = True, model_dts: Sequence[float] | None = None,
                       sweep_dts: Sequence[float] | None = None, sweep_states: int | None = None,
-                      tail_tolerance: float = 1e-3) -> dict:
+                      tail_tolerance: float = 1e-3) -> EnvironmentSections:
     """The whole audit of a run without analytic truth: the Monte-Carlo value and gradient
     (monte_carlo.audit_run) and the four model-based sections, at the same `count` states
     along the run's deterministic policy.
@@ -397,6 +492,12 @@ def audit_environment(run, *, count: int = 32, dt: float = 0.01, seed: int = 0,
         Initial states of the dt sweep (default `count`).
     tail_tolerance : float
         The dt sweep's horizon is ln(1 / tail_tolerance) / rho.
+
+    Returns
+    -------
+    EnvironmentSections
+        The typed sections (hjbcheck.audit.environment.sections), gradient absent unless
+        asked for.
     """
     from hjbcheck import tasks
 
@@ -412,12 +513,15 @@ def audit_environment(run, *, count: int = 32, dt: float = 0.01, seed: int = 0,
     _check_sweep(sweep_dts, horizon)
     policy = policy_of(run.algo)
     states = sample_states(env, policy, count, seed)
-    out = audit_run(run, dt=dt, seed=seed, gradient=gradient, states=states)
-    models = run.algo.models
-    out |= model_based_sections(
-        env, policy, critic_of(run.algo), states, models, model_dts=model_dts,
+    # audit_run's sections are audit.json's dicts: read as the records they are
+    mc = audit_run(run, dt=dt, seed=seed, gradient=gradient, states=states)
+    sections = model_based_sections(
+        env, policy, critic_of(run.algo), states, run.algo.models, model_dts=model_dts,
         sweep_dts=sweep_dts, sweep_states=sweep_count,
         horizon=horizon, groups=coordinate_groups(run.task) or {}, seed=seed,
         no_models=f"{run.algo_name} learns no models (model-free); the simulator's parts stand",
         device=str(run.algo.device))
-    return out
+    if "gradient" in mc:
+        sections["gradient"] = GradientComparison.from_json(mc["gradient"], "gradient")
+    return EnvironmentSections(value=ValueComparison.from_json(mc["value"], "value"),
+                               **sections)

@@ -32,7 +32,8 @@ tasks; not mpe-tag, whose prey acts randomly).
 `compare_value` and `compare_gradient` turn an estimate and the critic's V or grad V into
 relative L2 errors with their uncertainty, per coordinate group for the gradient.
 `audit_run(run)` does both for a trained run at states along its own policy's trajectories
-and returns audit.json-style sections.
+and returns audit.json-style sections (plain dicts; typed, hjbcheck.audit.environment.sections
+.ValueComparison and GradientComparison).
 """
 
 from __future__ import annotations
@@ -65,8 +66,19 @@ Policy = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 
 def policy_of(algo) -> Policy:
-    """The deterministic policy of a trained algorithm (hjbcheck.algorithms.protocol.Algorithm) as a
-    numpy function (x (M, n), dt (M,)) -> u (M, m)."""
+    """The deterministic policy of a trained algorithm as a numpy function.
+
+    Parameters
+    ----------
+    algo : hjbcheck.algorithms.protocol.Algorithm
+        A trained algorithm (``run.algo``): its ``policy(x, dt)`` on torch tensors, on
+        ``algo.device``.
+
+    Returns
+    -------
+    callable
+        (x (M, n), dt (M,)) -> u (M, m), float64 numpy arrays, without gradients.
+    """
     import torch
 
     dtype = torch.get_default_dtype()
@@ -81,8 +93,18 @@ def policy_of(algo) -> Policy:
 
 
 def critic_of(algo) -> Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]:
-    """The critic of a trained algorithm as a numpy function x (M, n) -> (V (M,), grad V
-    (M, n))."""
+    """The critic of a trained algorithm as a numpy function.
+
+    Parameters
+    ----------
+    algo : hjbcheck.algorithms.protocol.Algorithm
+        A trained algorithm (``run.algo``): its ``value(x)`` and ``value_grad(x)``.
+
+    Returns
+    -------
+    callable
+        x (M, n) -> (V (M,), grad V (M, n)), float64 numpy arrays.
+    """
     import torch
 
     dtype = torch.get_default_dtype()
@@ -97,8 +119,19 @@ def critic_of(algo) -> Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]:
 
 
 def coordinate_groups(task) -> dict[str, list[int]] | None:
-    """{"positions": the task's position_dims, "velocities": the other coordinates}, or None
-    where the task names no positions."""
+    """The task's state coordinates grouped as the gradient and model sections report them.
+
+    Parameters
+    ----------
+    task : Task or EnvironmentTask
+        Its ``position_dims`` (or None) and ``state_dim``.
+
+    Returns
+    -------
+    dict or None
+        {"positions": the task's position_dims, "velocities": the other coordinates}, or None
+        where the task names no positions.
+    """
     positions = task.position_dims
     if positions is None:
         return None
@@ -129,7 +162,22 @@ def _rollout(env: EnvironmentTask, policy: Policy, states: np.ndarray, dt: float
 
 def rollout_returns(env: EnvironmentTask, policy: Policy, states: np.ndarray, dt: float,
                     horizon: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """Discounted returns of `policy` from `states` (M, n) at fixed dt up to `horizon`.
+    """Discounted returns of `policy` from `states` at fixed dt up to `horizon`.
+
+    Parameters
+    ----------
+    env : EnvironmentTask
+        Stepped in place; its state and seed are overwritten.
+    policy : callable (x (M, n), dt (M,)) -> u (M, m)
+        Deterministic; its actions are clipped to the task's bounds and held for dt.
+    states : ndarray (M, n)
+        The start states.
+    dt : float
+        The decision interval of every step.
+    horizon : float
+        Rollout length in time: ceil(horizon / dt) steps; no reward after a terminal state.
+    seed : int
+        Seeds the environment before the rollout (its random transitions).
 
     Returns
     -------
@@ -213,16 +261,24 @@ def monte_carlo_value(env: EnvironmentTask, policy: Policy, states: np.ndarray,
     policy : callable (x (M, n), dt (M,)) -> u (M, m)
         Deterministic (`policy_of(algo)` for a trained run).
     states : ndarray (M, n)
+        The states whose value is estimated.
     dt : float
         The decision interval of the rollouts (the interval error is estimated at 2 dt).
     horizon : float, optional
         Rollout length in time; default ln(1 / tail_tolerance) / rho.
     tail_tolerance : float
+        The default horizon's bound on the truncated tail, relative to r_bar / rho; in (0, 1).
     repeats : int
         Rollouts per state with seeds seed, seed + 1, ... (1 for deterministic tasks).
     seed : int
+        The first repeat's seed.
     reward_bound : float, optional
         A bound on |r| for the truncation bound; default the largest |r| met per state.
+
+    Returns
+    -------
+    MonteCarloValue
+        The estimate per state with its error terms.
     """
     if not (math.isfinite(dt) and dt > 0):
         raise UserError(f"the Monte-Carlo dt must be positive, got {dt}")
@@ -296,8 +352,36 @@ def finite_difference_gradient(env: EnvironmentTask, policy: Policy, states: np.
     """grad_x of the Monte-Carlo value of `policy` by central differences at h and h / 2.
 
     The tail after the horizon is bounded, not differenced (`FiniteDifferenceGradient`
-    .truncation_error). Parameters as `monte_carlo_value`; the cost is 6 n rollouts per
-    state.
+    .truncation_error); the cost is 6 n rollouts per state. The rollouts must be deterministic
+    given the seed (every shifted copy meets the same draws).
+
+    Parameters
+    ----------
+    env : EnvironmentTask
+        Stepped in place; its state and seed are overwritten.
+    policy : callable (x (M, n), dt (M,)) -> u (M, m)
+        Deterministic (`policy_of(algo)` for a trained run).
+    states : ndarray (M, n)
+        The states where the gradient is taken.
+    step : float
+        The finite-difference step h (the step's error is estimated at h / 2).
+    dt : float
+        The decision interval of the rollouts (the interval error is estimated at 2 dt).
+    horizon : float, optional
+        Rollout length in time; default ln(1 / tail_tolerance) / rho.
+    tail_tolerance : float
+        The default horizon's bound on the truncated tail; in (0, 1). Smaller than the
+        value's default: the tail's bound is divided by 2 h.
+    seed : int
+        The one seed of every rollout (common random numbers).
+    reward_bound : float, optional
+        A bound on |r| for the tail's bound; default the largest difference of r met
+        between the two shifted rollouts.
+
+    Returns
+    -------
+    FiniteDifferenceGradient
+        The gradient per state and coordinate with its error terms.
     """
     if not (math.isfinite(step) and step > 0):
         raise UserError(f"the finite-difference step must be positive, got {step}")
@@ -319,6 +403,19 @@ def compare_value(estimate: MonteCarloValue, critic_value: np.ndarray) -> dict:
 
     The uncertainty is ||u|| / ||V_mc|| with u the per-state uncertainty: the true relative
     error lies within rel_l2 +- uncertainty (to first order in u / |V|).
+
+    Parameters
+    ----------
+    estimate : MonteCarloValue
+        The reference (`monte_carlo_value`).
+    critic_value : ndarray (M,)
+        The critic's V at the estimate's states.
+
+    Returns
+    -------
+    dict
+        audit.json's value section: method, states, dt, horizon, repeats, rel_l2,
+        uncertainty and the largest of each error term.
     """
     v = np.asarray(critic_value, dtype=float).reshape(-1)
     ref = estimate.value
@@ -336,9 +433,24 @@ def compare_value(estimate: MonteCarloValue, critic_value: np.ndarray) -> dict:
 
 def compare_gradient(estimate: FiniteDifferenceGradient, critic_grad: np.ndarray,
                      groups: Mapping[str, Sequence[int]] | None = None) -> dict:
-    """grad V against the finite-difference gradient, over all coordinates and per group (e.g.
-    {"positions": task.position_dims, "velocities": the others}): relative L2 error, its
-    uncertainty ||u|| / ||g_fd||, and the mean cosine between the two per state."""
+    """grad V against the finite-difference gradient, over all coordinates and per group.
+
+    Parameters
+    ----------
+    estimate : FiniteDifferenceGradient
+        The reference (`finite_difference_gradient`).
+    critic_grad : ndarray (M, n)
+        The critic's grad V at the estimate's states.
+    groups : mapping of str to sequence of int, optional
+        Coordinate groups compared apart besides "all" (`coordinate_groups`, e.g.
+        {"positions": task.position_dims, "velocities": the others}).
+
+    Returns
+    -------
+    dict
+        audit.json's gradient section: method, step, and per group its relative L2 error,
+        uncertainty ||u|| / ||g_fd|| and the mean cosine between the two per state.
+    """
     g = np.asarray(critic_grad, dtype=float)
     if g.shape != estimate.grad.shape:
         raise UserError(f"critic gradients of shape {g.shape} for {estimate.grad.shape}")
@@ -357,10 +469,27 @@ def compare_gradient(estimate: FiniteDifferenceGradient, critic_grad: np.ndarray
 
 def sample_states(env: EnvironmentTask, policy: Policy, count: int, seed: int = 0
                   ) -> np.ndarray:
-    """States (count, n) along the policy's own episodes: from the initial distribution, each
-    taken after a uniform number of steps in [0, episode_steps) at the task's dt law (the
-    region the critic was trained on). A copy that reaches a terminal state restarts from the
-    initial distribution, as in training: no sampled state lies past a terminal one."""
+    """States along the policy's own episodes, where the critic was trained.
+
+    Each starts from the initial distribution and is taken after a uniform number of steps in
+    [0, episode_steps) at the task's dt law. A copy that reaches a terminal state restarts
+    from the initial distribution, as in training: no sampled state lies past a terminal one.
+
+    Parameters
+    ----------
+    env : EnvironmentTask
+        Stepped in place; its state and seed are overwritten.
+    policy : callable (x (M, n), dt (M,)) -> u (M, m)
+        The policy that drives the episodes.
+    count : int
+        States to sample, >= 1.
+    seed : int
+        Seeds the environment (initial states, dt draws) and the stopping steps.
+
+    Returns
+    -------
+    ndarray (count, n)
+    """
     if count < 1:
         raise UserError(f"the Monte-Carlo audit needs at least one state, got {count}")
     env.seed(int(seed))
@@ -383,12 +512,14 @@ def audit_run(run, count: int = 32, dt: float = 0.01, seed: int = 0, repeats: in
 
     Parameters
     ----------
-    run : Run
+    run : hjbcheck.training.runfile.Run
+        The trained run: its task, and its algorithm's policy and critic.
     count : int
         States, sampled along the run's deterministic policy (`sample_states`).
     dt : float
         The rollouts' decision interval (and 2 dt for the interval error).
     seed : int
+        Seeds the states' sampling and the rollouts.
     repeats : int
         Rollouts per state (more than 1 for tasks with random transitions).
     gradient : bool

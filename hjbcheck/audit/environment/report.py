@@ -1,18 +1,35 @@
-"""report.md tables and PNG figures of the environment audit's model-based sections.
+"""The environment audit's report.md, its terminal summary and its figures.
 
-Each function reads the sections as written to audit.json (plain JSON: None for a number that
-was not finite; {"skipped": reason} for a part that was not measured), so that a report can
-be rebuilt from the file alone. The figures are the analytic audit's kinds
-(hjbcheck.figures.plot.contraction_figure, dt_sweep_figure).
+Each function reads the typed sections (hjbcheck.audit.environment.sections: None for a number
+that was not finite, Skipped for a part that was not measured), which read back from audit.json
+alike (MonteCarloAudit.from_json), so that a report can be rebuilt from the file and the task's
+name (audit.json keeps the task's parameters, and an adapted analytic task is named apart). The
+figures are the analytic audit's kinds (hjbcheck.figures.plot.contraction_figure,
+dt_sweep_figure).
 """
 
 from __future__ import annotations
 
-from matplotlib.figure import Figure
+from typing import TYPE_CHECKING
 
-from hjbcheck.figures import plot as figs
+from hjbcheck.audit.environment.sections import (
+    Contraction,
+    DtSweep,
+    GradientComparison,
+    HJBResidual,
+    ModelAccuracy,
+    MonteCarloAudit,
+)
+from hjbcheck.audit.sections import Skipped
 
-__all__ = ["figures", "report_lines"]
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
+__all__ = ["FIGURES", "figures", "report_markdown", "summary_table"]
+
+# the figures of a Monte-Carlo audit: file stem -> what it draws
+FIGURES = {"contraction": "the VGI modulus per dt, simulator and learned Jacobians",
+           "dt_sweep": "the policy's return per fixed dt and under the task's random dt"}
 
 
 def _num(x) -> str:
@@ -23,118 +40,160 @@ def _row(cells) -> str:
     return "| " + " | ".join(cells) + " |"
 
 
-def _residual(section: dict) -> list[str]:
+def _summary(audit: MonteCarloAudit) -> list[str]:
+    value, grad = audit.sections.value, audit.sections.gradient
+    every = grad.groups.get("all") if isinstance(grad, GradientComparison) else None
+    return ["| quantity | relative L2 error | uncertainty |", "|---|---|---|",
+            f"| V | {_num(value.rel_l2)} | {_num(value.uncertainty)} |",
+            (f"| grad V | {_num(every.rel_l2 if every else None)} | "
+             f"{_num(every.uncertainty if every else None)} |")]
+
+
+def summary_table(audit: MonteCarloAudit) -> str:
+    """The terminal summary: V and grad V against their references, with the uncertainty.
+
+    Parameters
+    ----------
+    audit : MonteCarloAudit
+    """
+    return "\n".join(_summary(audit))
+
+
+def _residual(section: HJBResidual) -> list[str]:
+    sim = section.simulator
     lines = ["## HJB residual along the policy's trajectories", "",
-             (f"R = r(x, u) + grad V . f(x, u) - rho V at {section['states']} states, u = "
-              f"{section['action']}, divided by rho mean |V| = {_num(section['scale'])}; f and r "
-              f"from the simulator (f by {section['simulator']['drift']}) and from the learned "
+             (f"R = r(x, u) + grad V . f(x, u) - rho V at {section.states} states, u = "
+              f"{section.action}, divided by rho mean |V| = {_num(section.scale)}; f and r "
+              f"from the simulator (f by {sim.drift}) and from the learned "
               "models. Method: finite_difference."), "",
              "| f, r from | mean | RMS | p05 | p50 | p95 | uncertainty (RMS) |",
              "|---|---|---|---|---|---|---|"]
-    for label, key in (("simulator", "simulator"), ("learned models", "learned_model")):
-        part = section[key]
-        if "skipped" in part:
-            lines.append(f"| {label} | skipped: {part['skipped']} | | | | | |")
+    learned = section.learned_model
+    # the learned models are evaluated exactly: their uncertainty is 0
+    rows = [("simulator", sim, sim.rel_uncertainty_rms),
+            ("learned models", learned,
+             None if isinstance(learned, Skipped) or learned.uncertainty_rms != 0 else 0.0)]
+    for label, part, unc in rows:
+        if isinstance(part, Skipped):
+            lines.append(f"| {label} | skipped: {part.reason} | | | | | |")
             continue
-        unc = part.get("rel_uncertainty_rms", 0.0 if part["uncertainty_rms"] == 0 else None)
-        cells = [_num(part[f"rel_{k}"]) for k in ("mean", "rms", "p05", "p50", "p95")]
+        cells = [_num(getattr(part, f"rel_{k}")) for k in ("mean", "rms", "p05", "p50", "p95")]
         lines.append(f"| {label} | " + " | ".join(cells) + f" | {_num(unc)} |")
     return [*lines, ""]
 
 
-def _model(section: dict) -> list[str]:
+def _model(section: ModelAccuracy | Skipped) -> list[str]:
     lines = ["## Learned-model accuracy across dt", ""]
-    if "skipped" in section:
-        return [*lines, f"Skipped: {section['skipped']}.", ""]
-    every = list(section["dt_zero"])  # "all", then the task's coordinate groups
-    lines += [(f"The learned one-step map against the simulator at {section['states']} states "
-               f"(relative L2 errors; {section['errors']}). The Jacobian reference is central "
-               f"differences of the simulator (step {_num(section['jacobian_step'])}, checked "
+    if isinstance(section, Skipped):
+        return [*lines, f"Skipped: {section.reason}.", ""]
+    zero = section.dt_zero
+    every = list(zero)  # "all", then the task's coordinate groups
+    lines += [(f"The learned one-step map against the simulator at {section.states} states "
+               f"(relative L2 errors; {section.errors}). The Jacobian reference is central "
+               f"differences of the simulator (step {_num(section.jacobian_step)}, checked "
                "at half of it: the +- column); dt 0 compares the learned rate f_hat(x, u, 0) "
                "with the simulator's drift. Method: finite_difference."), "",
               _row(["dt", *(f"increment {g}" for g in every),
                     *(f"Jacobian {g}" for g in every), "Jacobian +-"]),
               _row(["---"] * (2 + 2 * len(every)))]
-    zero = section["dt_zero"]
-    lines.append(_row(["0 (rate)", *(_num(zero[g]["rate_rel_l2"]) for g in every),
-                       *([""] * len(every)), f"rate +- {_num(zero['all']['uncertainty'])}"]))
-    for row in section["by_dt"]:
-        lines.append(_row([f"{row['dt']:g}", *(_num(row[g]["increment_rel_l2"]) for g in every),
-                           *(_num(row[g]["jacobian_rel_l2"]) for g in every),
-                           _num(row["all"]["jacobian_uncertainty"])]))
+    lines.append(_row(["0 (rate)", *(_num(zero[g].rate_rel_l2) for g in every),
+                       *([""] * len(every)), f"rate +- {_num(zero['all'].uncertainty)}"]))
+    for row in section.by_dt:
+        g = row.groups
+        lines.append(_row([f"{row.dt:g}", *(_num(g[k].increment_rel_l2) for k in every),
+                           *(_num(g[k].jacobian_rel_l2) for k in every),
+                           _num(g["all"].jacobian_uncertainty)]))
     lines += ["", (f"Reward model against the simulator's reward rate: relative L2 error "
-              f"{_num(section['reward_rel_l2'])}."), ""]
+              f"{_num(section.reward_rel_l2)}."), ""]
     return lines
 
 
-def _contraction(section: dict) -> list[str]:
-    sim, learned = section["simulator"], section["learned"]
+def _contraction(section: Contraction) -> list[str]:
+    sim, learned = section.simulator, section.learned
     lines = ["## VGI contraction with the learned Jacobian", "",
-             (f"||A||_2 = {section['modulus']} at {section['states']} states (hjbcheck.audit"
+             (f"||A||_2 = {section.modulus} at {section.states} states (hjbcheck.audit"
               ".contraction), with the learned next_state's Jacobian and with the simulator's "
               "(central differences, +- its bound). Method: finite_difference."), ""]
     head = "| dt | simulator max | +- | simulator share < 1 |"
     rule = "|---|---|---|---|"
-    if "skipped" not in learned:
+    if not isinstance(learned, Skipped):
         head += " learned max | learned p95 | learned share < 1 |"
         rule += "---|---|---|"
     lines += [head, rule]
-    for i, dt in enumerate(section["dt_grid"]):
-        row = (f"| {dt:g} | {_num(sim['max'][i])} | {_num(sim['uncertainty_max'][i])} | "
-               f"{_num(sim['fraction_below_1'][i])} |")
-        if "skipped" not in learned:
-            row += (f" {_num(learned['max'][i])} | {_num(learned['p95'][i])} | "
-                    f"{_num(learned['fraction_below_1'][i])} |")
+    for i, dt in enumerate(section.dt_grid):
+        row = (f"| {dt:g} | {_num(sim.max[i])} | {_num(sim.uncertainty_max[i])} | "
+               f"{_num(sim.fraction_below_1[i])} |")
+        if not isinstance(learned, Skipped):
+            row += (f" {_num(learned.max[i])} | {_num(learned.p95[i])} | "
+                    f"{_num(learned.fraction_below_1[i])} |")
         lines.append(row)
     lines.append("")
-    if "skipped" in learned:
-        lines += [f"Learned: skipped: {learned['skipped']}.", ""]
+    if isinstance(learned, Skipped):
+        lines += [f"Learned: skipped: {learned.reason}.", ""]
     return lines
 
 
-def _sweep(section: dict) -> list[str]:
+def _sweep(section: DtSweep) -> list[str]:
     lines = ["## Return under a dt sweep", "",
-             (f"Discounted return of the deterministic policy from {section['states']} initial "
-              f"states (one rollout each, horizon {section['horizon']:.3g} s) at each fixed dt "
+             (f"Discounted return of the deterministic policy from {section.states} initial "
+              f"states (one rollout each, horizon {section.horizon:.3g} s) at each fixed dt "
               "and under the task's random dt; standard error of the mean over the states. "
               "Method: monte_carlo."), "",
              "| dt | mean return | standard error | truncation bound |", "|---|---|---|---|"]
-    for i, dt in enumerate(section["dt_grid"]):
-        lines.append(f"| {dt:g} | {_num(section['mean_return'][i])} | "
-                     f"{_num(section['standard_error'][i])} | "
-                     f"{_num(section['truncation_bound'][i])} |")
-    rnd = section["random_dt"]
-    lo, hi = rnd["dt_range"]
-    lines += [(f"| U({lo:g}, {hi:g}) | {_num(rnd['mean_return'])} | "
-              f"{_num(rnd['standard_error'])} | |"), ""]
+    for i, dt in enumerate(section.dt_grid):
+        lines.append(f"| {dt:g} | {_num(section.mean_return[i])} | "
+                     f"{_num(section.standard_error[i])} | "
+                     f"{_num(section.truncation_bound[i])} |")
+    rnd = section.random_dt
+    lo, hi = rnd.dt_range
+    lines += [(f"| U({lo:g}, {hi:g}) | {_num(rnd.mean_return)} | "
+              f"{_num(rnd.standard_error)} | |"), ""]
     return lines
 
 
-def report_lines(doc: dict) -> list[str]:
-    """The report.md lines of the sections in doc (audit.json's dict) that it holds."""
-    lines: list[str] = []
-    for key, render in (("hjb_residual", _residual), ("model", _model),
-                        ("vgi_contraction", _contraction), ("dt_sweep", _sweep)):
-        if key in doc:
-            lines += render(doc[key])
-    return lines
+def report_markdown(audit: MonteCarloAudit, task_name: str) -> str:
+    """report.md: what was compared with what, the summary table, the four sections.
+
+    Parameters
+    ----------
+    audit : MonteCarloAudit
+    task_name : str
+        The audited task's name (Task.name).
+    """
+    s, settings = audit.sections, audit.settings
+    lines = [f"# Monte-Carlo audit of {audit.source}", "",
+             (f"Task {task_name}: no analytic ground truth, so the critic (trained by "
+              f"{audit.critic.algorithm}) is compared with the discounted return of the run's "
+              f"own deterministic policy from {settings.states} states (rollouts at dt "
+              f"{settings.dt:g}, checked at {2 * settings.dt:g}; "
+              "hjbcheck.audit.environment.monte_carlo)."),
+             "", *_summary(audit), "",
+             *_residual(s.hjb_residual), *_model(s.model), *_contraction(s.vgi_contraction),
+             *_sweep(s.dt_sweep)]
+    return "\n".join(lines)
 
 
-def figures(doc: dict, label: str, title: str) -> dict[str, Figure]:
-    """{"contraction": ..., "dt_sweep": ...} for the sections doc holds; `label` names the
-    audited policy in the sweep's legend."""
-    out = {}
-    if "vgi_contraction" in doc:
-        c = doc["vgi_contraction"]
-        curves = {"simulator (central differences)": (c["simulator"]["max"],
-                                                      c["simulator"]["p95"])}
-        if "skipped" not in c["learned"]:
-            curves["learned next_state"] = (c["learned"]["max"], c["learned"]["p95"])
-        out["contraction"] = figs.contraction_figure(c["dt_grid"], curves,
-                                                     dt_range=c["dt_range"], title=title)
-    if "dt_sweep" in doc:
-        s = doc["dt_sweep"]
-        out["dt_sweep"] = figs.dt_sweep_figure(
-            s["dt_grid"], {label: s["mean_return"]}, None,
-            {label: s["random_dt"]["mean_return"]}, s["random_dt"]["dt_range"], title=title)
-    return out
+def figures(audit: MonteCarloAudit, task_name: str) -> dict[str, Figure]:
+    """{name: matplotlib Figure} of FIGURES: the contraction modulus and the dt sweep.
+
+    Parameters
+    ----------
+    audit : MonteCarloAudit
+    task_name : str
+        The audited task's name (Task.name), in the titles.
+    """
+    from hjbcheck.figures import plot as figs
+
+    title = f"{audit.source} · task {task_name}"
+    label = audit.critic.algorithm  # the audited policy, in the sweep's legend
+    c, s = audit.sections.vgi_contraction, audit.sections.dt_sweep
+    curves = {"simulator (central differences)": (c.simulator.max, c.simulator.p95)}
+    if not isinstance(c.learned, Skipped):
+        curves["learned next_state"] = (c.learned.max, c.learned.p95)
+    return {
+        "contraction": figs.contraction_figure(c.dt_grid, curves, dt_range=c.dt_range,
+                                               title=title),
+        "dt_sweep": figs.dt_sweep_figure(s.dt_grid, {label: s.mean_return}, None,
+                                         {label: s.random_dt.mean_return},
+                                         s.random_dt.dt_range, title=title),
+    }

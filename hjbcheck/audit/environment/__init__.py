@@ -1,0 +1,26 @@
+"""The audit of environment tasks: no analytic truth, so Monte-Carlo references and the simulator.
+
+A run of a task without a closed form, LQR or trajectory optimisation (the MPE and MuJoCo tasks;
+an analytic task through its environment adapter) is audited against its own simulator:
+
+- monte_carlo.py         the value of the run's deterministic policy by rollouts and its
+                         gradient by central differences, each with its uncertainty, compared
+                         with the critic (`audit_run`)
+- finite_differences.py  the simulator's drift and one-step Jacobian by differences, with the
+                         error of each from halving its step
+- model_sections.py      the HJB residual, learned-model accuracy, VGI contraction and dt sweep
+                         at the same states (`audit_environment`: every section)
+- sections.py            audit.json as typed sections (schema MONTE_CARLO_SCHEMA), on the
+                         analytic audit's record engine
+- report.py              report.md, the terminal summary and the figures
+- writer.py              `write_audit`: check, measure, render, then write audit.json, report.md
+                         and the figures
+
+`write_audit` is the entry point of `hjbcheck audit RUN.pt` and of a study's environment runs.
+"""
+
+from hjbcheck.audit.environment.model_sections import audit_environment
+from hjbcheck.audit.environment.sections import MONTE_CARLO_SCHEMA, MonteCarloAudit
+from hjbcheck.audit.environment.writer import write_audit
+
+__all__ = ["MONTE_CARLO_SCHEMA", "MonteCarloAudit", "audit_environment", "write_audit"]

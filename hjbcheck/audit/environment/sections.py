@@ -1,0 +1,314 @@
+"""The environment audit's audit.json as typed sections (schema MONTE_CARLO_SCHEMA).
+
+One record per section of the Monte-Carlo audit.json, on the analytic audit's typed-record
+engine (hjbcheck.audit.sections: `Record`, `Skipped`): each writes itself with `to_json()` and
+reads itself back with `from_json()`, so that the file is written in one place and a report can
+be rebuilt from the file alone (`MonteCarloAudit.from_json`). The key paths and their order are
+those of schema "hjbcheck.audit.monte_carlo/1" as the command line wrote it before it had
+records.
+
+Two sections hold one entry per coordinate group ("all", then the task's "positions" and
+"velocities") beside their own keys, in one JSON object (the gradient; a row of the model
+section): `Grouped` keeps them apart in Python and writes them side by side.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+from hjbcheck.audit.sections import OPTIONAL, ModulusCurve, Record, Skipped
+from hjbcheck.support.errors import UserError
+from hjbcheck.support.files import jsonable
+
+__all__ = [
+    "MONTE_CARLO_SCHEMA",
+    "Contraction",
+    "ContractionCurve",
+    "DtSweep",
+    "EnvironmentSections",
+    "GradientComparison",
+    "GroupGradient",
+    "HJBResidual",
+    "LearnedResidual",
+    "ModelAccuracy",
+    "ModelRow",
+    "MonteCarloAudit",
+    "MonteCarloCritic",
+    "MonteCarloSettings",
+    "RandomDtSweep",
+    "RateError",
+    "ResidualStatistics",
+    "SimulatorContraction",
+    "SimulatorResidual",
+    "StepError",
+    "ValueComparison",
+]
+
+# audit.json of an environment task: the Monte-Carlo sections instead of the analytic ones.
+MONTE_CARLO_SCHEMA = "hjbcheck.audit.monte_carlo/1"
+
+
+class Grouped(Record):
+    """A record whose `groups` ({group: record}) are written beside its other keys."""
+
+    groups: dict
+
+    def to_json(self) -> dict:
+        d = self._json_fields()
+        groups = d.pop("groups")
+        return {**d, **groups}
+
+    @classmethod
+    def from_json(cls, d: dict, where: str = ""):
+        own = {f.metadata.get("key", f.name) for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+        rest = {k: v for k, v in d.items() if k not in own}
+        return super().from_json({**d, "groups": rest}, where)
+
+
+# --- the Monte-Carlo value and gradient (hjbcheck.audit.environment.monte_carlo) ----------------
+
+@dataclass(kw_only=True)
+class ValueComparison(Record):
+    """The critic's V against the Monte-Carlo value (compare_value)."""
+
+    method: str
+    states: int
+    dt: float
+    horizon: float
+    repeats: int
+    rel_l2: float | None
+    uncertainty: float | None
+    max_truncation_bound: float | None
+    max_interval_error: float | None
+    max_standard_error: float | None
+
+
+@dataclass(kw_only=True)
+class GroupGradient(Record):
+    """grad V against the finite-difference gradient over one coordinate group."""
+
+    rel_l2: float | None
+    uncertainty: float | None
+    cosine_mean: float | None
+
+
+@dataclass(kw_only=True)
+class GradientComparison(Grouped):
+    """grad V against the finite-difference gradient (compare_gradient), per group."""
+
+    method: str
+    step: float
+    groups: dict[str, GroupGradient]
+
+
+# --- the model-based sections (hjbcheck.audit.environment.model_sections) -----------------------
+
+@dataclass(kw_only=True)
+class ResidualStatistics(Record):
+    """The HJB residual's mean, RMS, mean |R|, max |R| and quantiles, and each divided by the
+    section's scale (the rel_ keys)."""
+
+    mean: float | None
+    rms: float | None
+    mean_abs: float | None
+    max_abs: float | None
+    p05: float | None
+    p25: float | None
+    p50: float | None
+    p75: float | None
+    p95: float | None
+    rel_mean: float | None
+    rel_rms: float | None
+    rel_mean_abs: float | None
+    rel_max_abs: float | None
+    rel_p05: float | None
+    rel_p25: float | None
+    rel_p50: float | None
+    rel_p75: float | None
+    rel_p95: float | None
+
+
+@dataclass(kw_only=True)
+class SimulatorResidual(ResidualStatistics):
+    """The residual with the simulator's drift and reward rate, with the drift's uncertainty."""
+
+    uncertainty_rms: float | None
+    uncertainty_max: float | None
+    rel_uncertainty_rms: float | None
+    drift: str
+    reward: str
+
+
+@dataclass(kw_only=True)
+class LearnedResidual(ResidualStatistics):
+    """The residual with the learned rate and reward (evaluated exactly: no uncertainty)."""
+
+    uncertainty_rms: float
+    model: str
+
+
+@dataclass(kw_only=True)
+class HJBResidual(Record):
+    method: str
+    states: int
+    action: str
+    normalisation: str
+    scale: float | None
+    uncertainty: str
+    simulator: SimulatorResidual
+    learned_model: LearnedResidual | Skipped
+
+
+@dataclass(kw_only=True)
+class RateError(Record):
+    """The learned rate f_hat(x, u, 0) against the simulator's drift over one group."""
+
+    rate_rel_l2: float | None
+    uncertainty: float | None
+
+
+@dataclass(kw_only=True)
+class StepError(Record):
+    """The learned one-step map against the simulator's over one group, at one dt."""
+
+    increment_rel_l2: float | None
+    jacobian_rel_l2: float | None
+    jacobian_uncertainty: float | None
+
+
+@dataclass(kw_only=True)
+class ModelRow(Grouped):
+    dt: float
+    groups: dict[str, StepError]
+
+
+@dataclass(kw_only=True)
+class ModelAccuracy(Record):
+    method: str
+    states: int
+    reference: str
+    uncertainty: str
+    errors: str
+    jacobian_step: float | None
+    dt_zero: dict[str, RateError]
+    by_dt: list[ModelRow]
+    reward_rel_l2: float | None
+
+
+@dataclass(kw_only=True)
+class ContractionCurve(ModulusCurve):
+    """The modulus's max, p95 and largest contracting dt (the analytic audit's curve), and the
+    share of states where it is < 1, per grid dt."""
+
+    fraction_below_1: list[float | None]
+
+
+@dataclass(kw_only=True)
+class SimulatorContraction(ContractionCurve):
+    """The simulator's curve, with the bound on each dt's max from the Jacobian's error."""
+
+    uncertainty_max: list[float | None]
+
+
+@dataclass(kw_only=True)
+class Contraction(Record):
+    method: str
+    states: int
+    dt_grid: list[float]
+    dt_range: list[float]
+    modulus: str
+    uncertainty: str
+    simulator: SimulatorContraction
+    learned: ContractionCurve | Skipped
+    learned_max_in_dt_range: float | None | Skipped = field(
+        default=Skipped("no learned models"), metadata=OPTIONAL)
+
+
+@dataclass(kw_only=True)
+class RandomDtSweep(Record):
+    mean_return: float | None
+    standard_error: float | None
+    dt_range: list[float]
+
+
+@dataclass(kw_only=True)
+class DtSweep(Record):
+    method: str
+    states: int
+    horizon: float
+    dt_grid: list[float]
+    initial_states: str
+    uncertainty: str
+    mean_return: list[float | None]
+    standard_error: list[float | None]
+    truncation_bound: list[float | None]
+    random_dt: RandomDtSweep
+
+
+# --- the whole audit ----------------------------------------------------------------------------
+
+@dataclass(kw_only=True)
+class EnvironmentSections(Record):
+    """What audit_environment measures: the Monte-Carlo value and gradient and the four
+    model-based sections, at the same states."""
+
+    value: ValueComparison
+    gradient: GradientComparison | Skipped = field(
+        default=Skipped("not asked for"), metadata=OPTIONAL)
+    hjb_residual: HJBResidual
+    model: ModelAccuracy | Skipped
+    vgi_contraction: Contraction
+    dt_sweep: DtSweep
+
+
+@dataclass(kw_only=True)
+class MonteCarloCritic(Record):
+    """The audited run, as the analytic audit.json's critic section names a run file's."""
+
+    source: str
+    run: str
+    algorithm: str
+    seed: int
+    steps: int
+
+
+@dataclass(kw_only=True)
+class MonteCarloSettings(Record):
+    """The audit's settings: states, the rollouts' dt and seed, and the two dt grids."""
+
+    states: int
+    dt: float
+    seed: int
+    model_dts: list[float]
+    sweep_dts: list[float]
+
+
+@dataclass(kw_only=True)
+class MonteCarloAudit(Record):
+    """The whole Monte-Carlo audit.json: the run and settings, then the sections at its top
+    level (written side by side, as schema /1 has them)."""
+
+    schema: str = MONTE_CARLO_SCHEMA
+    task: Any  # the task's parameters (Task.params())
+    source: str  # the /1 layout's; the same line as critic.source
+    critic: MonteCarloCritic
+    settings: MonteCarloSettings
+    sections: EnvironmentSections
+
+    READS: ClassVar[tuple[str, ...]] = (MONTE_CARLO_SCHEMA,)  # the schemas from_json reads
+
+    def to_json(self) -> dict:
+        """audit.json's dictionary: plain JSON (hjbcheck.support.files.jsonable)."""
+        d = self._json_fields()
+        sections = d.pop("sections")
+        return jsonable({**d, **sections})
+
+    @classmethod
+    def from_json(cls, d: dict, where: str = "") -> MonteCarloAudit:
+        schema = d.get("schema") if isinstance(d, dict) else None
+        if schema not in cls.READS:
+            raise UserError(f"audit.json: schema {schema!r} is not one this hjbcheck reads "
+                            f"({', '.join(cls.READS)})")
+        return super().from_json({**d, "sections": d}, where)

@@ -1,0 +1,147 @@
+"""The Monte-Carlo audit of a run, written: audit.json, report.md and the figures.
+
+`write_audit` is the one way an environment task's audit is made and written: `hjbcheck audit
+RUN.pt` of a task without analytic truth calls it, and so does a study's run of such a task. It
+checks its settings, measures every section (model_sections.audit_environment), renders the
+report and the figures, and only then writes, each file atomically and audit.json last, so that
+an audit.json on disk always has its report and figures beside it.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+from hjbcheck.audit.environment.model_sections import MAX_SWEEP_STEPS, audit_environment
+from hjbcheck.audit.environment.report import figures, report_markdown
+from hjbcheck.audit.environment.sections import (
+    MonteCarloAudit,
+    MonteCarloCritic,
+    MonteCarloSettings,
+)
+from hjbcheck.audit.sections import RunSource
+from hjbcheck.support import files
+from hjbcheck.support.errors import UserError
+
+__all__ = ["check_settings", "write_audit"]
+
+
+def check_settings(states: int, dt: float) -> None:
+    """UserError (one line) unless there is at least one state and the rollouts' dt is a
+    positive number; the command line checks this before it loads the run.
+
+    Parameters
+    ----------
+    states : int
+        States of the Monte-Carlo audit (``--mc-states``).
+    dt : float
+        Decision interval of its rollouts (``--mc-dt``).
+    """
+    if states < 1 or not (math.isfinite(dt) and dt > 0):
+        raise UserError(f"--mc-states must be >= 1 and --mc-dt positive, got {states} "
+                        f"and {dt}")
+
+
+def _check_dts(task, dt: float, model_dts, sweep_dts) -> None:
+    """UserError for a dt the audit would step for hours: longer than its horizon (a simulator
+    steps a dt in frames; the return sees nothing past the horizon), or a Monte-Carlo dt whose
+    rollouts over the gradient's horizon exceed the sweep's step limit."""
+    horizon = math.log(1e3) / task.rho  # audit_environment's (tail_tolerance 1e-3)
+    for option, dts in (("--mc-dt", [dt]), ("--model-dts", model_dts or []),
+                        ("--sweep-dt", sweep_dts or [])):
+        if max(dts, default=0.0) > horizon:
+            raise UserError(f"{option} {max(dts):g} is longer than the audit's horizon "
+                            f"({horizon:.3g} s = ln(1000) / rho); give dt values below it")
+    steps = 2 * horizon / dt  # the gradient's rollouts: tail_tolerance 1e-6, twice as long
+    if steps > MAX_SWEEP_STEPS:
+        raise UserError(f"--mc-dt {dt:g} takes {steps:.3g} steps per rollout over the "
+                        f"gradient's {2 * horizon:.3g} s horizon; the audit allows "
+                        f"{MAX_SWEEP_STEPS:g} (--mc-dt >= {2 * horizon / MAX_SWEEP_STEPS:.2g})")
+
+
+def _source(run, source) -> RunSource:
+    if isinstance(source, RunSource):
+        return source
+    if source is None:
+        if run.path is None:
+            raise ValueError("write_audit: the run has no path; give source")
+        source = run.path
+    return RunSource.of(source, run)
+
+
+def write_audit(run, out_dir, *, states: int, dt: float, seed: int,
+                model_dts: Sequence[float] | None = None,
+                sweep_dts: Sequence[float] | None = None,
+                source: RunSource | str | os.PathLike | None = None) -> MonteCarloAudit:
+    """Audit a run of a task without analytic truth and write audit.json, report.md and the
+    figures (contraction.png, dt_sweep.png) into `out_dir`.
+
+    The critic is compared with the Monte-Carlo value and finite-difference gradient of the
+    run's own deterministic policy at `states` states along its trajectories, and the
+    model-based sections (HJB residual, learned-model accuracy, VGI contraction, dt sweep) are
+    measured at the same states (hjbcheck.audit.environment.model_sections.audit_environment).
+    Every setting is checked and every file rendered before anything is written; each file is
+    written atomically, audit.json (schema MONTE_CARLO_SCHEMA) last.
+
+    Parameters
+    ----------
+    run : hjbcheck.training.runfile.Run
+        The loaded run (an analytic task is stepped through its environment adapter).
+    out_dir : str or os.PathLike
+        The audit directory (created with its parents where missing).
+    states : int
+        States of the audit, sampled along the run's policy (``--mc-states``), >= 1.
+    dt : float
+        Decision interval of the Monte-Carlo rollouts, checked at 2 dt (``--mc-dt``);
+        positive, at most the audit's horizon ln(1000) / rho.
+    seed : int
+        Seeds the states, the rollouts and the simulator's differences (``--seed``), >= 0.
+    model_dts : sequence of float, optional
+        dt grid of the learned-model accuracy and VGI contraction sections
+        (``--model-dts``); default: dt_min / 2, dt_min, the middle, dt_max, 1.5 and 2 dt_max
+        of the task's range (model_sections.default_dts).
+    sweep_dts : sequence of float, optional
+        Fixed dt of the return sweep (``--sweep-dt``); default as `model_dts`.
+    source : RunSource, str or os.PathLike, optional
+        The run file as audit.json's source and critic sections name it: a RunSource, or the
+        path the run was loaded from, as given; default the run's own path (``run.path``).
+
+    Returns
+    -------
+    MonteCarloAudit
+        The typed document; ``to_json()`` is what audit.json holds.
+
+    Raises
+    ------
+    UserError
+        For a setting out of range (one line; nothing written).
+    """
+    from hjbcheck.figures.plot import render  # matplotlib: only once there is something to draw
+
+    check_settings(states, dt)
+    if seed < 0:  # numpy's generators take non-negative seeds only
+        raise UserError(f"--seed must be >= 0, got {seed}")
+    _check_dts(run.task, dt, model_dts, sweep_dts)
+    sections = audit_environment(run, count=states, dt=dt, seed=seed, model_dts=model_dts,
+                                 sweep_dts=sweep_dts)
+    named = _source(run, source)
+    audit = MonteCarloAudit(
+        # "source" as the /1 layout had it; "critic" as the analytic audit.json's critic section
+        task=run.task.params(), source=named.line,
+        critic=MonteCarloCritic(source=named.line, **named.keys()),
+        settings=MonteCarloSettings(states=states, dt=dt, seed=seed,
+                                    model_dts=sections.vgi_contraction.dt_grid,
+                                    sweep_dts=sections.dt_sweep.dt_grid),
+        sections=sections)
+    report = report_markdown(audit, run.task.name)
+    pngs = {name: render(fig, ("png",))["png"]
+            for name, fig in figures(audit, run.task.name).items()}
+    doc = audit.to_json()
+    out_dir = Path(out_dir)
+    for name, data in pngs.items():
+        files.write_bytes(out_dir / f"{name}.png", data)
+    files.write_text(out_dir / "report.md", report)
+    files.write_json(out_dir / "audit.json", doc)
+    return audit
