@@ -530,7 +530,7 @@ def read_metrics(audit: dict, curves: dict, policy_return: dict | None = None) -
     training's own (exploring) episodes. A metric the run's kind of audit does not give, or a
     part it skipped, is None.
     """
-    from hjbcheck.audit.environment_audit import MONTE_CARLO_SCHEMA
+    from hjbcheck.audit.environment import MONTE_CARLO_SCHEMA
 
     def get(section: str, key: str):
         value = audit.get(section, {}).get(key)
@@ -597,7 +597,7 @@ def _run_file_mismatch(job: Job, data: dict) -> str | None:
 def _audit_current(job: Job) -> bool:
     """audit.json is there, readable, and of the job's audit settings (for the Monte-Carlo
     audit, its policy-return.json too)."""
-    from hjbcheck.audit.environment_audit import MONTE_CARLO_SCHEMA
+    from hjbcheck.audit.environment import MONTE_CARLO_SCHEMA
 
     try:
         with open(Path(job.audit_dir) / "audit.json", encoding="utf-8") as fh:
@@ -797,7 +797,7 @@ def _monte_carlo_audit(job: Job) -> None:
     import numpy as np
 
     from hjbcheck import tasks
-    from hjbcheck.audit import monte_carlo
+    from hjbcheck.audit.environment import monte_carlo
     from hjbcheck.commands import audit as command
     from hjbcheck.training.runfile import load_run
 

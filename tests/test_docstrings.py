@@ -23,7 +23,7 @@ import pytest
 TESTING = "hjbcheck.testing"
 TRAIN_LOOP = "hjbcheck.training.loop"
 RUN_FILE = "hjbcheck.training.runfile"
-MONTE_CARLO = "hjbcheck.audit.monte_carlo"
+MONTE_CARLO = "hjbcheck.audit.environment.monte_carlo"
 
 # (module, names): the public API under test; names None means the module's __all__.
 PUBLIC_API: tuple[tuple[str, tuple[str, ...] | None], ...] = (

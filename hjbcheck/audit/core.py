@@ -203,7 +203,7 @@ def _check_task(task) -> Problem:
     if not task.capabilities.ground_truth or not isinstance(task, Problem):
         raise UserError(f"no analytic ground truth for environment task {task.name!r}; "
                         "`hjbcheck audit RUN.pt` gives its Monte-Carlo audit "
-                        "(hjbcheck.audit.monte_carlo)")
+                        "(hjbcheck.audit.environment.monte_carlo)")
     return task
 
 
