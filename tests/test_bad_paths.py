@@ -69,11 +69,12 @@ def no_work(monkeypatch):
         raise AssertionError("the command started its work before checking --out")
 
     import hjbcheck.commands.audit
-    import hjbcheck.groundtruth
-    import hjbcheck.training.loop
+    import hjbcheck.commands.groundtruth
+    import hjbcheck.commands.train
 
-    monkeypatch.setattr(hjbcheck.training.loop, "train", fail)
-    monkeypatch.setattr(hjbcheck.groundtruth, "compute", fail)
+    # Where each command looks the name up (its own module), so that the stand-in is called.
+    monkeypatch.setattr(hjbcheck.commands.train, "train", fail)
+    monkeypatch.setattr(hjbcheck.commands.groundtruth, "compute", fail)
     monkeypatch.setattr(hjbcheck.commands.audit, "audit_critic", fail)
 
 

@@ -15,11 +15,10 @@ from threadpoolctl import threadpool_info
 
 import hjbcheck
 from hjbcheck import cli, groundtruth, tasks
-from hjbcheck.support import provenance, threads
+from hjbcheck.support import progress, provenance, threads
 from hjbcheck.support.errors import UserError
 from hjbcheck.support.progress import StepProgress
 from hjbcheck.tasks import options as task_options
-from hjbcheck.training import loop as train
 from hjbcheck.training.runfile import load_run
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -68,10 +67,11 @@ def test_version_names_the_git_commit(capsys):
 
 def test_source_outside_a_checkout_says_so(tmp_path):
     package = tmp_path / "hjbcheck"
-    package.mkdir()
+    (package / "support").mkdir(parents=True)
     shutil.copy(ROOT / "hjbcheck" / "__init__.py", package)
-    shutil.copy(ROOT / "hjbcheck" / "provenance.py", package)
-    done = _python("from hjbcheck import provenance\nprint(provenance.source_commit())",
+    shutil.copy(ROOT / "hjbcheck" / "support" / "__init__.py", package / "support")
+    shutil.copy(ROOT / "hjbcheck" / "support" / "provenance.py", package / "support")
+    done = _python("from hjbcheck.support import provenance\nprint(provenance.source_commit())",
                    cwd=tmp_path, pythonpath=tmp_path)
     assert done.stdout.strip() == provenance.NOT_A_CHECKOUT, done.stderr
 
@@ -207,8 +207,8 @@ INFO = {"return": -0.21, "probe grad err": 0.037, **{f"loss_{i}": 0.001 * i for 
 
 def test_progress_line_fits_the_terminal_with_elapsed_time_and_eta(monkeypatch):
     clock = _Clock()
-    monkeypatch.setattr(train.time, "monotonic", clock)
-    monkeypatch.setattr(train.shutil, "get_terminal_size", lambda: os.terminal_size((100, 20)))
+    monkeypatch.setattr(progress.time, "monotonic", clock)
+    monkeypatch.setattr(progress.shutil, "get_terminal_size", lambda: os.terminal_size((100, 20)))
     stream = _Terminal()
     bar = StepProgress("train vip oscillator", 1000, 5000, True, stream=stream)
     clock.now += 80.0  # 1000 steps of this session in 80 s: 3000 more take 240 s
@@ -222,7 +222,7 @@ def test_progress_line_fits_the_terminal_with_elapsed_time_and_eta(monkeypatch):
 
 
 def test_progress_without_a_terminal_is_one_line_per_log_row(monkeypatch):
-    monkeypatch.setattr(train.time, "monotonic", _Clock())
+    monkeypatch.setattr(progress.time, "monotonic", _Clock())
     stream = io.StringIO()
     bar = StepProgress("train vip oscillator", 0, 200, True, stream=stream)
     for step in range(1, 201):

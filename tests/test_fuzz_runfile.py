@@ -30,8 +30,8 @@ from hypothesis import strategies as st
 
 from hjbcheck import cli, tasks
 from hjbcheck.algorithms.registry import get_algorithm
-from hjbcheck.support.config import RunConfig, TrainConfig
 from hjbcheck.support.errors import UserError
+from hjbcheck.training.config import RunConfig, TrainConfig
 from hjbcheck.training.loop import train
 from hjbcheck.training.runfile import FORMAT, Run, load_run, read_run_file
 
@@ -566,7 +566,7 @@ def check_dt_figure(path: Path, other: Path, out: Path) -> None:
     err = io.StringIO()
     with pytest.MonkeyPatch.context() as mp, hang_guard(), contextlib.redirect_stderr(err), \
             contextlib.redirect_stdout(io.StringIO()):
-        mp.setattr(fig.figures, "dt_sweep_figure", reached)
+        mp.setattr(fig.plot, "dt_sweep_figure", reached)
         try:
             status = run_main(fig.main, ["--vip", str(path), "--maddpg", str(other), "--out",
                                          str(out)])

@@ -14,7 +14,8 @@ from pathlib import Path
 __all__ = ["NOT_A_CHECKOUT", "source_commit", "version"]
 
 NOT_A_CHECKOUT = "not a git checkout"
-_PACKAGE = Path(__file__).resolve().parent
+# The hjbcheck package (this module is in its support/), whose checkout is reported.
+_PACKAGE = Path(__file__).resolve().parents[1]
 
 
 def version() -> str:
