@@ -14,7 +14,7 @@ In one process (same machine state, same torch threads), on the paper's two-agen
    environment steps (each chunk a --resume of the run file, which reproduces one
    uninterrupted run), for each config of VIP_CONFIGS.
 
-Both are evaluated on the same states, the trainer's LQR probe (hjbcheck.training.loop.LQRProbe:
+Both are evaluated on the same states, the trainer's LQR probe (hjbcheck.training.probe.LQRProbe:
 states on exact optimal trajectories from the initial distribution, kept only where
 analytic.lqr.bound_validity proves that |Kx(t)| stays inside u_max, so LQR is the constrained
 optimum there), by the same code (LQRProbe.errors). Times exclude the evaluations: for VIP the
@@ -49,8 +49,9 @@ from hjbcheck.algorithms.hjb import value_and_grad
 from hjbcheck.algorithms.networks import ValueNetwork
 from hjbcheck.algorithms.registry import get_algorithm
 from hjbcheck.algorithms.vip import VIPConfig
-from hjbcheck.support.config import RunConfig, TrainConfig
-from hjbcheck.training.loop import LQRProbe, train
+from hjbcheck.training.config import RunConfig, TrainConfig
+from hjbcheck.training.loop import train
+from hjbcheck.training.probe import LQRProbe
 
 SECTION = "VIP time to accuracy"
 THRESHOLDS = (0.20, 0.10, 0.05, 0.02)
@@ -284,7 +285,7 @@ def _section(command, args, load, probe, scales, fits, box_eval, vips, wall) -> 
         f"Command: `{command}`", "",
         ("Relative L2 error of grad V against the discounted LQR gradient -2Px on "
         f"{len(probe.states)} states of exact optimal trajectories from the oscillator's initial "
-        "distribution (hjbcheck.training.loop.LQRProbe, seed 0; kept where analytic.lqr.bound_validity "
+        "distribution (hjbcheck.training.probe.LQRProbe, seed 0; kept where analytic.lqr.bound_validity "
         "proves the bound inactive along the trajectory: all of them), the same states and "
         "code for every method. Wall time to each threshold, evaluations excluded (VIP: the "
         "trainer's time_s). One process, torch threads "

@@ -33,7 +33,7 @@ from results import code_version, command_line, publish
 
 from hjbcheck import tasks
 from hjbcheck.algorithms.registry import get_algorithm
-from hjbcheck.support.config import RunConfig, TrainConfig
+from hjbcheck.training.config import RunConfig, TrainConfig
 from hjbcheck.training.loop import train
 
 THROUGHPUT = "torchrl baselines throughput"

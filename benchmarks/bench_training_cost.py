@@ -41,6 +41,7 @@ from hjbcheck.algorithms.registry import ALGORITHMS, get_algorithm
 from hjbcheck.study import Job, expand, load_study
 from hjbcheck.support import config as hconfig
 from hjbcheck.support.errors import UserError
+from hjbcheck.training.config import RunConfig, TrainConfig
 from hjbcheck.training.loop import train
 
 SECTION = "Training cost per method"
@@ -97,15 +98,15 @@ def _default_job(name: str, steps: int, seed: int) -> Job:
     spec = get_algorithm(name)
     return Job(variant="", seed=seed, algo=name, task="oscillator",
                task_params=tasks.make("oscillator").params(),
-               train=hconfig.to_dict(hconfig.TrainConfig()),
+               train=hconfig.to_dict(TrainConfig()),
                algo_config=hconfig.to_dict(spec.make_config()), steps=steps, run="",
                audit_dir="", audit={})
 
 
-def _run_config(job: Job) -> hconfig.RunConfig:
+def _run_config(job: Job) -> RunConfig:
     """The job's settings, built as hjbcheck.study builds them for its runs."""
-    return hconfig.RunConfig(
-        train=hconfig.from_dict(hconfig.TrainConfig, job.train, "train"),
+    return RunConfig(
+        train=hconfig.from_dict(TrainConfig, job.train, "train"),
         algo=get_algorithm(job.algo).make_config(job.algo_config))
 
 

@@ -43,8 +43,9 @@ from results import code_version, command_line, map_jobs, publish
 from analytic import lqr
 from hjbcheck import audit_critic, tasks
 from hjbcheck.algorithms.registry import get_algorithm
-from hjbcheck.support.config import RunConfig, TrainConfig, to_dict
+from hjbcheck.support.config import to_dict
 from hjbcheck.support.files import write_text
+from hjbcheck.training.config import RunConfig, TrainConfig
 from hjbcheck.training.loop import DEFAULT_STEPS, train
 from hjbcheck.training.runfile import load_run
 

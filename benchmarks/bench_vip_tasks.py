@@ -34,7 +34,7 @@ from results import code_version, command_line, map_jobs, publish
 
 from hjbcheck import audit_critic, tasks
 from hjbcheck.algorithms.registry import get_algorithm
-from hjbcheck.support.config import RunConfig, TrainConfig
+from hjbcheck.training.config import RunConfig, TrainConfig
 from hjbcheck.training.loop import DEFAULT_STEPS, train
 from hjbcheck.training.runfile import load_run
 

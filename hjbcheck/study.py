@@ -22,7 +22,7 @@ A study file (TOML) names a task, a budget, seeds and variants:
     set = { "algo.activation" = "relu" }
     [variants.paper]
     algo = "vip"
-    preset = "paper"               # optional: a config preset (hjbcheck.support.config)
+    preset = "paper"               # optional: a config preset (hjbcheck.training.config)
     config = "other.toml"          # optional: this variant's config file
     task_params = { dt_range = [0.05, 0.05] }   # optional: this variant's task parameters
 
@@ -91,6 +91,7 @@ from hjbcheck.support.errors import UserError
 from hjbcheck.support.locks import exclusive_lock
 from hjbcheck.support.progress import duration
 from hjbcheck.support.signals import SignalScope
+from hjbcheck.training.config import SECTIONS, RunConfig, TrainConfig, preset_sections
 
 __all__ = [
     "METRICS",
@@ -285,7 +286,7 @@ def load_study(path) -> Study:
         raise UserError(f"study file {path} is not valid TOML: {exc}") from None
     except OSError as exc:
         raise UserError(f"cannot read study file {path}: {exc.strerror}") from None
-    if set(data) and set(data) <= set(hconfig.SECTIONS):
+    if set(data) and set(data) <= set(SECTIONS):
         raise UserError(f"{path} is a config file ([train] [algo] [task]), not a study file; "
                         "pass it to hjbcheck train --config, or name it in a study's config key")
     _check_keys(data, _STUDY_KEYS, f"study file {path}")
@@ -369,9 +370,9 @@ class Job:
 
 def _assign(sections: dict, key: str, value, what: str) -> None:
     parts = key.split(".")
-    if len(parts) < 2 or parts[0] not in hconfig.SECTIONS or not all(parts):
+    if len(parts) < 2 or parts[0] not in SECTIONS or not all(parts):
         raise UserError(f"{what}: override {key!r} must be section.key with section one of "
-                        f"{', '.join(hconfig.SECTIONS)} (e.g. \"algo.lambda_g\" = 300)")
+                        f"{', '.join(SECTIONS)} (e.g. \"algo.lambda_g\" = 300)")
     node = sections.setdefault(parts[0], {})
     for p in parts[1:-1]:
         node = node.setdefault(p, {})
@@ -390,12 +391,12 @@ def _merge(base: dict, over: dict) -> dict:
 
 def variant_sections(study: Study, variant: Variant) -> dict:
     """The variant's [train], [algo] and [task] dicts (not yet type-checked)."""
-    sections: dict = {name: {} for name in hconfig.SECTIONS}
+    sections: dict = {name: {} for name in SECTIONS}
     if variant.preset is not None:
-        sections = _merge(sections, hconfig.preset_sections(variant.preset, variant.algo))
+        sections = _merge(sections, preset_sections(variant.preset, variant.algo))
     config = variant.config or study.config
     if config is not None:
-        sections = _merge(sections, hconfig.read_toml(config))
+        sections = _merge(sections, hconfig.read_toml(config, SECTIONS))
     sections = _merge(sections, {"task": study.task_params})
     for k, v in study.sets.items():
         _assign(sections, k, v, "set")
@@ -497,7 +498,7 @@ def expand(study: Study, out, budget: str = "laptop", steps: int | None = None,
         try:
             spec = get_algorithm(variant.algo)
             sections = variant_sections(study, variant)
-            train_config = hconfig.from_dict(hconfig.TrainConfig, sections["train"], "train")
+            train_config = hconfig.from_dict(TrainConfig, sections["train"], "train")
             algo_config = spec.make_config(sections["algo"])
             task = tasks.make(study.task, **sections["task"])
         except (ProblemError, TypeError) as exc:
@@ -739,8 +740,8 @@ def _train_and_audit(job: Job, state: str) -> None:
         (Path(job.run).parent / REUSED).unlink(missing_ok=True)
     if state in ("new", "resume"):
         spec = get_algorithm(job.algo)
-        config = hconfig.RunConfig(
-            train=hconfig.from_dict(hconfig.TrainConfig, job.train, "train"),
+        config = RunConfig(
+            train=hconfig.from_dict(TrainConfig, job.train, "train"),
             algo=spec.make_config(job.algo_config))
         task = tasks.from_params(job.task_params)
         train(task, job.algo, config, seed=job.seed, steps=job.steps, out=job.run,

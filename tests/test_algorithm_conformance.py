@@ -17,7 +17,7 @@ import torch
 from hjbcheck import tasks
 from hjbcheck.algorithms.protocol import BATCH_KEYS, Algorithm, Requirements, check_requirements
 from hjbcheck.algorithms.registry import ALGORITHMS
-from hjbcheck.support.config import RunConfig, TrainConfig
+from hjbcheck.training.config import RunConfig, TrainConfig
 from hjbcheck.training.loop import train
 
 torch.set_num_threads(1)

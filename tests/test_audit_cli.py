@@ -13,7 +13,7 @@ from hjbcheck.algorithms.registry import ALGORITHMS
 from hjbcheck.algorithms.vip import VIPConfig
 from hjbcheck.audit.result import FIGURES
 from hjbcheck.audit.sections import read_audit
-from hjbcheck.support.config import RunConfig, TrainConfig
+from hjbcheck.training.config import RunConfig, TrainConfig
 from hjbcheck.training.runfile import save_run
 
 torch.set_num_threads(1)

@@ -18,7 +18,7 @@ import pytest
 
 from hjbcheck import cli, tasks
 from hjbcheck.algorithms.registry import get_algorithm
-from hjbcheck.support.config import RunConfig, TrainConfig
+from hjbcheck.training.config import RunConfig, TrainConfig
 from hjbcheck.training.loop import train
 
 TRAIN = ["train", "oscillator", "--algo", "vip", "--steps", "3", "--out", "new/run.pt",

@@ -12,7 +12,7 @@ import torch
 
 from hjbcheck import cli, tasks
 from hjbcheck.algorithms.registry import ALGORITHMS
-from hjbcheck.support.config import RunConfig, TrainConfig
+from hjbcheck.training.config import RunConfig, TrainConfig
 from hjbcheck.training.loop import train
 from hjbcheck.training.runfile import load_run
 

@@ -13,7 +13,7 @@ import torch
 from hjbcheck import cli, tasks
 from hjbcheck.algorithms.registry import get_algorithm
 from hjbcheck.algorithms.vip import VIP
-from hjbcheck.support.config import RunConfig, TrainConfig
+from hjbcheck.training.config import RunConfig, TrainConfig
 from hjbcheck.training.loop import EXIT_DIVERGED, TrainingDiverged, _non_finite_tensor, train
 from hjbcheck.training.runfile import load_run, read_run_file
 

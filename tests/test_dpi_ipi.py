@@ -21,8 +21,8 @@ from hjbcheck.algorithms.baselines.dpi import DPI, DPIConfig, dpi_lq
 from hjbcheck.algorithms.baselines.ipi import IPI, IPIConfig, closed_loop_segments, ipi_lq
 from hjbcheck.algorithms.baselines.policy_iteration import kleinman_step
 from hjbcheck.algorithms.baselines.rollouts import rollout_successors, segments
-from hjbcheck.support.config import RunConfig, TrainConfig
 from hjbcheck.support.errors import UserError
+from hjbcheck.training.config import RunConfig, TrainConfig
 from hjbcheck.training.loop import train
 from hjbcheck.training.runfile import load_run
 

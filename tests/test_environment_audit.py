@@ -264,7 +264,7 @@ def test_a_mujoco_task_steps_in_whole_frames():
 def _tiny_environment_run(tmp_path):
     from hjbcheck import tasks
     from hjbcheck.algorithms.registry import ALGORITHMS
-    from hjbcheck.support.config import RunConfig, TrainConfig
+    from hjbcheck.training.config import RunConfig, TrainConfig
     from hjbcheck.training.loop import train
 
     small = {"critic_hidden": (8, 8), "actor_hidden": (8,), "batch_size": 16,
@@ -311,7 +311,7 @@ def test_hjbcheck_audit_writes_the_sections_figures_and_one_line_errors(tmp_path
 def test_the_environment_knobs_are_refused_for_an_analytic_run(tmp_path, capsys):
     from hjbcheck import cli, tasks
     from hjbcheck.algorithms.registry import ALGORITHMS
-    from hjbcheck.support.config import RunConfig, TrainConfig
+    from hjbcheck.training.config import RunConfig, TrainConfig
     from hjbcheck.training.loop import train
 
     config = RunConfig(train=TrainConfig(n_envs=2, log_every=5, checkpoint_every=7,
@@ -332,7 +332,7 @@ def test_audit_environment_of_a_trained_mpe_run(tmp_path):
     pytest.importorskip("mpe2")
     from hjbcheck import tasks
     from hjbcheck.algorithms.vip import VIPConfig
-    from hjbcheck.support.config import RunConfig, TrainConfig
+    from hjbcheck.training.config import RunConfig, TrainConfig
     from hjbcheck.training.loop import train
 
     config = RunConfig(train=TrainConfig(n_envs=2, log_every=5, checkpoint_every=10),

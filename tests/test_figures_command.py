@@ -21,9 +21,9 @@ from hjbcheck.figures import inputs as figure_inputs
 from hjbcheck.figures import plot
 from hjbcheck.figures import run as run_figures
 from hjbcheck.figures import study as study_figures
-from hjbcheck.support.config import RunConfig, TrainConfig
 from hjbcheck.support.errors import UserError
 from hjbcheck.tasks import make
+from hjbcheck.training.config import RunConfig, TrainConfig
 from hjbcheck.training.loop import train
 from hjbcheck.training.runfile import load_run
 

@@ -40,7 +40,7 @@ from test_fuzz_runfile import (
 
 from hjbcheck import cli, tasks
 from hjbcheck.algorithms.registry import get_algorithm
-from hjbcheck.support.config import RunConfig, TrainConfig
+from hjbcheck.training.config import RunConfig, TrainConfig
 from hjbcheck.training.loop import train
 
 # The fixtures of tests/test_fuzz_runfile.py: its real run.pt and audit.json, the marker file.

@@ -16,7 +16,7 @@ from hjbcheck.algorithms.baselines.rollouts import rollout_successors
 from hjbcheck.algorithms.exploration import exploration_std
 from hjbcheck.algorithms.hjb import hjb_residual
 from hjbcheck.algorithms.networks import TrueModel
-from hjbcheck.support.config import RunConfig, TrainConfig
+from hjbcheck.training.config import RunConfig, TrainConfig
 from hjbcheck.training.loop import train
 
 torch.set_num_threads(1)

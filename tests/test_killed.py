@@ -21,8 +21,8 @@ import pytest
 
 from hjbcheck import cli, tasks
 from hjbcheck.algorithms.registry import get_algorithm
-from hjbcheck.support.config import RunConfig, TrainConfig
 from hjbcheck.support.errors import UserError
+from hjbcheck.training.config import RunConfig, TrainConfig
 from hjbcheck.training.loop import train
 from hjbcheck.training.runfile import load_run, read_run_file
 

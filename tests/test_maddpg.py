@@ -12,8 +12,8 @@ import torch
 from analytic.problem import LinearQuadraticProblem
 from hjbcheck import tasks
 from hjbcheck.algorithms.baselines import MADDPG, MADDPGConfig
-from hjbcheck.support.config import RunConfig, TrainConfig
 from hjbcheck.support.errors import UserError
+from hjbcheck.training.config import RunConfig, TrainConfig
 from hjbcheck.training.loop import train
 from hjbcheck.training.runfile import load_run
 

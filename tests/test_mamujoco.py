@@ -191,7 +191,7 @@ def test_the_trainer_restarts_only_the_copy_that_reached_a_terminal_state(tmp_pa
     import torch
 
     from hjbcheck.algorithms.registry import get_algorithm
-    from hjbcheck.support.config import RunConfig, TrainConfig
+    from hjbcheck.training.config import RunConfig, TrainConfig
     from hjbcheck.training.loop import _Trainer
 
     task = tasks.make("mamujoco-ant-2x4", episode_steps=10)

@@ -153,7 +153,7 @@ def test_audit_run_on_a_trained_mpe_run(tmp_path):
     from hjbcheck import tasks
     from hjbcheck.algorithms.vip import VIPConfig
     from hjbcheck.audit.monte_carlo import audit_run
-    from hjbcheck.support.config import RunConfig, TrainConfig
+    from hjbcheck.training.config import RunConfig, TrainConfig
     from hjbcheck.training.loop import train
 
     config = RunConfig(train=TrainConfig(n_envs=2, log_every=5, checkpoint_every=10),

@@ -16,8 +16,8 @@ import torch
 from analytic import lqr
 from hjbcheck.algorithms.registry import get_algorithm
 from hjbcheck.figures import run as run_figures
-from hjbcheck.support.config import RunConfig, TrainConfig
 from hjbcheck.tasks import Simulator, make
+from hjbcheck.training.config import RunConfig, TrainConfig
 from hjbcheck.training.loop import train
 
 FIGS = Path(__file__).resolve().parents[1] / "paper_figs"

@@ -12,10 +12,11 @@ import torch
 from hjbcheck import cli, tasks
 from hjbcheck.algorithms.hjb import instantaneous_advantage, value_and_grad
 from hjbcheck.algorithms.vip import VIP, DefectsConfig, VIPConfig, critic_loss
-from hjbcheck.support.config import PRESETS, RunConfig, TrainConfig, field_keys, to_toml
+from hjbcheck.support.config import field_keys, to_toml
 from hjbcheck.support.errors import UserError
 from hjbcheck.tasks import Simulator, make
-from hjbcheck.training.loop import build_config, train
+from hjbcheck.training.config import PRESETS, RunConfig, TrainConfig, build_config
+from hjbcheck.training.loop import train
 from hjbcheck.training.runfile import load_run, save_run
 
 torch.set_num_threads(1)

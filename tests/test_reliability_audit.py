@@ -23,8 +23,8 @@ from hjbcheck.algorithms.registry import ALGORITHMS
 from hjbcheck.audit import core, report, trajectories
 from hjbcheck.audit.sections import Skipped, read_audit
 from hjbcheck.audit.trajectories import optimal_trajectories
-from hjbcheck.support.config import RunConfig, TrainConfig
 from hjbcheck.tasks.oscillator import Oscillator
+from hjbcheck.training.config import RunConfig, TrainConfig
 from hjbcheck.training.loop import train
 
 torch.set_num_threads(1)

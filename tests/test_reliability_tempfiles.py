@@ -17,8 +17,8 @@ from hjbcheck import study as hstudy
 from hjbcheck import tasks
 from hjbcheck.algorithms.registry import ALGORITHMS
 from hjbcheck.support import files, locks
-from hjbcheck.support.config import RunConfig, TrainConfig
 from hjbcheck.support.errors import UserError
+from hjbcheck.training.config import RunConfig, TrainConfig
 from hjbcheck.training.loop import train
 from hjbcheck.training.runfile import load_run
 

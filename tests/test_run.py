@@ -15,8 +15,8 @@ from hjbcheck import cli, tasks
 from hjbcheck.algorithms.baselines import MADDPG, MADDPGConfig
 from hjbcheck.algorithms.registry import ALGORITHMS
 from hjbcheck.algorithms.vip import VIP, VIPConfig
-from hjbcheck.support.config import RunConfig, TrainConfig
 from hjbcheck.support.errors import UserError
+from hjbcheck.training.config import RunConfig, TrainConfig
 from hjbcheck.training.runfile import FORMAT, load_run, read_run_file, save_run
 
 torch.set_num_threads(1)

@@ -12,6 +12,7 @@ from hjbcheck import cli
 from hjbcheck import study as hstudy
 from hjbcheck.support import config as hconfig
 from hjbcheck.support.errors import UserError
+from hjbcheck.training.config import SECTIONS
 
 STUDIES = pathlib.Path(__file__).resolve().parent.parent / "studies"
 
@@ -189,13 +190,13 @@ def test_seed_ranges():
 
 
 def _is_config_file(path) -> bool:
-    return set(hconfig.tomllib.loads(path.read_text())) <= set(hconfig.SECTIONS)
+    return set(hconfig.tomllib.loads(path.read_text())) <= set(SECTIONS)
 
 
 @pytest.mark.parametrize("path", sorted(STUDIES.glob("*.toml")), ids=lambda p: p.name)
 def test_every_study_file_expands(path, tmp_path):
     if _is_config_file(path):  # a config file for hjbcheck train --config
-        hconfig.read_toml(path)
+        hconfig.read_toml(path, SECTIONS)
         return
     study = hstudy.load_study(path)
     assert study.seeds == tuple(range(111, 121)), "the paper's studies use seeds 111-120"

@@ -16,9 +16,9 @@ from hjbcheck import cli, tasks
 from hjbcheck.algorithms.registry import ALGORITHMS
 from hjbcheck.algorithms.vip import VIP, VIPConfig
 from hjbcheck.audit import audit_critic
-from hjbcheck.support.config import RunConfig, TrainConfig
 from hjbcheck.support.errors import UserError
 from hjbcheck.tasks import AsEnvironment, EnvironmentTask, Task
+from hjbcheck.training.config import RunConfig, TrainConfig
 from hjbcheck.training.loop import train
 from hjbcheck.training.runfile import load_run
 

@@ -21,7 +21,7 @@ from hjbcheck.algorithms.protocol import Requirements, check_requirements, compl
 from hjbcheck.algorithms.registry import ALGORITHMS
 from hjbcheck.algorithms.vip import anchor_target, critic_loss
 from hjbcheck.support.errors import UserError
-from hjbcheck.training.loop import ReplayBuffer
+from hjbcheck.training.replay import ReplayBuffer
 
 torch.set_num_threads(1)
 

@@ -34,8 +34,8 @@ from hjbcheck.algorithms.baselines.torchrl_ddpg import (
 )
 from hjbcheck.algorithms.baselines.torchrl_mappo import MAPPO, MAPPOConfig, chain_order
 from hjbcheck.algorithms.registry import ALGORITHMS
-from hjbcheck.support.config import RunConfig, TrainConfig
 from hjbcheck.support.errors import UserError
+from hjbcheck.training.config import RunConfig, TrainConfig
 from hjbcheck.training.loop import train
 from hjbcheck.training.runfile import load_run
 

@@ -15,8 +15,6 @@ from hjbcheck import cli, tasks
 from hjbcheck.algorithms.protocol import Requirements
 from hjbcheck.algorithms.registry import ALGORITHMS, AlgoSpec
 from hjbcheck.support.config import (
-    RunConfig,
-    TrainConfig,
     apply_overrides,
     field_keys,
     from_dict,
@@ -26,7 +24,11 @@ from hjbcheck.support.config import (
     to_toml,
 )
 from hjbcheck.support.errors import UserError
-from hjbcheck.training.loop import ReplayBuffer, build_config, curves_path, lqr_probe, train
+from hjbcheck.training.config import SECTIONS, RunConfig, TrainConfig, build_config
+from hjbcheck.training.curves import curves_path
+from hjbcheck.training.loop import train
+from hjbcheck.training.probe import lqr_probe
+from hjbcheck.training.replay import ReplayBuffer
 from hjbcheck.training.runfile import load_run
 
 torch.set_num_threads(1)
@@ -152,7 +154,7 @@ def test_parse_value_reads_toml_values_and_bare_words():
 
 def test_overrides_are_type_checked_against_the_dataclass():
     sections = apply_overrides({}, ["train.n_envs=16", "algo.lr=1", "algo.widths=[5, 6]",
-                                    "algo.mode=none", "task.rho=0.5"])
+                                    "algo.mode=none", "task.rho=0.5"], SECTIONS)
     train_cfg = from_dict(TrainConfig, sections["train"], "train")
     algo_cfg = from_dict(StandInConfig, sections["algo"], "algo")
     assert train_cfg.n_envs == 16 and train_cfg.log_every == TrainConfig().log_every
@@ -175,7 +177,7 @@ def test_overrides_are_type_checked_against_the_dataclass():
 ])
 def test_bad_overrides_raise_one_line_user_errors(assignment, message):
     with pytest.raises(UserError) as err:
-        sections = apply_overrides({}, [assignment])
+        sections = apply_overrides({}, [assignment], SECTIONS)
         from_dict(TrainConfig, sections["train"], "train")
         from_dict(StandInConfig, sections["algo"], "algo")
     assert message in str(err.value) and "\n" not in str(err.value)
@@ -186,7 +188,7 @@ def test_toml_round_trip(tmp_path):
     algo = StandInConfig(lr=0.5, widths=(2, 2))
     path = tmp_path / "c.toml"
     path.write_text(to_toml({"train": cfg, "algo": algo, "task": {"rho": 0.5}}))
-    data = read_toml(path)
+    data = read_toml(path, SECTIONS)
     assert from_dict(TrainConfig, data["train"], "train") == cfg
     assert from_dict(StandInConfig, data["algo"], "algo") == algo
     assert data["task"] == {"rho": 0.5}
@@ -197,12 +199,12 @@ def test_bad_toml_files(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text("[train\nn_envs = 3\n")
     with pytest.raises(UserError, match="not valid TOML"):
-        read_toml(bad)
+        read_toml(bad, SECTIONS)
     bad.write_text("[trian]\nn_envs = 3\n")
     with pytest.raises(UserError, match="unknown section"):
-        read_toml(bad)
+        read_toml(bad, SECTIONS)
     with pytest.raises(UserError, match="does not exist"):
-        read_toml(tmp_path / "missing.toml")
+        read_toml(tmp_path / "missing.toml", SECTIONS)
 
 
 def test_example_study_config_builds_and_names_only_real_keys():
@@ -381,6 +383,8 @@ def test_curves_and_csv(standin, tmp_path):
     for k, col in run.curves.items():
         got = [float(r[k]) for r in rows]
         assert np.allclose(got, col, equal_nan=True), k
+    # The counters are written as integers ("12", not "12.0"): run.csv's format.
+    assert all(r[k].isdigit() for r in rows for k in ("step", "transitions", "updates"))
     # The untrained row has no losses yet; later rows do. Episodes (30 steps) end by step 40.
     assert math.isnan(run.curves["loss/critic"][0]) and math.isfinite(run.curves["loss/critic"][2])
     assert math.isnan(run.curves["return_discounted"][1])

@@ -27,7 +27,7 @@ ODE ends inside its step.
 
 The defaults depart from these equations where hjbcheck measured a reason; each departure is a
 VIPConfig field whose docstring gives the paper's form, and ``hjbcheck train --preset paper``
-sets all of them back (hjbcheck.support.config.PRESETS). They are: u = pi(x) in the residual and in
+sets all of them back (hjbcheck.training.config.PRESETS). They are: u = pi(x) in the residual and in
 g, with the policy Jacobian and the trapezoid step reward (residual_action, vgi_action,
 vgi_quadrature), at jittered states (state_jitter); the exact step integral R for r dt in R_t
 (anchor_reward); every critic term a relative error (loss_scale, lambda_anchor); A minus agent
@@ -111,7 +111,7 @@ class DefectsConfig:
 class VIPConfig:
     """VIP's settings. Each docstring says what the setting does and the paper's value; where
     the default differs, DESIGN.md "The paper's settings and ours" gives the measured reason,
-    and ``--preset paper`` (hjbcheck.support.config.PRESETS) restores the paper's value."""
+    and ``--preset paper`` (hjbcheck.training.config.PRESETS) restores the paper's value."""
 
     variant: Literal["vip", "vip-novgi"] = "vip"
     """"vip": the full critic loss; "vip-novgi": the paper's ablation without VGI (no VGI target

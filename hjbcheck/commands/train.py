@@ -15,18 +15,17 @@ from hjbcheck import tasks
 from hjbcheck.algorithms.registry import ALGORITHMS
 from hjbcheck.commands import command_line
 from hjbcheck.support import files
-from hjbcheck.support.config import PRESETS, parse_device
+from hjbcheck.support.config import parse_device
+from hjbcheck.training.config import PRESETS, build_config
+from hjbcheck.training.curves import curves_figure_path, curves_path
 from hjbcheck.training.loop import (
     DEFAULT_STEPS,
     EXIT_DIVERGED,
-    PROBE_SEED,
     TrainingDiverged,
     TrainingInterrupted,
-    build_config,
-    curves_figure_path,
-    curves_path,
     train,
 )
+from hjbcheck.training.probe import PROBE_SEED
 
 __all__ = ["add_arguments", "run"]
 
@@ -36,7 +35,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
     p.formatter_class = argparse.RawDescriptionHelpFormatter
     p.epilog = (
-        "config: --preset paper starts from the paper's settings (hjbcheck.support.config.PRESETS);\n"
+        "config: --preset paper starts from the paper's settings (hjbcheck.training.config.PRESETS);\n"
         "  a TOML file with the tables [train], [algo] and [task] overrides it;\n"
         "  --set section.key=value overrides one entry (algo.lambda_g=300, train.n_envs=16),\n"
         "  --task-set key=value one task parameter (rho=0.5). Values are TOML values\n"
@@ -60,8 +59,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--out", required=True, help="run file to write (e.g. runs/osc/run.pt)")
     p.add_argument("--preset", choices=sorted(PRESETS),
-                   help="start from a named set of settings (paper: the paper's, for vip and "
-                        "vip-novgi); --config and --set override it")
+                   help="start from a named set of settings (paper: the paper's, for "
+                        f"{' and '.join(PRESETS['paper']['algorithms'])}); --config and --set "
+                        "override it")
     p.add_argument("--config", help="TOML config file with [train], [algo], [task] tables")
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config entry, section.key=value (repeatable)")

@@ -160,7 +160,7 @@ def _run_curves(path) -> tuple[tuple[np.ndarray, np.ndarray], float | str | None
     "unknown"); None where neither is there."""
     import csv
 
-    from hjbcheck.training.loop import curves_path
+    from hjbcheck.training.curves import curves_path
     from hjbcheck.training.runfile import read_run_file
 
     dt: float | str | None = "unknown"

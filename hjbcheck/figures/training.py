@@ -3,7 +3,7 @@
 Three panels over environment steps: every loss the algorithm reports (log scale, the mean
 over each log interval), the mean discounted return of the episodes that ended in the
 interval, and, on linear-quadratic tasks, the relative L2 errors of V and grad V at the LQR
-probe states (hjbcheck.training.loop.LQRProbe; log scale). `hjbcheck train` writes it as run.png.
+probe states (hjbcheck.training.probe.LQRProbe; log scale). `hjbcheck train` writes it as run.png.
 """
 
 from __future__ import annotations

@@ -1,20 +1,15 @@
-"""Configs: dataclasses with a docstring under every field, read from and written to TOML.
+"""Configs as dataclasses with a docstring under every field, read from and written to TOML.
 
-A training config has three sections, each a TOML table:
+A config file is a set of TOML tables, one per section; each section is built into its
+dataclass by `from_dict`, which checks every key and value against the field's type (an
+unknown key or a value of the wrong type raises UserError naming the valid keys). Dotted
+overrides ``section.field=value`` (``algo.lambda_g=300``; nested dataclasses go one level
+deeper, ``algo.defects.vgi_jacobian=rate``) take TOML values (``300``, ``1e-3``, ``true``,
+``[0.01, 0.1]``, ``"tanh"`` or a bare word ``tanh``); TOML has no null, so ``none`` (or
+``null``) sets a field that may be None to None. A key that moved (the dataclass's MOVED_KEYS)
+is read at its new place in a stored config and refused, naming the new key, in a new one.
 
-    [train]   TrainConfig: rollouts, updates, logging and checkpoints (this module)
-    [algo]    the algorithm's own dataclass (hjbcheck.algorithms.vip.VIPConfig, MADDPGConfig, ...)
-    [task]    keyword parameters of the task constructor (hjbcheck.tasks.make)
-
-and dotted overrides `section.field=value` (``algo.lambda_g=300``, ``train.n_envs=16``;
-nested dataclasses go one level deeper, ``algo.defects.vgi_jacobian=rate``) whose values are TOML
-values (``300``, ``1e-3``, ``true``, ``[0.01, 0.1]``, ``"tanh"`` or a bare word ``tanh``);
-TOML has no null, so ``none`` (or ``null``) sets a field that may be None to None.
-Every value is checked against the field's type; an unknown key or a value of the wrong type
-raises UserError naming the valid keys.
-
-A *preset* (`PRESETS`, ``hjbcheck train --preset paper``) is a named set of such values, applied
-first, so that a config file and ``--set`` still override it.
+Nothing here knows which sections a run has: hjbcheck.training.config does.
 """
 
 from __future__ import annotations
@@ -23,7 +18,7 @@ import dataclasses
 import sys
 import types
 import typing
-from dataclasses import dataclass
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
@@ -37,148 +32,19 @@ else:  # Python 3.10: the same parser, as the package it came from
 from hjbcheck.support.errors import UserError
 
 __all__ = [
-    "PRESETS",
-    "SECTIONS",
-    "RunConfig",
-    "TrainConfig",
     "apply_overrides",
     "check_moved_keys",
     "field_keys",
+    "first_difference",
     "from_dict",
     "merge_sections",
     "parse_assignment",
+    "parse_device",
     "parse_value",
-    "preset_sections",
     "read_toml",
     "to_dict",
     "to_toml",
 ]
-
-SECTIONS = ("train", "algo", "task")
-
-
-@dataclass
-class TrainConfig:
-    """How `hjbcheck.training.loop.train` runs Algorithm 1 (paper appendix "Training Algorithm").
-
-    One *environment step* advances all `n_envs` parallel episodes by one decision step and is
-    followed by `updates_per_step` algorithm updates on minibatches from the replay buffer.
-    """
-
-    n_envs: int = 8
-    """Parallel episodes per rollout (one batched simulator); each env step adds n_envs transitions."""
-
-    updates_per_step: int = 1
-    """Algorithm updates (model, critic and actor in one call) after every environment step."""
-
-    log_every: int = 100
-    """Environment steps per row of the training curves (run.csv and the run file)."""
-
-    checkpoint_every: int = 1000
-    """Environment steps between checkpoints into the run file (paper: model save interval 1000)."""
-
-    probe_states: int = 256
-    """States on exact optimal trajectories at which grad V is compared with LQR (LQ tasks only)."""
-
-    integrator: Literal["auto", "exact", "rk4", "euler"] = "auto"
-    """How the simulator steps the task over each decision interval (hjbcheck.tasks.Simulator):
-    "exact", the closed-form step of a linear-quadratic task; "rk4", RK4 sub-steps; "euler",
-    one explicit Euler step, x' = x + dt f and the step's reward r dt (the paper's
-    continuous-time MPE); "auto", exact where the task is linear-quadratic, RK4 otherwise.
-    The paper does not state the oscillator's integrator."""
-
-    def __post_init__(self):
-        for name in ("n_envs", "updates_per_step", "log_every", "checkpoint_every", "probe_states"):
-            if getattr(self, name) < 1:
-                raise UserError(f"train.{name} must be >= 1, got {getattr(self, name)}")
-        allowed = typing.get_args(typing.get_type_hints(TrainConfig)["integrator"])
-        if self.integrator not in allowed:
-            raise UserError(f"train.integrator must be one of {', '.join(allowed)}, "
-                            f"got {self.integrator!r}")
-
-
-@dataclass
-class RunConfig:
-    """The full config of a run: the [train] and [algo] sections (the task is stored whole)."""
-
-    train: TrainConfig
-    """Rollouts, updates, logging, checkpoints."""
-
-    algo: Any
-    """The algorithm's config dataclass (VIPConfig, MADDPGConfig)."""
-
-    preset: str | None = None
-    """The name of the preset the values started from (`PRESETS`), or None; a record only,
-    the values themselves are in train and algo."""
-
-
-# --------------------------------------------------------------------------------------------
-# Presets
-# --------------------------------------------------------------------------------------------
-
-# The paper's settings (paper/vip_paper.tex), for VIP and its ablation. Every departure of
-# VIPConfig's defaults is set back, and every value the paper states is written out even where
-# the default already has it. What the paper does not state keeps our default (DESIGN.md,
-# "The paper's settings and ours", lists both).
-_PAPER_VIP = {
-    "train": {
-        "checkpoint_every": 1000,       # Table hyperparams: model save interval 1000
-    },
-    "algo": {
-        "loss_scale": "paper",          # eq. critic_loss: L_res + l_a L_anchor + l_g L_vgi
-        "lambda_anchor": 1.0,           # Fig. revised_weights: "balanced weights" (no number)
-        "lambda_g": 1.0,                # the same
-        "residual_action": "data",      # eq. res at the rollout's (x_t, u_t), observed r
-        "vgi_action": "data",           # eq. vgi_eq: u_t held, grad V at the observed x'
-        "vgi_quadrature": "left",       # eq. vgi_eq: grad_x r dt
-        "state_jitter": 0.0,            # Algorithm 1: the losses at the rollout's states
-        "anchor_reward": "left",        # R_t = r(x_t, u_t) dt + e^{-rho dt} V(x') (Sec. 3.4.2)
-        "activation": "tanh",           # appendix Hyper-parameters: tanh value network
-        "critic_hidden": [128, 128],    # Table net_arch: FC(128) - FC(128) - FC(1)
-        "model_hidden": [128, 128],     # Table net_arch: dynamics and reward FC(128) - FC(128)
-        "model_activation": "relu",     # Table net_arch: dynamics and reward ReLU
-        "actor_hidden": [128, 128, 64],  # Table net_arch: PolicyNet FC(128)-FC(128)-FC(64)
-        "actor_activation": "relu",     # Table net_arch: PolicyNet ReLU
-        "actor_baseline": "none",       # eq. agent_i_loss: -A(x, u) log pi_i(u_i | x)
-        "advantage_normalisation": "none",  # the same
-        "actor_delay_steps": 0,         # Algorithm 1: the actors update in every iteration
-        "lr_critic": 1e-3,              # Table hyperparams: critic learning rate 0.001
-        "lr_actor": 1e-4,               # Table hyperparams: actor learning rate 0.0001
-        "lr_dynamics": 1e-3,            # Table hyperparams: dynamics model 0.001
-        "lr_reward": 1e-3,              # Table hyperparams: reward model 0.001
-        "lr_final_fraction": 1.0,       # Table hyperparams: constant rates (no schedule)
-        "tau": 0.001,                   # Table hyperparams: soft update rate 0.001
-        "replay_size": 10_000,          # Table hyperparams: replay buffer 10^4
-        "exploration_steps": 1000,      # Table hyperparams / appendix: schedule fixed 1000 steps
-    },
-}
-
-PRESETS: dict[str, dict[str, Any]] = {
-    "paper": {"algorithms": ("vip", "vip-novgi"), "sections": _PAPER_VIP},
-}
-"""Named sets of config values: per name the algorithms it is for and its section dicts."""
-
-
-def preset_sections(name: str, algo: str) -> dict:
-    """The section dicts of preset `name` for algorithm `algo` (a copy), or UserError."""
-    if name not in PRESETS:
-        raise UserError(f"unknown preset {name!r}; known: {', '.join(sorted(PRESETS))}")
-    preset = PRESETS[name]
-    if algo not in preset["algorithms"]:
-        raise UserError(f"preset {name!r} is for --algo {' or '.join(preset['algorithms'])}, "
-                        f"not {algo!r}; leave --preset out")
-    return {k: _deep_copy(v) for k, v in preset["sections"].items()}
-
-
-def merge_sections(base: dict, over: dict) -> dict:
-    """`over`'s values on top of `base`'s (nested tables merged key by key), as a new dict."""
-    out = _deep_copy(base)
-    for k, v in over.items():
-        if isinstance(v, dict) and isinstance(out.get(k), dict):
-            out[k] = merge_sections(out[k], v)
-        else:
-            out[k] = _deep_copy(v) if isinstance(v, dict) else v
-    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -187,7 +53,8 @@ def merge_sections(base: dict, over: dict) -> dict:
 
 
 def to_dict(config) -> dict:
-    """A config dataclass as plain python (tuples become lists), ready for TOML or a run file."""
+    """A config dataclass (`config`) as plain python (tuples become lists), ready for TOML or a
+    run file."""
 
     def plain(v):
         if dataclasses.is_dataclass(v):
@@ -202,7 +69,15 @@ def to_dict(config) -> dict:
 
 
 def field_keys(cls, prefix: str = "") -> list[str]:
-    """All settable dotted keys of a config dataclass (nested dataclasses expanded)."""
+    """All settable dotted keys of a config dataclass (nested dataclasses expanded).
+
+    Parameters
+    ----------
+    cls : type
+        The config dataclass.
+    prefix : str
+        Put before every key (``"algo."``).
+    """
     keys = []
     hints = typing.get_type_hints(cls)
     for f in dataclasses.fields(cls):
@@ -215,7 +90,17 @@ def field_keys(cls, prefix: str = "") -> list[str]:
 
 
 def check_moved_keys(cls, values: dict, section: str) -> None:
-    """UserError naming the new key if `values` uses a key that moved (cls.MOVED_KEYS)."""
+    """UserError naming the new key if `values` uses a key that moved (cls.MOVED_KEYS).
+
+    Parameters
+    ----------
+    cls : type
+        The config dataclass.
+    values : dict
+        A section's values as given now (a config file or overrides, not a stored config).
+    section : str
+        The section's name in the message.
+    """
     for old, new in getattr(cls, "MOVED_KEYS", {}).items():
         if old in values:
             raise UserError(f"{section}.{old} is now {section}.{new}; set that instead")
@@ -243,8 +128,17 @@ def _move_keys(cls, values: dict) -> dict:
 def from_dict(cls, values: dict, section: str):
     """Build `cls` from a (possibly partial) dict, checking every key and value type.
 
-    Missing keys keep their defaults. `section` names the TOML table in error messages. A key
-    that moved (cls.MOVED_KEYS) is read at its new place (run files written before the move).
+    Missing keys keep their defaults. A key that moved (cls.MOVED_KEYS) is read at its new place
+    (run files written before the move).
+
+    Parameters
+    ----------
+    cls : type
+        The config dataclass.
+    values : dict
+        The section's values; a nested dataclass field takes a table or the dataclass itself.
+    section : str
+        The TOML table's name in error messages.
     """
     if not isinstance(values, dict):
         raise UserError(f"[{section}] must be a table of key = value, got {type(values).__name__}")
@@ -345,7 +239,8 @@ def _coerce(value, t, key: str):
 
 
 def parse_value(text: str):
-    """A TOML value (``300``, ``1e-3``, ``true``, ``[1, 2]``, ``"s"``); a bare word is a string."""
+    """`text` as a TOML value (``300``, ``1e-3``, ``true``, ``[1, 2]``, ``"s"``); a bare word
+    is a string."""
     try:
         return tomllib.loads(f"v = {text}")["v"]
     except tomllib.TOMLDecodeError:
@@ -353,7 +248,8 @@ def parse_value(text: str):
 
 
 def parse_assignment(text: str) -> tuple[str, Any]:
-    """``"algo.lambda_g=300"`` -> ``("algo.lambda_g", 300)``."""
+    """`text` ``"algo.lambda_g=300"`` -> ``("algo.lambda_g", 300)``; UserError without a key
+    or a value."""
     key, sep, value = text.partition("=")
     key = key.strip()
     if not sep or not key or not value.strip():
@@ -361,10 +257,20 @@ def parse_assignment(text: str) -> tuple[str, Any]:
     return key, parse_value(value.strip())
 
 
-def apply_overrides(sections: dict, assignments, allowed=SECTIONS) -> dict:
+def apply_overrides(sections: dict, assignments: Iterable[str],
+                    allowed: Sequence[str]) -> dict:
     """Merge ``section.key[.sub]=value`` assignments into a dict of section dicts (a new one).
 
     Values are type-checked later, by `from_dict`, against the section's dataclass.
+
+    Parameters
+    ----------
+    sections : dict
+        Section dicts, left unchanged; a section it lacks starts empty.
+    assignments : iterable of str
+        ``section.key=value`` texts, applied in order.
+    allowed : sequence of str
+        The section names; the result has exactly these.
     """
     out = {name: _deep_copy(sections.get(name, {})) for name in allowed}
     for text in assignments:
@@ -384,12 +290,39 @@ def apply_overrides(sections: dict, assignments, allowed=SECTIONS) -> dict:
     return out
 
 
+def merge_sections(base: dict, over: dict) -> dict:
+    """`over`'s values on top of `base`'s (nested tables merged key by key), as a new dict.
+
+    Parameters
+    ----------
+    base : dict
+        Section dicts (or any nested dict of tables), left unchanged.
+    over : dict
+        The values that win, left unchanged.
+    """
+    out = _deep_copy(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = merge_sections(out[k], v)
+        else:
+            out[k] = _deep_copy(v) if isinstance(v, dict) else v
+    return out
+
+
 def _deep_copy(d):
     return {k: _deep_copy(v) if isinstance(v, dict) else v for k, v in d.items()}
 
 
-def read_toml(path) -> dict:
-    """The sections of a config file; an unknown section or a malformed file is a UserError."""
+def read_toml(path, sections: Sequence[str]) -> dict:
+    """The sections of a config file; an unknown section or a malformed file is a UserError.
+
+    Parameters
+    ----------
+    path : str or Path
+        The TOML file.
+    sections : sequence of str
+        The tables it may hold.
+    """
     path = Path(path)
     try:
         with open(path, "rb") as fh:
@@ -400,11 +333,11 @@ def read_toml(path) -> dict:
         raise UserError(f"config file {path} is not valid TOML: {exc}") from None
     except OSError as exc:
         raise UserError(f"cannot read config file {path}: {exc.strerror}") from None
-    unknown = sorted(set(data) - set(SECTIONS))
+    unknown = sorted(set(data) - set(sections))
     if unknown:
         raise UserError(
             f"config file {path}: unknown section or key {unknown[0]!r}; "
-            f"use the tables {', '.join(f'[{s}]' for s in SECTIONS)}"
+            f"use the tables {', '.join(f'[{s}]' for s in sections)}"
         )
     for name, value in data.items():
         if not isinstance(value, dict):
@@ -413,7 +346,7 @@ def read_toml(path) -> dict:
 
 
 def to_toml(sections: dict) -> str:
-    """TOML text of section dicts (dataclasses or plain dicts); None values are left out.
+    """TOML text of `sections` (dataclasses or plain dicts); None values are left out.
 
     A None field is written by leaving it out, so it must be that field's default to round-trip.
     """
@@ -429,7 +362,8 @@ def to_toml(sections: dict) -> str:
 
 
 def parse_device(name: str):
-    """The torch device of a `--device` option, or a UserError saying what to use instead."""
+    """The torch device `name` of a `--device` option, or a UserError saying what to use
+    instead."""
     import torch  # only commands that run networks need it
 
     try:
@@ -443,8 +377,19 @@ def parse_device(name: str):
 
 def first_difference(now, had, prefix: str = "", where: str = "now") -> str | None:
     """The first dotted key at which two nested dicts differ, with both values ("algo.lr (0.001
-    in the run file, 0.002 now)"); None where they are equal. `had` is the run file's, `now`
-    the value it is compared with, described by `where`."""
+    in the run file, 0.002 now)"); None where they are equal.
+
+    Parameters
+    ----------
+    now : dict or value
+        The value compared with the run file's.
+    had : dict or value
+        The run file's.
+    prefix : str
+        Put before every key (``"task."``).
+    where : str
+        Where `now` comes from, in the text.
+    """
     if isinstance(now, dict) and isinstance(had, dict):
         for k in list(now) + [k for k in had if k not in now]:
             d = first_difference(now.get(k), had.get(k), f"{prefix}{k}.", where)

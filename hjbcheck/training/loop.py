@@ -4,7 +4,8 @@ One **environment step** advances `n_envs` parallel episodes (one batched Simula
 decision step:
 
     dt ~ the task's law per episode     (U(task.dt_range); or the algorithm's fixed training
-                                        dt, requirements.training_dt: MADDPG)
+                                        dt, requirements.training_dt: the discrete-time
+                                        baselines)
     u  = algo.act(x, dt, step, explore=True)    joint action of all agents, with exploration
     x', r, R, done = env.step(u, dt)    r the reward rate at the step start,
                                         R = integral_0^dt e^{-rho s} r ds, done: terminal
@@ -12,8 +13,9 @@ decision step:
     updates_per_step x algo.update(minibatch, step)   model, critic and actor updates in one call
 
 The loop knows tasks and algorithms only through their protocols (hjbcheck.tasks.Task,
-hjbcheck.algorithms.protocol.Algorithm): an analytic task is stepped through its environment adapter
-(hjbcheck.tasks.environment), an environment task directly.
+hjbcheck.algorithms.protocol.Algorithm; the algorithms it can train are those of
+hjbcheck.algorithms.registry.ALGORITHMS): an analytic task is stepped through its environment
+adapter (hjbcheck.tasks.environment), an environment task directly.
 
 Each copy's episode lasts task.episode_steps steps, a time limit and not a terminal state
 (terminal 0 in the replay), or ends earlier where the copy reaches a terminal state (tasks with
@@ -26,235 +28,54 @@ N * n_envs transitions and makes N * updates_per_step updates.
 Every `checkpoint_every` steps the run file is rewritten atomically with everything a resume
 needs (algorithm state, replay buffer, simulator and torch RNG states, the episodes in flight,
 the curve accumulators), so that a resumed run reproduces the uninterrupted one exactly. The
-training curves go into the run file and, every log row, into a CSV beside it (run.csv).
-SIGINT (Ctrl-C) or SIGTERM finishes the step in progress, checkpoints it and raises
-TrainingInterrupted; `hjbcheck train` then exits 130 (143) with the command that resumes.
-A loss that is not finite (checked every step) or a weight or optimiser state that is not
-(checked at every log row and before every checkpoint) raises TrainingDiverged: nothing more is
-written, the run file keeps the last good checkpoint, and `hjbcheck train` exits 3
-(EXIT_DIVERGED) naming the loss or tensor and the step.
+training curves (hjbcheck.training.curves) go into the run file and, every log row, into a CSV
+beside it (run.csv); on a linear-quadratic task they carry the LQR probe's errors
+(hjbcheck.training.probe). SIGINT (Ctrl-C) or SIGTERM finishes the step in progress,
+checkpoints it and raises TrainingInterrupted; `hjbcheck train` then exits 130 (143) with the
+command that resumes. A loss that is not finite (checked every step) or a weight or optimiser
+state that is not (checked at every log row and before every checkpoint) raises
+TrainingDiverged: nothing more is written, the run file keeps the last good checkpoint, and
+`hjbcheck train` exits 3 (EXIT_DIVERGED) naming the loss or tensor and the step.
 """
 
 from __future__ import annotations
 
-import csv
 import datetime
-import io
 import math
 import signal
 import time
 from pathlib import Path
 
 import numpy as np
-import scipy.linalg
 import torch
 from threadpoolctl import threadpool_limits
 
-from analytic import lqr
-from analytic.problem import LinearQuadraticProblem
 from hjbcheck import tasks
 from hjbcheck.algorithms.protocol import check_requirements
 from hjbcheck.algorithms.registry import get_algorithm
-from hjbcheck.support import files
-from hjbcheck.support.config import (
-    RunConfig,
-    TrainConfig,
-    apply_overrides,
-    check_moved_keys,
-    first_difference,
-    from_dict,
-    merge_sections,
-    preset_sections,
-    read_toml,
-    to_dict,
-)
+from hjbcheck.support.config import first_difference, to_dict
 from hjbcheck.support.errors import UserError
 from hjbcheck.support.locks import exclusive_lock
 from hjbcheck.support.progress import StepProgress
 from hjbcheck.support.signals import StopAfterStep
 from hjbcheck.tasks import Task
+from hjbcheck.training.config import RunConfig, TrainConfig
+from hjbcheck.training.curves import append_row, curves_path, write_csv
+from hjbcheck.training.probe import lqr_probe
+from hjbcheck.training.replay import ReplayBuffer
 from hjbcheck.training.runfile import Run, load_run, save_run, versions
 
 __all__ = [
     "DEFAULT_STEPS",
     "EXIT_DIVERGED",
-    "LQRProbe",
-    "ReplayBuffer",
     "TrainingDiverged",
     "TrainingInterrupted",
-    "build_config",
-    "curves_figure_path",
-    "curves_path",
-    "lqr_probe",
     "train",
 ]
 
 DEFAULT_STEPS = 5000
 # `hjbcheck train`'s exit status when training diverged (DESIGN.md, "Exit statuses").
 EXIT_DIVERGED = 3
-# The LQR probe states are the same for every run of a task, whatever the training seed.
-PROBE_SEED = 0
-
-
-# --------------------------------------------------------------------------------------------
-# Replay buffer
-# --------------------------------------------------------------------------------------------
-
-
-class ReplayBuffer:
-    """A ring buffer of transitions as torch tensors, sampled uniformly with its own generator.
-
-    Keys: x (n), u (m), r (), R (), x_next (n), dt (), terminal () as 0.0 / 1.0, matching
-    `algo.update`'s batch (hjbcheck.algorithms.protocol.BATCH_KEYS).
-    """
-
-    def __init__(self, capacity: int, state_dim: int, action_dim: int, seed: int, device="cpu"):
-        if capacity < 1:
-            raise UserError(f"replay capacity must be >= 1, got {capacity}")
-        self.capacity = int(capacity)
-        self.device = torch.device(device)
-        dtype = torch.get_default_dtype()
-        shapes = {"x": (state_dim,), "u": (action_dim,), "r": (), "R": (), "x_next": (state_dim,),
-                  "dt": (), "terminal": ()}
-        self.data = {k: torch.zeros((self.capacity, *s), dtype=dtype, device=self.device)
-                     for k, s in shapes.items()}
-        self.pos = 0
-        self.size = 0
-        self.generator = torch.Generator(device=self.device)
-        self.generator.manual_seed(int(seed))
-
-    def __len__(self) -> int:
-        return self.size
-
-    def add(self, **batch) -> None:
-        """Append a batch of transitions (arrays or tensors with a leading batch axis; without
-        "terminal", none is terminal)."""
-        count = len(batch["x"])
-        idx = (self.pos + torch.arange(count, device=self.device)) % self.capacity
-        for k, store in self.data.items():
-            value = batch[k] if k != "terminal" or k in batch else np.zeros(count)
-            store[idx] = torch.as_tensor(np.asarray(value), dtype=store.dtype, device=self.device)
-        self.pos = (self.pos + count) % self.capacity
-        self.size = min(self.size + count, self.capacity)
-
-    def drain(self) -> dict:
-        """All stored transitions in the order they were added (a buffer filled from empty to
-        at most its capacity), and empty the buffer: an on-policy algorithm's rollout."""
-        batch = {k: v[: self.size].clone() for k, v in self.data.items()}
-        self.pos = self.size = 0
-        return batch
-
-    def sample(self, count: int) -> dict:
-        idx = torch.randint(self.size, (count,), generator=self.generator, device=self.device)
-        return {k: v[idx] for k, v in self.data.items()}
-
-    def state_dict(self) -> dict:
-        return {"data": {k: v[: self.size].clone() for k, v in self.data.items()},
-                "pos": self.pos, "size": self.size, "generator": self.generator.get_state()}
-
-    def load_state_dict(self, state: dict) -> None:
-        size = int(state["size"])
-        if size > self.capacity:
-            raise UserError(f"saved replay buffer holds {size} > capacity {self.capacity}")
-        for k, v in self.data.items():
-            if k == "terminal" and k not in state["data"]:  # run files before terminations
-                v[:size] = 0.0
-                continue
-            v[:size] = state["data"][k].to(self.device)
-        self.pos, self.size = int(state["pos"]), size
-        self.generator.set_state(state["generator"].cpu())
-
-
-# --------------------------------------------------------------------------------------------
-# LQR probe: grad V error on exact optimal trajectories (LQ tasks)
-# --------------------------------------------------------------------------------------------
-
-
-class LQRProbe:
-    """States on exact LQR trajectories where the learned value is compared with V* = -x'Px.
-
-    Trajectories start from the task's initial distribution (seed PROBE_SEED, so every run of a
-    task is probed at the same states); one state per trajectory is taken at a uniform time in
-    [0, episode_steps * mean dt]. Only trajectories along which |K x(t)| stays inside u_max for
-    all t (analytic.lqr.bound_validity) are kept, where LQR is the constrained optimum.
-    """
-
-    def __init__(self, task: LinearQuadraticProblem, count: int):
-        self.solution = lqr.solve_problem(task)
-        rng = np.random.default_rng(PROBE_SEED)
-        x0 = task.sample_initial(rng, count)
-        horizon = task.episode_steps * float(np.mean(task.dt_range))
-        t = rng.uniform(0.0, horizon, size=count)
-        F = self.solution.A - self.solution.B @ self.solution.K
-        X = np.einsum("mij,mj->mi", scipy.linalg.expm(t[:, None, None] * F[None]), x0)
-        if task.u_max is None:
-            keep = np.ones(count, dtype=bool)
-        else:
-            keep = lqr.bound_validity(self.solution, x0, task.u_max).valid
-        self.states = X[keep]
-        self.value = self.solution.value(self.states)
-        self.grad = self.solution.grad(self.states)
-
-    def errors(self, algo) -> dict:
-        """Relative L2 errors of the learned value and gradient at the probe states, and their
-        count (the trajectories on which LQR is the constrained optimum)."""
-        if len(self.states) == 0:
-            return {"lqr_probe_states": 0}
-        dtype = torch.get_default_dtype()
-        device = getattr(algo, "device", "cpu")
-        x = torch.as_tensor(self.states, dtype=dtype, device=device)
-        with torch.no_grad():
-            v = algo.value(x).detach().cpu().double().numpy()
-        g = algo.value_grad(x).detach().cpu().double().numpy()
-        return {
-            "lqr_probe_states": len(self.states),
-            "value_rel_l2_lqr": float(np.linalg.norm(v - self.value) / np.linalg.norm(self.value)),
-            "grad_rel_l2_lqr": float(np.linalg.norm(g - self.grad) / np.linalg.norm(self.grad)),
-        }
-
-
-def lqr_probe(task: Task, count: int) -> LQRProbe | None:
-    """The probe for a linear-quadratic task (capabilities.linear_quadratic), None otherwise."""
-    if not task.capabilities.linear_quadratic:
-        return None
-    assert isinstance(task, LinearQuadraticProblem)  # what the capability declares
-    return LQRProbe(task, count)
-
-
-# --------------------------------------------------------------------------------------------
-# Curves, CSV, progress
-# --------------------------------------------------------------------------------------------
-
-
-def curves_path(out) -> Path:
-    """run.pt -> run.csv: the training curves beside the run file."""
-    return Path(out).with_suffix(".csv")
-
-
-def _append_row(curves: dict, row: dict) -> None:
-    """Add a log row; a column first seen now is NaN in the earlier rows."""
-    n = len(curves.get("step", []))
-    for k in row:
-        if k not in curves:
-            curves[k] = [math.nan] * n
-    for k, column in curves.items():
-        column.append(float(row.get(k, math.nan)))
-
-
-def _write_csv(path: Path, curves: dict) -> None:
-    buf = io.StringIO()
-    writer = csv.writer(buf, lineterminator="\n")
-    keys = list(curves)
-    writer.writerow(keys)
-    for i in range(len(curves["step"])):
-        writer.writerow([_fmt(k, curves[k][i]) for k in keys])
-    files.write_text(path, buf.getvalue())
-
-
-def _fmt(key, v):
-    if key in ("step", "transitions", "updates"):
-        return str(int(v))
-    return repr(float(v))
 
 
 class TrainingInterrupted(Exception):
@@ -359,21 +180,23 @@ def train(task: Task, algo: str, config: RunConfig | None = None, seed: int = 0,
     task : Task
         An analytic task (a Problem) or an environment task.
     algo : str
-        A name in hjbcheck.algorithms.registry.ALGORITHMS: "vip", "vip-novgi", "maddpg".
+        A name in hjbcheck.algorithms.registry.ALGORITHMS.
     config : RunConfig, optional
-        Train and algorithm settings (defaults when None).
+        Train and algorithm settings (hjbcheck.training.config; defaults when None).
     seed : int
         Seeds the networks, the simulator (initial states, dt draws), exploration and replay
         sampling; the same seed gives identical weights.
     steps : int
         Total environment steps, counting those of a resumed run. Each advances all n_envs
         episodes by one decision step and is followed by updates_per_step updates.
-    out : path
-        The run file; the curves go to the same name with suffix .csv.
+    out : str or Path
+        The run file; the curves go to the same name with suffix .csv
+        (hjbcheck.training.curves.curves_path).
     resume : bool
         Continue the run in `out` from its last checkpoint; task, algo, seed and config must be
         those of the run. The result equals an uninterrupted run of `steps` steps.
-    device : str
+    device : str or torch.device
+        Where the networks and the replay buffer live.
     progress : bool
         Show a progress bar on stderr.
     force : bool
@@ -382,6 +205,7 @@ def train(task: Task, algo: str, config: RunConfig | None = None, seed: int = 0,
     Returns
     -------
     Run
+        The trained run, as `hjbcheck.training.runfile.load_run` would read it from `out`.
 
     Raises
     ------
@@ -559,9 +383,9 @@ class _Trainer:
             row[f"loss/{k}"] = total / self.loss_counts[k]
         if self.probe is not None:
             row.update(self.probe.errors(self.agent))
-        _append_row(self.curves, row)
+        append_row(self.curves, row)
         self.loss_sums, self.loss_counts, self.returns = {}, {}, []
-        _write_csv(curves_path(self.out), self.curves)
+        write_csv(curves_path(self.out), self.curves)
         return row
 
     # -- Algorithm 1 ------------------------------------------------------------------------
@@ -656,23 +480,3 @@ class _Trainer:
                         raise TrainingInterrupted(stop.signum, self.step, self.out)
         finally:
             bar.close()
-
-
-def build_config(algo: str, config_file=None, sets=(), task_sets=(),
-                 preset: str | None = None) -> tuple[RunConfig, dict]:
-    """The run config and the task parameters from a preset, a TOML file and overrides, each
-    overriding the one before."""
-    spec = get_algorithm(algo)
-    sections = preset_sections(preset, algo) if preset else {}
-    if config_file:
-        sections = merge_sections(sections, read_toml(config_file))
-    sections = apply_overrides(sections, list(sets) + [f"task.{a}" for a in task_sets])
-    check_moved_keys(spec.config, sections["algo"], "algo")
-    config = RunConfig(train=from_dict(TrainConfig, sections["train"], "train"),
-                       algo=spec.make_config(sections["algo"]), preset=preset)
-    return config, sections["task"]
-
-
-def curves_figure_path(out) -> Path:
-    """run.pt -> run.png: the figure of the training curves beside the run file."""
-    return Path(out).with_suffix(".png")

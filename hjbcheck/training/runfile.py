@@ -3,12 +3,11 @@
 A run file is a torch file of tensors and plain python only (format "hjbcheck.run/1"):
 
     format       "hjbcheck.run/1"
-    algo         registry name: "vip", "vip-novgi", "maddpg", "dpi", "ipi",
-                 "hjbppo", "ctmbrl", "mappo", "matd3", "maddpg-torchrl"
+    algo         the algorithm's name in hjbcheck.algorithms.registry.ALGORITHMS
     seed         int
     steps        environment steps done (see hjbcheck.training.loop: one step advances every episode)
     task         task.params(); hjbcheck.tasks.from_params rebuilds the task
-    config       {"train": TrainConfig as a dict, "algo": the algorithm config as a dict,
+    config       {"train": TrainConfig (hjbcheck.training.config) as a dict, "algo": the algorithm config as a dict,
                  "preset": the preset's name or None (files before presets lack it)}
     state_dict   algo.state_dict(): networks, target networks, optimisers, counters, RNG state
     curves       {column: [float, ...]}: the training curves, one entry per log row
@@ -42,15 +41,17 @@ from hjbcheck import tasks
 from hjbcheck.algorithms.protocol import Algorithm
 from hjbcheck.algorithms.registry import ALGORITHMS
 from hjbcheck.support import files
-from hjbcheck.support.config import RunConfig, TrainConfig, from_dict, to_dict
+from hjbcheck.support.config import from_dict, to_dict
 from hjbcheck.support.errors import UserError
 from hjbcheck.tasks import Task
+from hjbcheck.training.config import RunConfig, TrainConfig
 
 __all__ = [
     "FORMAT",
     "Critic",
     "Run",
     "load_run",
+    "read_run_file",
     "save_run",
     "versions",
 ]
@@ -68,6 +69,13 @@ class Critic:
 
     A numpy batch gives a numpy array (no autograd); a tensor gives a tensor that autograd can
     differentiate, on the algorithm's device.
+
+    Parameters
+    ----------
+    algo : Algorithm
+        The trained algorithm; its `value` is the critic.
+    device : str or torch.device
+        Where `algo`'s networks are.
     """
 
     def __init__(self, algo, device):
@@ -87,26 +95,37 @@ class Critic:
 class Run:
     """A loaded (or just trained) run.
 
-    Attributes
+    Parameters
     ----------
     task : Task
         The task, rebuilt from its params().
     algo_name : str
+        The algorithm's name in hjbcheck.algorithms.registry.ALGORITHMS.
     algo : Algorithm
         The algorithm with its weights loaded (.value, .value_grad, .policy, .act, .models).
     config : RunConfig
         ``config.train`` (TrainConfig) and ``config.algo`` (the algorithm's config).
-    seed, steps : int
-        The training seed and the environment steps done.
+    seed : int
+        The training seed.
+    steps : int
+        The environment steps done.
     curves : dict of str -> list of float
-        Training curves, one entry per log row (see hjbcheck.training.loop).
+        Training curves, one entry per log row (hjbcheck.training.curves).
     versions : dict of str -> str
-        Library versions and torch's thread count at save time.
+        Library versions and torch's thread count at save time (`versions`).
     created : str
         ISO 8601 UTC time of the save.
     resume : dict or None
         The trainer's state for --resume.
     path : Path or None
+        The run file it was loaded from or trained into; None for a run built in memory.
+    device : str
+        Where the algorithm's networks are.
+
+    Attributes
+    ----------
+    critic : Critic
+        The learned value V(x) of `algo` as a function of a state batch.
     """
 
     task: Task
@@ -145,7 +164,29 @@ def versions() -> dict:
 
 def save_run(path, *, task: Task, algo_name: str, algo: Algorithm, config: RunConfig, seed: int,
              steps: int, curves: dict, resume: dict | None = None) -> None:
-    """Write a run file atomically (a reader sees the old file or the new one, never half)."""
+    """Write a run file atomically (a reader sees the old file or the new one, never half).
+
+    Parameters
+    ----------
+    path : str or Path
+        The run file.
+    task : Task
+        The task trained on; stored as task.params().
+    algo_name : str
+        The algorithm's name in hjbcheck.algorithms.registry.ALGORITHMS.
+    algo : Algorithm
+        The algorithm; stored as algo.state_dict().
+    config : RunConfig
+        The run's [train] and [algo] settings.
+    seed : int
+        The training seed.
+    steps : int
+        The environment steps done.
+    curves : dict of str -> list of float
+        The training curves so far.
+    resume : dict, optional
+        The trainer's state for --resume; None for a run that cannot be resumed.
+    """
     data = {
         "format": FORMAT,
         "algo": algo_name,
@@ -172,7 +213,18 @@ _FIELDS = {
 
 
 def read_run_file(path, device="cpu") -> dict:
-    """The raw dict of a run file, checked for format and fields; UserError otherwise."""
+    """The raw dict of a run file, checked for format and fields; UserError otherwise.
+
+    Nothing is rebuilt (no task, no networks): cheap where only the steps or the config are
+    needed.
+
+    Parameters
+    ----------
+    path : str or Path
+        The run file.
+    device : str or torch.device
+        Where its tensors are loaded (torch.load's map_location).
+    """
     path = Path(path)
     if not path.exists():
         raise UserError(f"{path}: no such run file")
@@ -255,6 +307,7 @@ def load_run(path, device="cpu") -> Run:
     Parameters
     ----------
     path : str or Path
+        The run file.
     device : str or torch.device
         Where the networks go.
 
