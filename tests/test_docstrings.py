@@ -41,25 +41,6 @@ REGISTRY = ("hjbcheck.algorithms.registry", "ALGORITHMS")
 # three or more is a list of them.
 MAX_REGISTRY_NAMES = 2
 
-# Violations known when this test was written, in modules other sessions were editing then:
-# {function: its undocumented parameters} and the docstrings that list registry names. They are
-# strict xfails: a fixed one fails until it is removed here. The lead empties both after merging.
-KNOWN_UNDOCUMENTED: dict[str, tuple[str, ...]] = {
-    f"{RUN_FILE}.read_run_file": ("path", "device"),
-    f"{RUN_FILE}.save_run": ("path", "task", "algo_name", "algo", "config", "seed", "steps",
-                             "curves", "resume"),
-    f"{MONTE_CARLO}.compare_gradient": ("estimate", "critic_grad", "groups"),
-    f"{MONTE_CARLO}.compare_value": ("estimate", "critic_value"),
-    f"{MONTE_CARLO}.coordinate_groups": ("task",),
-    f"{MONTE_CARLO}.critic_of": ("algo",),
-    f"{MONTE_CARLO}.finite_difference_gradient": ("env", "policy", "states", "step", "dt",
-                                                  "horizon", "tail_tolerance", "seed",
-                                                  "reward_bound"),
-    f"{MONTE_CARLO}.policy_of": ("algo",),
-    f"{MONTE_CARLO}.rollout_returns": ("env", "policy", "states", "dt", "horizon", "seed"),
-    f"{MONTE_CARLO}.sample_states": ("env", "policy", "count", "seed"),
-}
-KNOWN_LISTINGS: tuple[str, ...] = (f"{TRAIN_LOOP}.train", RUN_FILE)
 
 
 # -- reading docstrings ------------------------------------------------------------------------
@@ -169,19 +150,9 @@ def _listing(qualname, doc=None):
     return f"{qualname}: docstring lists registry names"
 
 
-def _known():
-    return frozenset(
-        [_undocumented(name, p) for name, params in KNOWN_UNDOCUMENTED.items() for p in params]
-        + [_listing(name) for name in KNOWN_LISTINGS]
-    )
-
-
-def _params(cases, message, case_id):
-    """pytest params, one per case; the known violations among them are strict xfails."""
-    known = pytest.mark.xfail(strict=True, reason="known: KNOWN_UNDOCUMENTED or KNOWN_LISTINGS")
-    return [pytest.param(*case, id=case_id(*case),
-                         marks=[known] if message(*case) in _known() else [])
-            for case in cases]
+def _params(cases, case_id):
+    """pytest params, one per case, named by `case_id`."""
+    return [pytest.param(*case, id=case_id(*case)) for case in cases]
 
 
 def _registry_names():
@@ -194,14 +165,14 @@ def _registry_names():
 
 @pytest.mark.parametrize(
     ("qualname", "parameter", "documented"),
-    _params(parameter_cases(), _undocumented, lambda name, parameter, _: f"{name}:{parameter}"),
+    _params(parameter_cases(), lambda name, parameter, _: f"{name}:{parameter}"),
 )
 def test_parameter_is_documented(qualname, parameter, documented):
     assert parameter in documented, _undocumented(qualname, parameter)
 
 
 @pytest.mark.parametrize(
-    ("qualname", "doc"), _params(docstring_cases(), _listing, lambda name, _: name)
+    ("qualname", "doc"), _params(docstring_cases(), lambda name, _: name)
 )
 def test_docstring_does_not_list_registry_names(qualname, doc):
     found = registry_names_in(doc, _registry_names())
@@ -209,14 +180,6 @@ def test_docstring_does_not_list_registry_names(qualname, doc):
         f"{_listing(qualname)} {', '.join(map(repr, found))}; point at "
         f"{'.'.join(REGISTRY)} instead (a list goes stale)"
     )
-
-
-def test_known_violations_are_cases():
-    """Every known violation is a case this test still has: a renamed function or parameter,
-    or a moved module, would leave an entry that marks nothing."""
-    messages = {_undocumented(*case) for case in parameter_cases()}
-    messages |= {_listing(*case) for case in docstring_cases()}
-    assert _known() <= messages, sorted(_known() - messages)
 
 
 # -- the checks themselves, on docstrings written here --------------------------------------------
