@@ -322,7 +322,7 @@ def test_figures_of_a_broken_study_directory_long(study_dir, data, tmp_path_fact
 
 AUDIT = "runs/vip/seed-1/run-audit/audit.json"
 # (file of the study directory, entry, value, refused): each raised a traceback before its fix
-# (hjbcheck/figures/inputs.py, study_figures.py, paper_figures.py), the others are neighbours.
+# (hjbcheck/figures/inputs.py, study.py, run.py), the others are neighbours.
 STUDY_ENTRIES = [
     ("results.json", ("runs", 0, "seed"), float("inf"), True),  # OverflowError
     ("results.json", ("runs", 0, "seed"), 1e300, True),  # OSError: file name too long

@@ -1,5 +1,5 @@
 """support.files.jsonable: the one sanitiser of what the commands write as JSON (audit.json of an
-environment task, the figures' plot.json)."""
+environment task, the figures' figures.json)."""
 
 import json
 import math
