@@ -18,6 +18,7 @@ from analytic import lqr
 from hjbcheck.algorithms.networks import TrueModel
 from hjbcheck.audit import report
 from hjbcheck.audit.contraction import log_norm_meaning
+from hjbcheck.audit.records import Skipped
 from hjbcheck.audit.sections import (
     AUDITED,
     PRIMARY,
@@ -25,7 +26,6 @@ from hjbcheck.audit.sections import (
     DtSweepSection,
     PolicySection,
     RunSource,
-    Skipped,
     coordinate_names,
     read_audit,
 )

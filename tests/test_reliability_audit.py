@@ -21,7 +21,8 @@ from analytic import lqr
 from hjbcheck import audit_critic, groundtruth, tasks
 from hjbcheck.algorithms.registry import ALGORITHMS
 from hjbcheck.audit import core, report, trajectories
-from hjbcheck.audit.sections import Skipped, read_audit
+from hjbcheck.audit.records import Skipped
+from hjbcheck.audit.sections import read_audit
 from hjbcheck.audit.trajectories import optimal_trajectories
 from hjbcheck.support.config import RunConfig, TrainConfig
 from hjbcheck.tasks.oscillator import Oscillator

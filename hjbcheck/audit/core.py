@@ -18,6 +18,7 @@ from hjbcheck import groundtruth, tasks
 from hjbcheck.audit import contraction as vgi
 from hjbcheck.audit import dt_sweep, metrics
 from hjbcheck.audit.callables import BatchFunction, accepts_dt, require_finite
+from hjbcheck.audit.records import Skipped
 from hjbcheck.audit.reference import (
     ReferenceSettings,
     apply_override,
@@ -52,7 +53,6 @@ from hjbcheck.audit.sections import (
     RolloutHow,
     RunSource,
     SelfCheck,
-    Skipped,
     SliceMaps,
     SliceSummary,
     SweepCurve,

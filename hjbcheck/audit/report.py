@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from hjbcheck.audit.contraction import log_norm_meaning
+from hjbcheck.audit.records import Skipped
 from hjbcheck.audit.sections import (
     Audit,
     ComparedRun,
@@ -10,7 +11,6 @@ from hjbcheck.audit.sections import (
     DtSweepSection,
     LogNorm,
     ModulusCurve,
-    Skipped,
     SweepCurve,
     TruthCoverage,
 )

@@ -13,20 +13,24 @@ primary distribution's metrics are also written at the section's top level (the 
 
 A section that was not measured (no policy, no models) is `Skipped(reason)`, {"skipped": reason}
 in JSON. A scalar that a run may lack (the learned-model fixed point without models) is an
-optional field: left out of the JSON while it holds its default, a Skipped.
+optional field: left out of the JSON while it holds its default, a Skipped. How records are
+written and read (field order, optional fields, unions) is hjbcheck.audit.records.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import json
-import types
-import typing
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, ClassVar
 
-from hjbcheck.support.errors import UserError
+from hjbcheck.audit.records import (
+    OPTIONAL,
+    Document,
+    PerDistribution,
+    Record,
+    Sampled,
+    Skipped,
+    json_key,
+)
 
 __all__ = [
     "AUDITED",
@@ -52,13 +56,11 @@ __all__ = [
     "PolicyMetrics",
     "PolicySection",
     "RandomDtReturn",
-    "Record",
     "ResidualSection",
     "ResidualStats",
     "RolloutHow",
     "RunSource",
     "SelfCheck",
-    "Skipped",
     "SliceMaps",
     "SliceSummary",
     "SweepCurve",
@@ -76,138 +78,8 @@ PRIMARY = "trajectory"  # the distribution that the checks read (the states epis
 AUDITED = "audited"  # the dt sweep's label of the audited policy
 
 
-@dataclass(frozen=True)
-class Skipped:
-    """A part of the audit that was not measured, and why."""
-
-    reason: str
-
-    def to_json(self) -> dict:
-        return {"skipped": self.reason}
-
-
-# Metadata of a field that a run may lack: absent from the JSON while it holds its default.
-OPTIONAL = {"optional": True}
-
-
-def key(name: str, **kwargs) -> Any:
-    """A field written under another JSON key (a Python keyword such as "pass" or "return")."""
-    return field(metadata={"key": name}, **kwargs)
-
-
-def _json(value):
-    if isinstance(value, (Record, Skipped)):
-        return value.to_json()
-    if isinstance(value, dict):
-        return {str(k): _json(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json(v) for v in value]
-    return value
-
-
-def _from(tp, value, where: str):
-    """A JSON value as the annotated type tp (records, dicts, lists, unions, scalars)."""
-    origin = typing.get_origin(tp)
-    if origin in (typing.Union, types.UnionType):
-        args = typing.get_args(tp)
-        if value is None and type(None) in args:
-            return None
-        if isinstance(value, dict) and "skipped" in value and Skipped in args:
-            return Skipped(str(value["skipped"]))
-        rest = [a for a in args if a not in (type(None), Skipped)]
-        return _from(rest[0], value, where) if len(rest) == 1 else value
-    if origin is dict:
-        _, item = typing.get_args(tp)
-        if not isinstance(value, dict):
-            raise UserError(f"audit.json: {where} should be a mapping")
-        return {k: _from(item, v, f"{where}.{k}") for k, v in value.items()}
-    if origin in (list, tuple):
-        item = typing.get_args(tp)[0]
-        if not isinstance(value, list):
-            raise UserError(f"audit.json: {where} should be a list")
-        out = [_from(item, v, f"{where}[{i}]") for i, v in enumerate(value)]
-        return tuple(out) if origin is tuple else out
-    if isinstance(tp, type) and issubclass(tp, Record):
-        if not isinstance(value, dict):
-            raise UserError(f"audit.json: {where} should be a mapping")
-        return tp.from_json(value, where)
-    if tp is float and isinstance(value, (int, float)) and not isinstance(value, bool):
-        try:
-            return float(value)
-        except OverflowError:  # a JSON integer beyond any float
-            raise UserError(f"audit.json: {where} is out of range ({str(value)[:20]}...)") \
-                from None
-    return value
-
-
-class Record:
-    """A dataclass written to JSON field by field (nested records too) and read back alike."""
-
-    def _json_fields(self) -> dict:
-        out = {}
-        for f in dataclasses.fields(self):  # type: ignore[arg-type]
-            value = getattr(self, f.name)
-            if f.metadata.get("optional") and value == f.default:
-                continue
-            out[f.metadata.get("key", f.name)] = _json(value)
-        return out
-
-    def to_json(self) -> dict:
-        """The section as audit.json writes it (plain dicts, lists, numbers, strings)."""
-        return self._json_fields()
-
-    @classmethod
-    def from_json(cls, d: dict, where: str = ""):
-        """The section read from its audit.json dict (keys it does not know are ignored)."""
-        hints = typing.get_type_hints(cls)
-        kwargs = {}
-        for f in dataclasses.fields(cls):  # type: ignore[arg-type]
-            name = f.metadata.get("key", f.name)
-            if name in d:
-                kwargs[f.name] = _from(hints[f.name], d[name], f"{where}.{name}".lstrip("."))
-            elif (f.default is dataclasses.MISSING
-                  and f.default_factory is dataclasses.MISSING):
-                raise UserError(f"audit.json: {where or 'the file'} has no {name!r}")
-        return cls(**kwargs)
-
-
-@dataclass(kw_only=True)
-class Sampled(Record):
-    """How a number was made: over which states, how many, with which seed and method."""
-
-    distribution: str
-    count: int
-    seed: int
-    method: Any  # a description, or {ground-truth method: valid states measured}
-    # the distribution's states left out for invalid ground truth (absent from files before it)
-    excluded: int | None = field(default=None, metadata=OPTIONAL)
-
-    def to_json(self) -> dict:
-        # the measured numbers first, how they were made after them
-        d = self._json_fields()
-        how = {k: d.pop(k) for k in ("distribution", "count", "seed", "method", "excluded")
-               if k in d}
-        return {**d, **how}
-
-
-class PerDistribution(Record):
-    """A section with one metrics record per state distribution and a primary distribution."""
-
-    by_distribution: dict
-    primary: str
-
-    @property
-    def primary_metrics(self) -> Any:
-        """The metrics of the primary distribution (what the checks read)."""
-        return self.by_distribution[self.primary]
-
-    def to_json(self) -> dict:
-        d = self._json_fields()
-        return {**d, **self.primary_metrics.to_json()}
-
-
 def _primary() -> Any:
-    return key("distribution", default=PRIMARY)
+    return json_key("distribution", default=PRIMARY)
 
 
 # --- per-distribution metrics -------------------------------------------------------------------
@@ -367,6 +239,7 @@ class CriticSection(Record):
     steps: int | None = field(default=None, metadata=OPTIONAL)
 
 
+
 @dataclass(frozen=True, kw_only=True)
 class AuditSettings(Record):
     """The audit's settings, built once by audit_critic and read by every part.
@@ -469,7 +342,7 @@ class PolicySection(PerDistribution):
     primary: str = _primary()
     dt: float
     takes_dt: bool
-    return_: float | None = key("return")
+    return_: float | None = json_key("return")
     optimal_return: float | None
     return_gap: float | None
     return_how: RolloutHow
@@ -648,7 +521,7 @@ class CheckOutcome(Record):
 
 @dataclass(kw_only=True)
 class Verdict(Record):
-    passed: bool = key("pass")
+    passed: bool = json_key("pass")
     failed: list[str]
     checks: list[CheckOutcome]
     thresholds: dict[str, float]
@@ -670,7 +543,7 @@ class ComparedRun(Record):
     policy_rel_l2: float | None | Skipped
     return_gap: float | None | Skipped
     residual_rel_mean_abs: float | None
-    passed: bool = key("pass")
+    passed: bool = json_key("pass")
     failed: list[str]
 
     @classmethod
@@ -692,7 +565,7 @@ class ComparedRun(Record):
 
 
 @dataclass(kw_only=True)
-class Audit(Record):
+class Audit(Document):
     """The whole audit: audit.json as typed sections."""
 
     schema: str = SCHEMA
@@ -717,27 +590,10 @@ class Audit(Record):
 
     READS: ClassVar[tuple[str, ...]] = (SCHEMA,)  # the schemas from_json reads
 
-    @classmethod
-    def from_json(cls, d: dict, where: str = "") -> Audit:
-        schema = d.get("schema") if isinstance(d, dict) else None
-        if schema not in cls.READS:
-            raise UserError(f"audit.json: schema {schema!r} is not one this hjbcheck reads "
-                            f"({', '.join(cls.READS)})")
-        return super().from_json(d, where)
-
 
 def read_audit(path) -> Audit:
     """An audit.json file as an Audit; UserError (one line) when it is not a readable audit."""
-    try:
-        d = json.loads(Path(path).read_text())
-    except (OSError, ValueError) as exc:
-        raise UserError(f"{path}: not a readable audit.json ({exc})") from None
-    if not isinstance(d, dict):
-        raise UserError(f"{path}: not an audit.json (no mapping at the top)")
-    try:
-        return Audit.from_json(d)
-    except UserError as exc:
-        raise UserError(f"{path}: {exc}") from None
+    return Audit.read(path)
 
 
 @dataclass

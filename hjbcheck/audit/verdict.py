@@ -33,7 +33,8 @@ from typing import Any
 
 import numpy as np
 
-from hjbcheck.audit.sections import PRIMARY, Audit, CheckOutcome, Skipped, Verdict
+from hjbcheck.audit.records import Skipped
+from hjbcheck.audit.sections import PRIMARY, Audit, CheckOutcome, Verdict
 from hjbcheck.support.errors import UserError
 
 __all__ = [
