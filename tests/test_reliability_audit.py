@@ -1,7 +1,7 @@
 """Reliability of the audit on many states and on states without ground truth.
 
 - Memory: the audit calls critics, policies and models (and the true model) on chunks of
-  hjbcheck.audit.core.CHUNK_STATES rows, so that autograd graphs stay the size of a chunk; a
+  hjbcheck.audit.callables.CHUNK_STATES rows, so that autograd graphs stay the size of a chunk; a
   chunk of 7 rows gives the numbers of one call on all states.
 - Counts: each metric's `method` counts are of the valid states it is measured on, its
   `excluded` the states left out; audit.json files written before these keys still read.
@@ -20,7 +20,7 @@ import torch
 from analytic import lqr
 from hjbcheck import audit_critic, groundtruth, tasks
 from hjbcheck.algorithms.registry import ALGORITHMS
-from hjbcheck.audit import core, report, trajectories
+from hjbcheck.audit import callables, report, trajectories
 from hjbcheck.audit.records import Skipped
 from hjbcheck.audit.sections import read_audit
 from hjbcheck.audit.trajectories import optimal_trajectories
@@ -75,16 +75,16 @@ def test_an_audit_in_chunks_gives_the_numbers_of_one_call(vip_run, tmp_path, mon
         return networks, plain
 
     whole = audits()
-    assert core.CHUNK_STATES >= 2 * SMALL["states"]  # one call on all states above
-    monkeypatch.setattr(core, "CHUNK_STATES", 7)
+    assert callables.CHUNK_STATES >= 2 * SMALL["states"]  # one call on all states above
+    monkeypatch.setattr(callables, "CHUNK_STATES", 7)
     calls = []
-    original = core._in_chunks
+    original = callables.in_chunks
 
     def counted(fn, args):
         calls.append(np.shape(args[0])[0])
         return original(fn, args)
 
-    monkeypatch.setattr(core, "_in_chunks", counted)
+    monkeypatch.setattr(callables, "in_chunks", counted)
     chunked = audits()
     assert max(calls) > 7  # batches larger than a chunk were split
     # float32 networks: torch's kernels round differently at other batch sizes (a few ulps);

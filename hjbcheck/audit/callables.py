@@ -14,22 +14,43 @@ or a verdict of "-".
 
 Every function must treat the rows of a batch independently (no batch statistics): the
 Jacobian of output column i is then the gradient of the column's sum, one backward pass per
-output column.
+output column. So calls on chunks of a batch give the numbers of one call on all of it: the
+audit calls every function through `Chunked`, CHUNK_STATES rows at a time, and holds what it
+audits (critic, policy, learned models, compared policies, the true model) as one `Audited`.
 """
 
 from __future__ import annotations
 
 import inspect
+from dataclasses import dataclass
 
 import numpy as np
 
 from hjbcheck.support.errors import UserError
 
-__all__ = ["FD_STEP", "BatchFunction", "accepts_dt", "check_rows", "require_finite"]
+__all__ = [
+    "CHUNK_STATES",
+    "FD_STEP",
+    "Audited",
+    "AuditedPolicy",
+    "BatchFunction",
+    "Chunked",
+    "LearnedModels",
+    "accepts_dt",
+    "check_rows",
+    "critic_on",
+    "in_chunks",
+    "require_finite",
+]
 
 # Central-difference step relative to max(1, |x_i|): truncation ~ h^2 |f'''|, rounding
 # ~ eps |f| / h, both ~1e-10 for float64 functions at this step.
 FD_STEP = 1e-5
+# States per call of a critic, policy, model or the true model. Autograd keeps a call's graph
+# (every layer's activations, every RK substep of the true model) for all of its rows until the
+# backward pass, so one call on all states made an audit's memory grow with --states; rows are
+# independent (see above), so calls on chunks give the same numbers.
+CHUNK_STATES = 4096
 
 
 def _torch():
@@ -213,3 +234,150 @@ class BatchFunction:
         vals = self(shifted, *rest).reshape(n, 2, count, k)
         jac = (vals[:, 0] - vals[:, 1]) / (2.0 * h.T[:, :, None])  # (n, M, k)
         return out, jac.transpose(1, 2, 0)
+
+
+def in_chunks(fn, args):
+    """fn(*args) evaluated CHUNK_STATES rows at a time, the outputs (arrays, or tuples or dicts
+    of arrays) concatenated along the rows."""
+    count = np.shape(args[0])[0]
+    if count <= CHUNK_STATES:
+        return fn(*args)
+    parts = [fn(*(np.asarray(a)[lo:lo + CHUNK_STATES] for a in args))
+             for lo in range(0, count, CHUNK_STATES)]
+    if isinstance(parts[0], tuple):
+        return tuple(np.concatenate(p) for p in zip(*parts))
+    if isinstance(parts[0], dict):
+        return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    return np.concatenate(parts)
+
+
+class Chunked:
+    """A BatchFunction (`__call__`, `value_and_jacobian`) called on chunks of CHUNK_STATES rows:
+    memory bounded by the chunk, not the batch."""
+
+    def __init__(self, fn: BatchFunction):
+        self.fn = fn
+        self.kind = fn.kind
+        self.differentiation = fn.differentiation
+
+    def __call__(self, *args) -> np.ndarray:
+        return in_chunks(self.fn, args)
+
+    def value_and_jacobian(self, *args) -> tuple[np.ndarray, np.ndarray]:
+        return in_chunks(self.fn.value_and_jacobian, args)
+
+
+class LearnedModels:
+    """The learned models behind one interface: next_state, rate, reward (BatchFunctions)."""
+
+    def __init__(self, models, probe_x, probe_u, probe_dt, device):
+        if isinstance(models, (tuple, list)) and len(models) == 2:
+            dynamics, reward = models
+        else:
+            dynamics = reward = models
+        for obj, attr in ((dynamics, "next_state"), (dynamics, "rate"), (reward, "reward")):
+            if not callable(getattr(obj, attr, None)):
+                raise UserError(
+                    f"models must have next_state(x, u, dt), rate(x, u, dt) and reward(x, u) "
+                    f"(or be a (dynamics, reward) pair); {type(obj).__name__} has no {attr}()"
+                )
+        dt = np.full(probe_x.shape[0], probe_dt)
+        n = probe_x.shape[1]
+        self.next_state = Chunked(BatchFunction(dynamics.next_state, "dynamics model",
+                                                (probe_x, probe_u, dt), device, outputs=n))
+        self.rate = Chunked(BatchFunction(dynamics.rate, "dynamics model rate",
+                                          (probe_x, probe_u, dt), device, outputs=n))
+        self.reward = Chunked(BatchFunction(reward.reward, "reward model", (probe_x, probe_u),
+                                            device, outputs=1))
+
+    @property
+    def differentiation(self) -> str:
+        return self.next_state.differentiation
+
+
+class AuditedPolicy:
+    """act(x, dt) -> clipped joint action (numpy), for policies with or without a dt input."""
+
+    def __init__(self, policy, task, probe_x, device):
+        self.takes_dt = accepts_dt(policy)
+        dt = np.full(probe_x.shape[0], float(np.mean(task.dt_range)))
+        probe = (probe_x, dt) if self.takes_dt else (probe_x,)
+        self.fn = Chunked(BatchFunction(policy, "policy", probe, device,
+                                        outputs=task.action_dim))
+        self.task = task
+
+    def __call__(self, x, dt):
+        dt = np.broadcast_to(np.asarray(dt, dtype=float), (x.shape[0],))
+        u = self.fn(x, dt) if self.takes_dt else self.fn(x)
+        return self.task.clip_action(np.asarray(u, dtype=float).reshape(x.shape[0], -1))
+
+
+@dataclass
+class Audited:
+    """What an audit evaluates, each called in chunks.
+
+    Attributes
+    ----------
+    critic : Chunked
+        V(x).
+    policy : AuditedPolicy or None
+        The audited policy (None: not given).
+    models : LearnedModels or None
+        The learned models (None: not given).
+    compare : dict of str to AuditedPolicy
+        Other policies of the dt sweep, by label.
+    true_next : Chunked
+        The task's exact one-step map x' (x, u, dt), what the learned models are compared with.
+    """
+
+    critic: Chunked
+    policy: AuditedPolicy | None
+    models: LearnedModels | None
+    compare: dict[str, AuditedPolicy]
+    true_next: Chunked
+
+    @classmethod
+    def probe(cls, task, critic, policy, models, compare, device, seed: int) -> Audited:
+        """The user's functions and the true model, each tried on two initial states of the
+        task (drawn with `seed`), so that one that cannot run fails before any ground truth
+        is computed.
+
+        Parameters
+        ----------
+        task : Problem
+            The audited task.
+        critic, policy, models, compare, device
+            As hjbcheck.audit_critic takes them (policy, models and compare may be None).
+        seed : int
+            Seeds the two probe states.
+        """
+        probe_x = task.sample_initial(np.random.default_rng(seed), 2)
+        probe_u = np.zeros((2, task.action_dim))
+        dt = float(np.mean(task.dt_range))
+        true_next = Chunked(BatchFunction(_true_model(task).next_state, "true model",
+                                          (probe_x, probe_u, np.full(2, dt)), "cpu"))
+        critic_fn = Chunked(BatchFunction(critic, "critic", (probe_x,), device, outputs=1))
+        return cls(
+            critic=critic_fn,
+            policy=None if policy is None else AuditedPolicy(policy, task, probe_x, device),
+            models=(None if models is None
+                    else LearnedModels(models, probe_x, probe_u, dt, device)),
+            compare={label: AuditedPolicy(p, task, probe_x, device)
+                     for label, p in dict(compare or {}).items()},
+            true_next=true_next,
+        )
+
+
+def _true_model(task):
+    from hjbcheck.algorithms.networks import TrueModel
+
+    return TrueModel(task, substeps=16)
+
+
+def critic_on(critic, X, states: str) -> tuple[np.ndarray, np.ndarray]:
+    """The critic's V (M,) and grad V (M, n) at X, both finite (else one line saying where)."""
+    V, G = critic.value_and_jacobian(X)
+    V, G = V.reshape(-1), G.reshape(X.shape)
+    require_finite(V, "critic", states, X)
+    require_finite(G, "critic's gradient", states, X)
+    return V, G

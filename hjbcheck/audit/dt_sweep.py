@@ -10,16 +10,35 @@ with H = T_episode + the time after which the discounted optimal trajectory weig
 J is comparable with the infinite-horizon optimum V*(x0) (the continuous-time optimal return,
 which no sampled-data policy exceeds but by the truncated tail). The gap is
 (mean V*(x0) - mean J) / |mean V*(x0)|.
+
+The audit's dt_sweep section (`sweep_section`) has these per grid dt for the audited policy, the
+compared ones and, on linear-quadratic tasks, the LQR law under the same hold (what sampling
+alone costs an optimal feedback).
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
+from analytic.problem import LinearQuadraticProblem, Problem
+from hjbcheck.audit.callables import Audited
 from hjbcheck.audit.metrics import finite_or_none
+from hjbcheck.audit.records import Sampled, Skipped
+from hjbcheck.audit.reference import Reference
+from hjbcheck.audit.sections import (
+    AUDITED,
+    PRIMARY,
+    AuditSettings,
+    DtSweepSection,
+    PolicySection,
+    RandomDtReturn,
+    SweepCurve,
+)
 from hjbcheck.tasks import Simulator
 
-__all__ = ["policy_return", "policy_returns", "return_gap"]
+__all__ = ["policy_return", "policy_returns", "return_gap", "rollout_starts", "sweep_section"]
 
 
 def policy_return(task, act, x0: np.ndarray, horizon: float, dt: float | None, seed: int = 0
@@ -88,3 +107,70 @@ def return_gap(returns: np.ndarray, optimal: np.ndarray) -> float | None:
     if opt == 0.0:
         return None
     return finite_or_none((opt - float(np.mean(returns))) / abs(opt))
+
+
+def rollout_starts(ref: Reference) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The rollouts' initial states: the rows of the primary distribution's initial states with
+    valid ground truth, those states (M, n) and their optimal values V*(x0) (M,)."""
+    primary = ref.distributions[PRIMARY]
+    rows = ref.initial_rows
+    rows = rows[primary.valid[rows]]
+    return rows, primary.states[rows], primary.value[rows]
+
+
+def sweep_section(task: Problem, ref: Reference, fns: Audited, cfg: AuditSettings,
+                  policy: PolicySection | Skipped) -> DtSweepSection | Skipped:
+    """The audited and compared policies' returns per grid dt (and under random dt).
+
+    Parameters
+    ----------
+    task, ref, fns, cfg : Problem, Reference, Audited, AuditSettings
+        A section builder's arguments (hjbcheck.audit.core).
+    policy : PolicySection or Skipped
+        The policy section, whose random-dt rollout the audited policy's curve reuses.
+    """
+    pol, compare_fns = fns.policy, fns.compare
+    if pol is None and not compare_fns:
+        return Skipped("no policy given")
+    rows, x0, opt = rollout_starts(ref)
+
+    labelled = ([] if pol is None else [(AUDITED, pol)]) + list(compare_fns.items())
+    acts: list[Callable] = [act for _, act in labelled]
+    if isinstance(task, LinearQuadraticProblem):
+        # The LQR law under the same hold: what sampling alone costs an optimal feedback.
+        from analytic import lqr
+
+        solution = lqr.solve_problem(task)
+        acts.append(lambda x, dt: task.clip_action(solution.control(x)))
+    # One batched rollout per dt for all policies: the simulator's cost is per step.
+    fixed = [policy_returns(task, acts, x0, cfg.horizon, dt, cfg.seed) for dt in cfg.dt_grid]
+
+    def curve(k: int, random_dt: RandomDtReturn | None = None) -> SweepCurve:
+        if random_dt is None:
+            r = policy_return(task, acts[k], x0, cfg.horizon, None, cfg.seed)
+            random_dt = RandomDtReturn(mean_return=finite_or_none(np.mean(r)),
+                                       return_gap=return_gap(r, opt))
+        ret = [per_dt[k] for per_dt in fixed]
+        return SweepCurve(mean_return=[finite_or_none(np.mean(r)) for r in ret],
+                          return_gap=[return_gap(r, opt) for r in ret],
+                          random_dt=random_dt)
+
+    curves = {}
+    for k, (label, _) in enumerate(labelled):
+        # the policy section ran the audited policy's random-dt rollout (same seed, states)
+        curves[label] = curve(k, RandomDtReturn(mean_return=policy.return_,
+                                                return_gap=policy.return_gap)
+                              if label == AUDITED and isinstance(policy, PolicySection)
+                              else None)
+    lqr_law: SweepCurve | Skipped = (curve(len(labelled)) if len(acts) > len(labelled)
+                                     else Skipped("not a linear-quadratic task"))
+    return DtSweepSection(
+        dt_grid=list(cfg.dt_grid),
+        mean_optimal_return=finite_or_none(np.mean(opt)),
+        policies=curves,
+        lqr_law=lqr_law,
+        random_dt_range=list(task.dt_range),
+        **Sampled.how(f"initial states of the {PRIMARY} distribution", rows.size, cfg.seed,
+                      "simulated rollouts, zero-order hold, fixed dt per rollout"),
+        horizon=cfg.horizon,
+    )

@@ -144,6 +144,12 @@ class Sampled(Record):
     # the distribution's states left out for invalid ground truth (absent from files before it)
     excluded: int | None = field(default=None, metadata=OPTIONAL)
 
+    @staticmethod
+    def how(distribution: str, count, seed, method) -> dict:
+        """The fields of a Sampled record (count and seed as ints), for a subclass's keywords."""
+        return {"distribution": distribution, "count": int(count), "seed": int(seed),
+                "method": method}
+
     def to_json(self) -> dict:
         # the measured numbers first, how they were made after them
         d = self._json_fields()

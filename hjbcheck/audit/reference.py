@@ -17,6 +17,9 @@ one exists), as hjbcheck.groundtruth.GroundTruth records with the method, validi
 per state. Everything here is cached (see hjbcheck.audit.cache), keyed by the task's
 fingerprint (hjbcheck.groundtruth.fingerprint: its class and its definition), its params()
 where it has them, and these settings.
+
+The audit's ground_truth section (`ground_truth_section`) says where the reference came from and
+how much of it is valid, with its self-check (hjbcheck.audit.residual_map.self_check).
 """
 
 from __future__ import annotations
@@ -29,6 +32,9 @@ import numpy as np
 from analytic.problem import Problem
 from hjbcheck import groundtruth
 from hjbcheck.audit import cache as audit_cache
+from hjbcheck.audit import metrics
+from hjbcheck.audit.records import Sampled
+from hjbcheck.audit.sections import PRIMARY, GroundTruthSection, SelfCheck, TruthCoverage
 from hjbcheck.audit.trajectories import optimal_trajectories, tail_time
 from hjbcheck.groundtruth import GroundTruth
 
@@ -38,6 +44,9 @@ __all__ = [
     "apply_override",
     "build_reference",
     "default_slice_dims",
+    "ground_truth_section",
+    "valid_how",
+    "valid_methods",
 ]
 
 DISTRIBUTIONS = ("trajectory", "box")
@@ -293,4 +302,69 @@ def apply_override(ref: Reference, ground_truth) -> Reference:
         slice_truth=_override_truth(ref.slice_truth, ground_truth), slice_axes=ref.slice_axes,
         fixed_point=paths, episode_time=ref.episode_time, horizon=ref.horizon,
         meta=dict(ref.meta), override=type(ground_truth).__name__,
+    )
+
+
+def valid_methods(truth: GroundTruth) -> dict:
+    """{ground-truth method: valid states}: the states a metric over `truth` is measured on."""
+    names, counts = np.unique(np.asarray(truth.method[truth.valid], dtype=str),
+                              return_counts=True)
+    return {str(k): int(c) for k, c in zip(names, counts)}
+
+
+def valid_how(name: str, truth: GroundTruth, seed: int) -> dict:
+    """The Sampled fields of a metric over the valid states of a distribution: their count and
+    methods, and how many states were excluded.
+
+    Parameters
+    ----------
+    name : str
+        The distribution's name.
+    truth : GroundTruth
+        The ground truth on its states.
+    seed : int
+        The audit's seed.
+    """
+    valid = int(truth.valid.sum())
+    return {**Sampled.how(name, valid, seed, valid_methods(truth)),
+            "excluded": len(truth) - valid}
+
+
+def ground_truth_section(task: Problem, ref: Reference, check: SelfCheck
+                         ) -> GroundTruthSection:
+    """Where the reference came from, how much of it is valid per distribution, its check.
+
+    Parameters
+    ----------
+    task : Problem
+        The audited task.
+    ref : Reference
+        The reference data.
+    check : SelfCheck
+        The ground truth's own HJB residual (hjbcheck.audit.residual_map.self_check).
+    """
+    dists = {}
+    for name, truth in {**ref.distributions, "slice": ref.slice_truth}.items():
+        dists[name] = TruthCoverage(n_states=len(truth),
+                                    valid_fraction=metrics.finite_or_none(truth.valid.mean()),
+                                    method=truth.method_counts(),
+                                    valid_by_method=valid_methods(truth))
+    settings = ref.settings
+    return GroundTruthSection(
+        method=("override:" + ref.override) if ref.override else "auto",
+        by_distribution=dists,
+        primary=PRIMARY,
+        state_distributions={
+            "trajectory": (f"optimal trajectories from {ref.meta['trajectories']['kept']} initial "
+                           f"states of the task's initial box, at t = 0 and "
+                           f"{settings.points_per_trajectory - 1} uniform times in "
+                           f"[0, {ref.episode_time:.4g}]"),
+            "box": f"uniform in the state box {task.box_low.tolist()}..{task.box_high.tolist()}",
+        },
+        trajectories=ref.meta["trajectories"],
+        seed=settings.seed,
+        self_check=check,
+        cache=ref.meta.get("cache"),
+        uncached_cost_s=ref.meta.get("cost_s"),
+        all_states_method=ref.meta.get("ground_truth_methods"),
     )

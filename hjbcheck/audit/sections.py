@@ -22,6 +22,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
+from hjbcheck import groundtruth
 from hjbcheck.audit.records import (
     OPTIONAL,
     Document,
@@ -166,6 +167,21 @@ class TaskSection(Record):
     coordinates: list[str] | Skipped = field(
         default=Skipped("not in this audit.json"), metadata=OPTIONAL)
 
+    @classmethod
+    def of(cls, task) -> TaskSection:
+        """The section of a task (an hjbcheck Problem)."""
+        return cls(
+            name=task.name,
+            state_dim=task.state_dim,
+            action_dims=list(task.action_dims),
+            n_agents=task.n_agents,
+            rho=task.rho,
+            dt_range=list(task.dt_range),
+            u_max=None if task.u_max is None else task.u_max.tolist(),
+            params=groundtruth.task_params(task),
+            coordinates=coordinate_names(task.state_dim, task.n_agents),
+        )
+
     def names(self) -> list[str]:
         """The coordinates' names (those of a /1 file without them made from the layout)."""
         if isinstance(self.coordinates, list):
@@ -238,6 +254,23 @@ class CriticSection(Record):
     seed: int | None = field(default=None, metadata=OPTIONAL)
     steps: int | None = field(default=None, metadata=OPTIONAL)
 
+    @classmethod
+    def of(cls, source: str | RunSource | None, critic, fn) -> CriticSection:
+        """The section of a critic.
+
+        Parameters
+        ----------
+        source : str, RunSource or None
+            As audit_critic takes it (None: the critic's type name).
+        critic : object
+            The user's critic.
+        fn : BatchFunction or Chunked
+            The critic as the audit calls it (its `differentiation` and input `kind`).
+        """
+        how = {"differentiation": fn.differentiation, "input": fn.kind}
+        if isinstance(source, RunSource):
+            return cls(source=source.line, **how, **source.keys())
+        return cls(source=source or type(critic).__name__, **how)
 
 
 @dataclass(frozen=True, kw_only=True)
