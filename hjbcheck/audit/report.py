@@ -35,7 +35,7 @@ def _fmt(x, digits: int = 4) -> str:
     return str(x)
 
 
-def _table(header, rows) -> list:
+def _markdown_table(header, rows) -> list:
     """Markdown table lines (a '|' inside a cell is escaped)."""
     def cell(c):
         return _fmt(c).replace("|", "\\|")
@@ -45,8 +45,8 @@ def _table(header, rows) -> list:
     return out
 
 
-def _plain(header, rows) -> list:
-    """Aligned plain-text table lines."""
+def _text_table(header, rows) -> list:
+    """Aligned plain-text table lines (the terminal summary)."""
     cells = [list(header)] + [[_fmt(c) for c in row] for row in rows]
     widths = [max(len(r[i]) for r in cells) for i in range(len(header))]
     lines = ["  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in cells]
@@ -180,22 +180,22 @@ def _compared_rows(a: Audit) -> list:
 def summary_table(a: Audit) -> str:
     """The terminal summary."""
     lines = [f"hjbcheck audit of {a.critic.source}", _task_line(a), _gt_line(a), ""]
-    lines += _plain(_DIST_HEADER, _distribution_rows(a))
+    lines += _text_table(_DIST_HEADER, _distribution_rows(a))
     c = a.vgi_contraction
     lines += ["", "VGI contraction (max ||A|| per dt)"]
-    lines += _plain(["dt", *[_fmt(x) for x in c.dt_grid], "max ||A|| < 1 up to"],
+    lines += _text_table(["dt", *[_fmt(x) for x in c.dt_grid], "max ||A|| < 1 up to"],
                     _contraction_rows(c, p95=False))
     lines.append(_log_norm_line(c.log_norm))
     s = _measured(a.dt_sweep)
     if s is not None:
         lines += ["", f"dt sweep (mean return; optimal {_fmt(s.mean_optimal_return)})"]
-        lines += _plain(["dt", *[_fmt(x) for x in s.dt_grid], "random dt"], _sweep_rows(s))
+        lines += _text_table(["dt", *[_fmt(x) for x in s.dt_grid], "random dt"], _sweep_rows(s))
     compared = _compared_rows(a)
     if compared:
         lines += ["", f"compared runs (each critic audited on the same {a.value.primary} states)"]
-        lines += _plain(_COMPARED_HEADER, compared)
+        lines += _text_table(_COMPARED_HEADER, compared)
     lines += ["", "checks"]
-    lines += _plain(["check", "value", "threshold", "status"], _check_rows(a))
+    lines += _text_table(["check", "value", "threshold", "status"], _check_rows(a))
     v = a.verdict
     lines += ["", "verdict: " + ("PASS" if v.passed else "FAIL: " + ", ".join(v.failed))]
     if isinstance(a.timings, dict):
@@ -223,7 +223,7 @@ def report_markdown(a: Audit) -> str:
 
     out += ["## Checks", "", "Thresholds are the defaults unless set with `--threshold key=value`.",
             ""]
-    out += _table(["check", "value", "threshold", "status", "meaning"],
+    out += _markdown_table(["check", "value", "threshold", "status", "meaning"],
                   [[*r, c.doc] for r, c in zip(_check_rows(a), v.checks)])
 
     out += ["", "## Ground truth", ""]
@@ -237,7 +237,7 @@ def report_markdown(a: Audit) -> str:
     sc = g.self_check
     out += ["", ("Self-check (every audit): the HJB residual of the ground truth with the task's "
             "f, r and rho, relative to mean |r|."), ""]
-    out += _table(["states", "valid", "rel mean |R*|", "max |R*|"],
+    out += _markdown_table(["states", "valid", "rel mean |R*|", "max |R*|"],
                   [[k, g.by_distribution[k].valid_fraction, s.rel_mean_abs, s.max_abs]
                    for k, s in sc.by_distribution.items()])
     extra = []
@@ -248,7 +248,7 @@ def report_markdown(a: Audit) -> str:
     out += ["", "; ".join(extra) + "."]
 
     out += ["", "## Value, gradient, policy, HJB residual", ""]
-    out += _table(_DIST_HEADER, _distribution_rows(a))
+    out += _markdown_table(_DIST_HEADER, _distribution_rows(a))
     out += ["", (f"Gradients by {a.gradient.primary_metrics.differentiation}. Errors are over "
             "the states with valid ground truth; rel_l2 = ||a - b|| / ||b||. The residual uses "
             f"{a.hjb_residual.action} and the true f, r.")]
@@ -284,7 +284,7 @@ def report_markdown(a: Audit) -> str:
     else:
         rows = [[k, s.dynamics_rel_l2, s.next_state_rel_l2, s.rate_rel_l2, s.jacobian_rel_l2,
                  s.reward_rel_l2, s.reward_grad_rel_l2] for k, s in m.by_distribution.items()]
-        out += _table(["states", "dynamics", "next state", "rate", "jacobian", "reward",
+        out += _markdown_table(["states", "dynamics", "next state", "rate", "jacobian", "reward",
                        "reward gradient"], rows)
         out += ["", "; ".join(f"{k}: {t}" for k, t in m.normalisation.items()) + "."]
 
@@ -294,7 +294,7 @@ def report_markdown(a: Audit) -> str:
             f"{c.count} states ({c.method}); the paper's bound e^{{-rho dt}}(1 + L_f dt) "
             f"with L_f = {_fmt(c.lipschitz_f)}. The bound tends to 1 as dt -> 0, so a small dt "
             "does not make it < 1; the log-norm condition decides."), ""]
-    out += _table(["dt", *[_fmt(x) for x in c.dt_grid], "max ||A|| < 1 up to"],
+    out += _markdown_table(["dt", *[_fmt(x) for x in c.dt_grid], "max ||A|| < 1 up to"],
                   _contraction_rows(c, p95=True))
     ln = c.log_norm
     out += ["", (f"Log-norm condition: rho = {_fmt(ln.rho)} > max mu_2(f_x) = "
@@ -304,7 +304,7 @@ def report_markdown(a: Audit) -> str:
     out += [(f"VGI fixed point ({fp.method}) along {fp.count} compared states of optimal "
             f"trajectories, horizon {_fmt(fp.horizon)}, against grad V* (relative L2):"), ""]
     has_learned = any(not isinstance(r.learned_rel_l2, Skipped) for r in fp.by_dt)
-    out += _table(["dt", "true model", *(["learned model"] if has_learned else [])],
+    out += _markdown_table(["dt", "true model", *(["learned model"] if has_learned else [])],
                   [[r.dt, r.true_rel_l2, *([r.learned_rel_l2] if has_learned else [])]
                    for r in fp.by_dt])
     if "contraction" in figures:
@@ -320,7 +320,7 @@ def report_markdown(a: Audit) -> str:
             rows.append(["LQR law clip(-Kx)", *s.lqr_law.mean_return,
                          s.lqr_law.random_dt.mean_return])
         rows.append(["optimal V*(x0)", *[s.mean_optimal_return] * (len(s.dt_grid) + 1)])
-        out += _table(["dt", *[_fmt(x) for x in s.dt_grid], "random dt"], rows)
+        out += _markdown_table(["dt", *[_fmt(x) for x in s.dt_grid], "random dt"], rows)
         out += ["", (f"Mean discounted return over {s.count} initial states, horizon "
                 f"{_fmt(s.horizon)}, zero-order hold."), ""]
         if "dt_sweep" in figures:
@@ -331,13 +331,13 @@ def report_markdown(a: Audit) -> str:
         out += ["", "## Compared runs", "",
                 (f"Each compared run's critic, policy and models audited like this one: the same "
                  f"{a.value.primary} states and ground truth, the same thresholds."), ""]
-        out += _table(_COMPARED_HEADER, compared)
+        out += _markdown_table(_COMPARED_HEADER, compared)
         out += [""] + [f"- {label}: `{r.source}`" for label, r in
                        (a.compared.items() if isinstance(a.compared, dict) else ())]
 
     if isinstance(a.timings, dict):
         out += ["", "## Time", ""]
-        out += _table(["part", "seconds"], [[k, t] for k, t in a.timings.items()])
+        out += _markdown_table(["part", "seconds"], [[k, t] for k, t in a.timings.items()])
         cost = g.uncached_cost_s or {}
         if cost:
             out += ["", "Computing the ground truth without the cache took: "
