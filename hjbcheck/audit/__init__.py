@@ -1,27 +1,33 @@
 """The audit: a critic (and its policy and models) against ground truth.
 
-One concept per module:
+One concept per module; each section of audit.json is built beside its maths:
 
-- callables.py     user critics, policies and models on numpy or torch; autograd or central
-                   differences
+- core.py          audit_critic: checks the settings (AuditOptions) and runs the parts below
+- callables.py     user critics, policies and models on numpy or torch, autograd or central
+                   differences, called in chunks (Audited: everything an audit evaluates)
 - trajectories.py  optimal trajectories (LQR closed loop, trajectory optimisation, closed form)
 - reference.py     the state distributions ("trajectory", "box", the 2-D slice, the fixed-point
-                   paths) and the ground truth on them (hjbcheck.groundtruth)
+                   paths), the ground truth on them (hjbcheck.groundtruth), the ground_truth
+                   section
 - cache.py         the ground-truth cache, keyed by task, states and method settings
 - metrics.py       relative L2, cosine and max errors
-- residual_map.py  the HJB residual of the critic (true and learned model), slice maps
+- accuracy.py      the value, gradient, policy and model sections: learned against true
+- residual_map.py  the HJB residual of the critic (true and learned model), slice maps, the
+                   ground truth's self-check; the hjb_residual section
 - contraction.py   the VGI contraction modulus, the paper's bound, the log-norm condition and
-                   the VGI fixed point along trajectories
-- dt_sweep.py      returns of policies against the optimal return, per dt
+                   the VGI fixed point along trajectories; the vgi_contraction section
+- dt_sweep.py      returns of policies against the optimal return, per dt; the dt_sweep section
 - verdict.py       thresholds (defaults documented there) and the verdict
-- sections.py      the audit result as typed sections (one dataclass per audit.json section,
-                   to_json/from_json, the primary distribution, AuditSettings), read_audit
+- records.py       typed JSON records (Record, Skipped, Sampled, PerDistribution, Document):
+                   how a section is written to and read from JSON
+- sections.py      the audit result as typed sections (one record per audit.json section,
+                   the primary distribution, AuditSettings), read_audit
 - result.py        AuditResult: the typed audit, its slice maps, summary, files
 - report.py        the summary table and report.md
-- core.py          audit_critic, which runs all of it
-- command.py       `hjbcheck audit RUN.pt`
+- environment/     the audit of environment tasks (Monte-Carlo references, model-based sections)
 
-The Python entry point is `hjbcheck.audit_critic` (hjbcheck.audit.core.audit_critic).
+The Python entry point is `hjbcheck.audit_critic` (hjbcheck.audit.core.audit_critic); the command
+`hjbcheck audit RUN.pt` is hjbcheck.commands.audit.
 """
 
 from hjbcheck.audit.core import audit_critic
