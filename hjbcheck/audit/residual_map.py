@@ -17,6 +17,8 @@ gradient errors behind its figures; `self_check` is the residual of the ground t
 from __future__ import annotations
 
 import dataclasses
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -32,13 +34,25 @@ from hjbcheck.audit.sections import (
     ResidualSection,
     ResidualStats,
     SelfCheck,
-    SliceMaps,
     SliceSummary,
 )
 from hjbcheck.groundtruth import GroundTruth
 
-__all__ = ["hjb_residual", "residual_section", "residual_stats", "residual_summary",
+__all__ = ["SliceMaps", "hjb_residual", "residual_section", "residual_stats", "residual_summary",
            "self_check", "slice_grid"]
+
+
+@dataclass
+class SliceMaps:
+    """The slice maps behind the figures (not part of audit.json): (R, R) grids over `axes`."""
+
+    axes: Any  # (2, R)
+    dims: tuple[int, ...]
+    residual_true: Any
+    residual_learned: Any | None
+    gradient_error: Any
+    value_error: Any
+    region: Any  # (K, 2): the primary distribution's valid states in the slice coordinates
 
 
 def hjb_residual(rho: float, value: np.ndarray, grad: np.ndarray, rate: np.ndarray,

@@ -5,7 +5,8 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from hjbcheck.audit.sections import SCHEMA, Audit, DtSweepSection, SliceMaps, SweepCurve
+from hjbcheck.audit.residual_map import SliceMaps
+from hjbcheck.audit.sections import SCHEMA, Audit, DtSweepSection, SweepCurve
 from hjbcheck.support import files
 
 __all__ = ["FIGURES", "SCHEMA", "AuditResult", "default_out_dir"]

@@ -62,7 +62,6 @@ __all__ = [
     "RolloutHow",
     "RunSource",
     "SelfCheck",
-    "SliceMaps",
     "SliceSummary",
     "SweepCurve",
     "TaskSection",
@@ -628,15 +627,3 @@ def read_audit(path) -> Audit:
     """An audit.json file as an Audit; UserError (one line) when it is not a readable audit."""
     return Audit.read(path)
 
-
-@dataclass
-class SliceMaps:
-    """The slice maps behind the figures (not part of audit.json): (R, R) grids over `axes`."""
-
-    axes: Any  # (2, R)
-    dims: tuple[int, ...]
-    residual_true: Any
-    residual_learned: Any | None
-    gradient_error: Any
-    value_error: Any
-    region: Any  # (K, 2): the primary distribution's valid states in the slice coordinates
