@@ -71,7 +71,7 @@ from hjbcheck.audit.environment.sections import (
     ValueComparison,
 )
 from hjbcheck.audit.metrics import finite_or_none, rel_l2
-from hjbcheck.audit.sections import Skipped
+from hjbcheck.audit.records import Skipped
 from hjbcheck.support.errors import UserError
 from hjbcheck.tasks.protocol import EnvironmentTask
 

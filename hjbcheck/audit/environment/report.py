@@ -20,7 +20,7 @@ from hjbcheck.audit.environment.sections import (
     ModelAccuracy,
     MonteCarloAudit,
 )
-from hjbcheck.audit.sections import Skipped
+from hjbcheck.audit.records import Skipped
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure

@@ -18,7 +18,8 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
-from hjbcheck.audit.sections import OPTIONAL, ModulusCurve, Record, Skipped
+from hjbcheck.audit.records import OPTIONAL, Record, Skipped
+from hjbcheck.audit.sections import ModulusCurve
 from hjbcheck.support.errors import UserError
 from hjbcheck.support.files import jsonable
 
