@@ -15,8 +15,8 @@ from pathlib import Path
 from analytic.problem import ProblemError
 from hjbcheck.audit.sections import read_audit
 from hjbcheck.figures import inputs as figure_inputs
-from hjbcheck.figures import plot
 from hjbcheck.figures import run as run_figures
+from hjbcheck.support import plotting
 from hjbcheck.support.errors import UserError
 from hjbcheck.support.files import check_writable, write_bytes
 from hjbcheck.training.runfile import load_run
@@ -48,13 +48,13 @@ def check_audit_labels(audits: dict, paths: dict) -> None:
 
 def colours(runs: dict) -> dict:
     """The figures' colour per label ({label: Run or Audit}), by the runs' algorithms."""
-    return plot.method_colours({label: figure_inputs.claimed_algorithm(label)
+    return plotting.method_colours({label: figure_inputs.claimed_algorithm(label)
                                    for label in runs})
 
 
 def save(fig, out) -> None:
     """The figure as PNG at `out` and as PDF beside it, each atomically."""
-    data = plot.render(fig)
+    data = plotting.render(fig)
     write_bytes(out, data["png"])
     write_bytes(Path(out).with_suffix(".pdf"), data["pdf"])
     print(f"wrote {out} and {Path(out).with_suffix('.pdf')}")

@@ -26,7 +26,7 @@ from pathlib import Path
 
 from _common import check_audit_labels, colours, load_audits, load_runs, parse_args, run_main, save
 
-from hjbcheck.figures import plot
+from hjbcheck.audit import figures as audit_figures
 from hjbcheck.figures import run as run_figures
 from hjbcheck.support.errors import UserError
 
@@ -57,7 +57,7 @@ def main(argv=None) -> int:
         for label, returns in sweep.returns.items():
             print(f"{label}: mean return " + ", ".join(
                 f"dt {dt:g}: {r:.4g}" for dt, r in zip(sweep.dt_grid, returns)))
-    fig = plot.dt_sweep_figure(sweep.dt_grid, sweep.returns, sweep.optimal, sweep.random_dt,
+    fig = audit_figures.dt_sweep_figure(sweep.dt_grid, sweep.returns, sweep.optimal, sweep.random_dt,
                                   sweep.dt_range, sweep.reference, colours=colours(loaded))
     save(fig, args.out)
     return 0

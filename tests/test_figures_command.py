@@ -18,9 +18,9 @@ from hjbcheck import cli
 from hjbcheck import study as hstudy
 from hjbcheck.algorithms.registry import get_algorithm
 from hjbcheck.figures import inputs as figure_inputs
-from hjbcheck.figures import plot
 from hjbcheck.figures import run as run_figures
 from hjbcheck.figures import study as study_figures
+from hjbcheck.support import plotting
 from hjbcheck.support.errors import UserError
 from hjbcheck.tasks import make
 from hjbcheck.training.config import RunConfig, TrainConfig
@@ -161,14 +161,14 @@ def test_every_run_figure_from_run_files(runs, tmp_path, capsys):
 def test_the_panels_share_colour_limits_and_the_methods_their_colours(runs):
     loaded = {"vip": load_run(runs["vip"]), "vip-novgi": load_run(runs["vip-novgi"])}
     data = run_figures.contour_data(loaded, 7, ground_truth="lqr")
-    colours = plot.method_colours({k: k for k in loaded})
+    colours = plotting.method_colours({k: k for k in loaded})
     fig = run_figures.value_contours_figure(data, colours)
     axes = [ax for ax in fig.axes if ax.get_label() != "<colorbar>"]
     for row in (axes[:3], axes[3:]):
         levels = [ax.collections[0].levels for ax in row]
         assert all(np.array_equal(levels[0], lv) for lv in levels)  # one scale per row
-    assert [ax.title.get_color() for ax in axes[1:3]] == [plot.ALGORITHM_COLOURS["vip"],
-                                                          plot.ALGORITHM_COLOURS["vip-novgi"]]
+    assert [ax.title.get_color() for ax in axes[1:3]] == [plotting.ALGORITHM_COLOURS["vip"],
+                                                          plotting.ALGORITHM_COLOURS["vip-novgi"]]
     fig = run_figures.difference_figure(data, colours)
     meshes = [ax.collections[0] for ax in fig.axes if ax.get_label() != "<colorbar>"]
     assert meshes[0].norm.vmax == meshes[1].norm.vmax  # V - V*, both runs
@@ -284,13 +284,13 @@ def test_study_dt_sweep_is_the_mean_of_the_audits(study_dir):
 
     data = study_figures.study_data(figure_inputs.read(str(study_dir)))
     fig = study_figures.dt_sweep_figure(
-        data, plot.method_colours({"vip": "vip", "novgi": "vip-novgi"}))
+        data, plotting.method_colours({"vip": "vip", "novgi": "vip-novgi"}))
     line = next(ln for ln in fig.axes[0].get_lines() if ln.get_label().startswith("vip"))
     returns = [json.loads((study_dir / "runs" / "vip" / f"seed-{s}" / "run-audit" /
                            "audit.json").read_text())["dt_sweep"]["policies"][AUDITED]
                ["mean_return"] for s in (1, 2)]
     np.testing.assert_allclose(line.get_ydata(), np.mean(returns, axis=0), rtol=1e-12)
-    assert line.get_color() == plot.ALGORITHM_COLOURS["vip"]
+    assert line.get_color() == plotting.ALGORITHM_COLOURS["vip"]
     # the optimal law's own gap under the same hold, which every policy's gap includes
     law = next(ln for ln in fig.axes[1].get_lines() if ln.get_label().startswith("LQR law"))
     audit = json.loads((study_dir / "runs" / "vip" / "seed-1" / "run-audit" /
@@ -403,26 +403,26 @@ def test_labels_name_algorithms_as_words():
 
 
 def test_one_colour_per_method_in_every_figure():
-    first = plot.method_colours({"vip": "vip", "novgi": "vip-novgi", "maddpg": "maddpg"})
-    assert first == {"vip": plot.ALGORITHM_COLOURS["vip"],
-                     "novgi": plot.ALGORITHM_COLOURS["vip-novgi"],
-                     "maddpg": plot.ALGORITHM_COLOURS["maddpg"]}
+    first = plotting.method_colours({"vip": "vip", "novgi": "vip-novgi", "maddpg": "maddpg"})
+    assert first == {"vip": plotting.ALGORITHM_COLOURS["vip"],
+                     "novgi": plotting.ALGORITHM_COLOURS["vip-novgi"],
+                     "maddpg": plotting.ALGORITHM_COLOURS["maddpg"]}
     # variants of one algorithm: distinct colours, none an algorithm's, the same every time
     variants = {"tanh": "vip", "relu": "vip", "tanh_everywhere": "vip", "dpi": "dpi"}
-    colours = plot.method_colours(variants)
-    assert len(set(colours.values())) == 4 and colours["dpi"] == plot.ALGORITHM_COLOURS["dpi"]
+    colours = plotting.method_colours(variants)
+    assert len(set(colours.values())) == 4 and colours["dpi"] == plotting.ALGORITHM_COLOURS["dpi"]
     assert not {colours[k] for k in ("tanh", "relu", "tanh_everywhere")} & set(
-        plot.ALGORITHM_COLOURS.values())
-    assert plot.method_colours(dict(reversed(variants.items()))) == colours
+        plotting.ALGORITHM_COLOURS.values())
+    assert plotting.method_colours(dict(reversed(variants.items()))) == colours
     # and none so near another in use that a legend confuses them (osc_loss_terms: two
     # vip-novgi variants beside vip; osc_baselines: every registered algorithm)
     for labels in ({"residual": "vip-novgi", "residual-anchor": "vip-novgi",
                     "residual-anchor-vgi": "vip"},
-                   {a: a for a in plot.ALGORITHM_COLOURS},
+                   {a: a for a in plotting.ALGORITHM_COLOURS},
                    {f"v{k}": "vip" for k in range(6)}):
-        used = list(plot.method_colours(labels).values())
-        assert min(plot._rgb_distance(a, b) for i, a in enumerate(used)
-                   for b in used[i + 1:]) >= plot._DISTINCT, labels
+        used = list(plotting.method_colours(labels).values())
+        assert min(plotting._rgb_distance(a, b) for i, a in enumerate(used)
+                   for b in used[i + 1:]) >= plotting._DISTINCT, labels
 
 
 def test_study_learning_curves_are_the_mean_of_the_runs_curves(study_dir, tmp_path):
@@ -456,10 +456,10 @@ def test_study_learning_curves_are_the_mean_of_the_runs_curves(study_dir, tmp_pa
         assert curve["training_dt"] is None
     # The figure draws those numbers, each variant in its colour.
     data = study_figures.study_data(figure_inputs.read(str(study_dir)))
-    colours = plot.method_colours({"vip": "vip", "novgi": "vip-novgi"})
+    colours = plotting.method_colours({"vip": "vip", "novgi": "vip-novgi"})
     fig = study_figures.learning_curves_figure(data, colours)
     line = next(ln for ln in fig.axes[0].get_lines() if ln.get_label().startswith("vip ("))
-    assert line.get_color() == plot.ALGORITHM_COLOURS["vip"]
+    assert line.get_color() == plotting.ALGORITHM_COLOURS["vip"]
     mean = [np.nan if m is None else m for m in shown["numbers"]["curves"]["vip"]["mean"]]
     np.testing.assert_allclose(line.get_ydata(), mean, rtol=1e-12)
     # The run files gone: their run.csv give the same curve (its dt unknown); no curves at all:
@@ -558,7 +558,7 @@ def test_an_environment_study_draws_its_own_metrics(mpe_study, tmp_path):
     assert list(listed["study-mpe_paired"]["numbers"]["paired"]["maddpg"]) == MONTE_CARLO
     # Every panel shows each variant's seed: none is empty.
     data = study_figures.study_data(figure_inputs.read(str(mpe_study)))
-    colours = plot.method_colours({"vip": "vip", "maddpg": "maddpg"})
+    colours = plotting.method_colours({"vip": "vip", "maddpg": "maddpg"})
     for fig in (study_figures.metrics_figure(data, colours),
                 study_figures.paired_figure(data, colours)):
         assert len(fig.axes) == len(MONTE_CARLO)

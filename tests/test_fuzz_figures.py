@@ -149,13 +149,13 @@ class Unrendered:
 def check_figures(inputs: list, out: Path, *options: str) -> str:
     """`hjbcheck figures INPUTS --out OUT` in this process: "drawn" (exit 0, figures.json
     written) or the one-line message (exit 2, nothing in OUT); anything else fails the test."""
-    import hjbcheck.figures.plot
+    import hjbcheck.support.plotting
 
     err = io.StringIO()
     render = Unrendered()
     with pytest.MonkeyPatch.context() as mp, hang_guard(), contextlib.redirect_stderr(err), \
             contextlib.redirect_stdout(io.StringIO()):
-        mp.setattr(hjbcheck.figures.plot, "render", render)
+        mp.setattr(hjbcheck.support.plotting, "render", render)
         try:
             status = cli.main(["figures", *map(str, inputs), "--out", str(out), *CHEAP,
                                *options])

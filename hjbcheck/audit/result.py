@@ -62,7 +62,7 @@ class AuditResult:
 
     def figures(self) -> dict:
         """{name: matplotlib Figure} of the figures this audit has data for."""
-        from hjbcheck.figures import plot as figs
+        from hjbcheck.audit import figures as audit_figures
 
         a, m = self.audit, self.maps
         title = f"{a.critic.source} · task {a.task.name}"
@@ -73,20 +73,20 @@ class AuditResult:
                  else f"the other {len(others)} coordinates 0") if others else ""
         panels = {"fixed": fixed, "region": m.region, "title": title}
         out = {
-            "residual_map": figs.residual_map_figure(m.axes, slice_names, m.residual_true,
+            "residual_map": audit_figures.residual_map_figure(m.axes, slice_names, m.residual_true,
                                                      m.residual_learned, **panels),
-            "gradient_error_map": figs.error_map_figure(m.axes, slice_names, m.value_error,
+            "gradient_error_map": audit_figures.error_map_figure(m.axes, slice_names, m.value_error,
                                                m.gradient_error, **panels),
         }
         c = a.vgi_contraction
-        out["contraction"] = figs.contraction_figure(
+        out["contraction"] = audit_figures.contraction_figure(
             c.dt_grid, {label: (k.max, k.p95) for label, k in c.curves().items()},
             c.paper_bound, a.task.dt_range, title=title)
         s = a.dt_sweep
         if isinstance(s, DtSweepSection):
             reference = ({"LQR law clip(-Kx), same hold": s.lqr_law.mean_return}
                          if isinstance(s.lqr_law, SweepCurve) else None)
-            out["dt_sweep"] = figs.dt_sweep_figure(
+            out["dt_sweep"] = audit_figures.dt_sweep_figure(
                 s.dt_grid, {k: v.mean_return for k, v in s.policies.items()},
                 s.mean_optimal_return,
                 {k: v.random_dt.mean_return for k, v in s.policies.items()}, a.task.dt_range,
@@ -100,8 +100,7 @@ class AuditResult:
         is added to the timings (when the audit records timings) before audit.json is written.
         """
         from hjbcheck.audit.report import report_markdown
-        from hjbcheck.figures.plot import save_png
-
+        from hjbcheck.support.plotting import save_png
         out_dir = Path(out_dir)
         t0 = time.perf_counter()
         written = {}

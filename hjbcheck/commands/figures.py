@@ -83,11 +83,11 @@ def _slug(label: str) -> str:
 
 def _run_figures(runs: list, args, drawn: list, skipped: list) -> None:
     """The per-run figures of the run inputs (one task), into drawn / skipped."""
-    from hjbcheck.figures import plot
     from hjbcheck.figures import run as run_figures
     from hjbcheck.figures import training as training_figure
+    from hjbcheck.support import plotting
 
-    colours = plot.method_colours({r.label: r.algo for r in runs})
+    colours = plotting.method_colours({r.label: r.algo for r in runs})
     run_figures.check_same_task({r.label: r.task_params for r in runs},
                                   {r.label: r.where for r in runs})
     loaded = {r.label: r.run for r in runs if r.run is not None}
@@ -107,9 +107,9 @@ def _run_figures(runs: list, args, drawn: list, skipped: list) -> None:
         title = f"task {task.name}: critics against the ground truth"
         numbers = {"valid_fraction": data.valid_fraction, "resolution": args.resolution,
                    "slice": list(data.names), "errors": data.errors}
-        drawn.append(Drawn("value_contours", plot.render(
+        drawn.append(Drawn("value_contours", plotting.render(
             run_figures.value_contours_figure(data, colours, title)), with_runs, numbers))
-        drawn.append(Drawn("value_difference", plot.render(
+        drawn.append(Drawn("value_difference", plotting.render(
             run_figures.difference_figure(data, colours, title)), with_runs, numbers))
         try:
             surface = run_figures.surface_data(loaded, args.seed, args.steps,
@@ -117,7 +117,7 @@ def _run_figures(runs: list, args, drawn: list, skipped: list) -> None:
         except UserError as exc:
             skipped.append({"name": "gradient_surface", "reason": str(exc)})
         else:
-            drawn.append(Drawn("gradient_surface", plot.render(
+            drawn.append(Drawn("gradient_surface", plotting.render(
                 run_figures.gradient_surface_figure(surface, colours, f"task {task.name}")),
                 with_runs, {"seed": args.seed, "steps": len(surface.states),
                             "max_abs_error": surface.max_abs_error}))
@@ -128,7 +128,7 @@ def _run_figures(runs: list, args, drawn: list, skipped: list) -> None:
                 run.curves, f"{r.label}: {run.algo_name} on {run.task.name}, seed {run.seed}, "
                             f"{run.steps} steps", colours[r.label])
             last = {k: v[-1] for k, v in run.curves.items() if v}
-            drawn.append(Drawn(f"training_{_slug(r.label)}", plot.render(fig),
+            drawn.append(Drawn(f"training_{_slug(r.label)}", plotting.render(fig),
                                [str(run.path)], {"last_log_row": last}))
     sweep, source = None, ""
     if all(r.audit is not None for r in runs):
@@ -150,30 +150,30 @@ def _run_figures(runs: list, args, drawn: list, skipped: list) -> None:
                                                       "a dt sweep nor a run file"})
     if sweep is not None:
         fig = run_figures.dt_sweep_figure(sweep, colours, f"task {task_name} ({source})")
-        drawn.append(Drawn("dt_sweep", plot.render(fig), files,
+        drawn.append(Drawn("dt_sweep", plotting.render(fig), files,
                            {"dt_grid": sweep.dt_grid, "mean_return": sweep.returns,
                             "optimal": sweep.optimal, "source": source}))
 
 
 def _study_figures(study, args, drawn: list, skipped: list) -> None:
-    from hjbcheck.figures import plot
     from hjbcheck.figures import study as study_figures
+    from hjbcheck.support import plotting
 
     data = study_figures.study_data(study, args.baseline)
-    colours = plot.method_colours(study.algos)
+    colours = plotting.method_colours(study.algos)
     inputs = [str(study.path / "results.json")]
     prefix = f"study-{_slug(study.name)}"
     headline = {v: {m: data.per_variant[v][m] for m in data.metrics} for v in data.variants}
-    drawn.append(Drawn(f"{prefix}_metrics", plot.render(
+    drawn.append(Drawn(f"{prefix}_metrics", plotting.render(
         study_figures.metrics_figure(data, colours)), inputs, {"per_variant": headline}))
     if len(data.variants) > 1:
         paired = {v: {m: data.paired[v][m] for m in data.metrics} for v in data.paired}
-        drawn.append(Drawn(f"{prefix}_paired", plot.render(
+        drawn.append(Drawn(f"{prefix}_paired", plotting.render(
             study_figures.paired_figure(data, colours)), inputs,
             {"baseline": data.baseline, "paired": paired}))
     audits = [str(study.audit_path(v, s)) for v, s in study.audits]
     if any(data.sweeps.values()):
-        drawn.append(Drawn(f"{prefix}_dt_sweep", plot.render(
+        drawn.append(Drawn(f"{prefix}_dt_sweep", plotting.render(
             study_figures.dt_sweep_figure(data, colours)), inputs + audits,
             {"variants": [v for v in data.variants if data.sweeps[v]]}))
     else:
@@ -182,7 +182,7 @@ def _study_figures(study, args, drawn: list, skipped: list) -> None:
     curves = study_figures.learning_curves(data)
     runs = [str(study_figures.run_file(study, v, s)) for v in curves for s in curves[v]["seeds"]]
     if curves:
-        drawn.append(Drawn(f"{prefix}_learning_curves", plot.render(
+        drawn.append(Drawn(f"{prefix}_learning_curves", plotting.render(
             study_figures.learning_curves_figure(data, colours, curves)), inputs + runs,
             {"x": study_figures.STEPS, "y": study_figures.RETURN, "curves": curves}))
     else:

@@ -27,8 +27,9 @@ from matplotlib.ticker import MaxNLocator
 from analytic import lqr
 from analytic.problem import LinearQuadraticProblem
 from hjbcheck import groundtruth
+from hjbcheck.audit import figures as audit_figures
 from hjbcheck.audit.sections import AUDITED, DtSweepSection, SweepCurve, coordinate_names
-from hjbcheck.figures import plot
+from hjbcheck.support import plotting
 from hjbcheck.support.errors import UserError
 from hjbcheck.tasks import Simulator
 
@@ -245,7 +246,7 @@ def value_contours_figure(data: ContourData, colours: dict, title: str = ""):
     critic's scale compares on sight; blank where the ground truth is not valid.
     """
     labels = list(data.value)
-    fig = plot.new_figure(3.6 * len(labels) + 1.0, 6.8)
+    fig = plotting.new_figure(3.6 * len(labels) + 1.0, 6.8)
     grid = fig.subplots(2, len(labels), squeeze=False)
     for row, (quantity, maps) in enumerate((("V", data.value), ("|∇V|", data.grad_norm))):
         levels = np.linspace(*_finite_range(maps.values()), LEVELS)
@@ -258,7 +259,7 @@ def value_contours_figure(data: ContourData, colours: dict, title: str = ""):
             if label == "truth":
                 note = (f"ground truth ({data.source})\nvalid on "
                         f"{100 * data.valid_fraction:.0f}% of the slice")
-                colour = plot.TRUTH_COLOUR
+                colour = plotting.TRUTH_COLOUR
             else:
                 key = "value_rel_l2" if row == 0 else "gradient_rel_l2"
                 note = f"{label}\nrel. L2 error {data.errors[label][key]:.3g}"
@@ -275,16 +276,16 @@ def value_contours_figure(data: ContourData, colours: dict, title: str = ""):
 def difference_figure(data: ContourData, colours: dict, title: str = ""):
     """Row 1 V - V* (diverging, centred at 0), row 2 |grad V - grad V*|, one scale per row."""
     labels = list(data.value_diff)
-    fig = plot.new_figure(3.6 * len(labels) + 1.2, 6.8)
+    fig = plotting.new_figure(3.6 * len(labels) + 1.2, 6.8)
     grid = fig.subplots(2, len(labels), squeeze=False)
     rows = (("V − V*", data.value_diff, True, "value_rel_l2"),
             ("|∇V − ∇V*|", data.grad_error, False, "gradient_rel_l2"))
     for row, (quantity, maps, diverging, key) in enumerate(rows):
-        limit = plot.shared_limit(list(maps.values()))
+        limit = audit_figures.shared_limit(list(maps.values()))
         meshes = []
         for col, label in enumerate(labels):
             ax = grid[row, col]
-            meshes.append(plot.slice_map(
+            meshes.append(audit_figures.slice_map(
                 ax, data.axes, maps[label], data.names, "", diverging=diverging, limit=limit))
             _title(ax, f"{quantity}: {label}\nrel. L2 error {data.errors[label][key]:.3g}",
                    colours[label])
@@ -378,7 +379,7 @@ def gradient_surface_figure(data: SurfaceData, colours: dict, title: str = ""):
     truth's range, so that its ridges stay visible beside a critic far off.
     """
     panels = {"truth": data.truth, **data.grads}
-    fig = plot.new_figure(5.0 * len(panels), 4.6)
+    fig = plotting.new_figure(5.0 * len(panels), 4.6)
     lo = min(float(np.min(g)) for g in panels.values())
     hi = max(float(np.max(g)) for g in panels.values())
     c_lo, c_hi = float(np.min(data.truth)), float(np.max(data.truth))
@@ -394,7 +395,7 @@ def gradient_surface_figure(data: SurfaceData, colours: dict, title: str = ""):
         ax.set_zlabel("dV/dx_i", labelpad=10)
         letter = "abcdefghijklmnopqrstuvwxyz"[col % 26]
         if label == "truth":
-            _title(ax, f"({letter}) ground truth gradient ({data.source})", plot.TRUTH_COLOUR)
+            _title(ax, f"({letter}) ground truth gradient ({data.source})", plotting.TRUTH_COLOUR)
         else:
             _title(ax, f"({letter}) {label} gradient\nmax |error| "
                        f"{data.max_abs_error[label]:.3g}", colours[label])
@@ -540,8 +541,8 @@ def _number(v) -> bool:
 
 
 def dt_sweep_figure(sweep: DtSweep, colours: dict | None = None, title: str | None = None):
-    """The sweep drawn by hjbcheck.figures.plot.dt_sweep_figure (the audit's own dt figure)."""
-    return plot.dt_sweep_figure(sweep.dt_grid, sweep.returns, sweep.optimal, sweep.random_dt,
+    """The sweep drawn by hjbcheck.audit.figures.dt_sweep_figure (the audit's own dt figure)."""
+    return audit_figures.dt_sweep_figure(sweep.dt_grid, sweep.returns, sweep.optimal, sweep.random_dt,
                                    sweep.dt_range, sweep.reference, title=title,
                                    colours=colours)
 

@@ -30,8 +30,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from hjbcheck.audit.sections import AUDITED, DtSweepSection, SweepCurve
-from hjbcheck.figures import plot
 from hjbcheck.figures.run import check_numbers
+from hjbcheck.support import plotting
 from hjbcheck.support.errors import UserError
 
 __all__ = ["PANELS", "StudyData", "Sweep", "dt_sweep_figure", "learning_curves",
@@ -297,7 +297,7 @@ def _seeds(n: int) -> str:
 def _panels(data: StudyData, labels: int):
     if not data.metrics:
         raise UserError(f"study {data.name}: no finished run has a metric to draw")
-    fig = plot.new_figure(_panel_width(labels) * len(data.metrics), 4.0)
+    fig = plotting.new_figure(_panel_width(labels) * len(data.metrics), 4.0)
     return fig, fig.subplots(1, len(data.metrics), squeeze=False)[0]
 
 
@@ -361,7 +361,7 @@ def dt_sweep_figure(data: StudyData, colours: dict):
     if not swept:
         raise UserError(f"study {data.name}: no audit with a dt sweep")
     analytic = all(s.return_gap is not None for v in swept for s in data.sweeps[v].values())
-    fig = plot.new_figure(11.0 if analytic else 6.6, 4.4)
+    fig = plotting.new_figure(11.0 if analytic else 6.6, 4.4)
     ax_ret, *rest = fig.subplots(1, 2 if analytic else 1, squeeze=False)[0]
     optima: dict = {}
     gap_means = []
@@ -391,7 +391,7 @@ def dt_sweep_figure(data: StudyData, colours: dict):
                         label=f"{v}: under the task's random dt")
     for k, (value, names) in enumerate(optima.items()):
         who = "" if len(optima) == 1 else f" of {', '.join(sorted(set(names)))}"
-        ax_ret.axhline(value, color=plot.TRUTH_COLOUR, ls=(0, (1, 1 + k)),
+        ax_ret.axhline(value, color=plotting.TRUTH_COLOUR, ls=(0, (1, 1 + k)),
                        label=f"optimal V*(x0){who}")
     ax_ret.set_ylabel("mean discounted return")
     ax_ret.set_title("return (mean ± std over seeds)" + (
@@ -409,7 +409,7 @@ def dt_sweep_figure(data: StudyData, colours: dict):
         if len(laws) == 1:  # one law curve when every audit held it on the same states
             grid, gaps = next(iter(laws))
             law = np.array(gaps)
-            line, = ax_gap.plot(np.array(grid), law, color=plot.TRUTH_COLOUR, ls="--",
+            line, = ax_gap.plot(np.array(grid), law, color=plotting.TRUTH_COLOUR, ls="--",
                                 lw=1.2, label="LQR law clip(−Kx), same hold")
             ax_gap.legend(handles=[line], fontsize=7, loc="upper left")
             low = min(low, float(np.min(law))) if np.all(law > 0) else 0.0
@@ -417,7 +417,7 @@ def dt_sweep_figure(data: StudyData, colours: dict):
             ax_gap.set_yscale("log")
             ax_gap.set_title("return gap (mean ± std over seeds; log scale)", fontsize=9)
         else:
-            ax_gap.axhline(0.0, color=plot.TRUTH_COLOUR, lw=0.8)
+            ax_gap.axhline(0.0, color=plotting.TRUTH_COLOUR, lw=0.8)
     for ax in (ax_ret, *rest):
         ax.set_xlabel("decision interval dt (s, held fixed in each rollout)")
         ax.grid(alpha=0.3)
@@ -482,7 +482,7 @@ def learning_curves_figure(data: StudyData, colours: dict, curves: dict | None =
     curves = learning_curves(data) if curves is None else curves
     if not curves:
         raise UserError(f"study {data.name}: no finished run with training curves")
-    fig = plot.new_figure(7.6, 5.4)
+    fig = plotting.new_figure(7.6, 5.4)
     ax = fig.subplots()
     evaluated = False
     for k, (v, c) in enumerate(curves.items()):

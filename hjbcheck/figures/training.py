@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from hjbcheck.figures import plot
+from hjbcheck.support import plotting
 
 __all__ = ["curves_figure", "save"]
 
@@ -22,7 +22,7 @@ def _positive(values) -> bool:
 
 def curves_figure(curves: dict, title: str, colour: str = "C2"):
     """The figure of `curves` ({column: [float]}, as in run.pt and run.csv); the return in
-    `colour` (the method's, hjbcheck.figures.plot.method_colours, where runs are compared)."""
+    `colour` (the method's, hjbcheck.support.plotting.method_colours, where runs are compared)."""
     step = np.asarray(curves["step"], dtype=float)
     losses = {k[len("loss/"):]: np.asarray(v, dtype=float) for k, v in curves.items()
               if k.startswith("loss/")}
@@ -31,7 +31,7 @@ def curves_figure(curves: dict, title: str, colour: str = "C2"):
              if k in curves}
     ret = np.asarray(curves.get("return_discounted", [np.nan] * len(step)), dtype=float)
     panels = 3 if probe else 2
-    fig = plot.new_figure(4.2 * panels, 3.6)
+    fig = plotting.new_figure(4.2 * panels, 3.6)
     axes = fig.subplots(1, panels, squeeze=False)[0]
     fig.suptitle(title)
 
@@ -78,4 +78,4 @@ def _probe_count(curves: dict) -> str:
 
 def save(curves: dict, path, title: str) -> None:
     """Write the figure of `curves` to `path` as PNG, atomically."""
-    plot.save_png(curves_figure(curves, title), path)
+    plotting.save_png(curves_figure(curves, title), path)

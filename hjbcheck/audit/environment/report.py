@@ -4,7 +4,7 @@ Each function reads the typed sections (hjbcheck.audit.environment.sections: Non
 that was not finite, Skipped for a part that was not measured), which read back from audit.json
 alike (MonteCarloAudit.from_json), so that a report can be rebuilt from the file and the task's
 name (audit.json keeps the task's parameters, and an adapted analytic task is named apart). The
-figures are the analytic audit's kinds (hjbcheck.figures.plot.contraction_figure,
+figures are the analytic audit's kinds (hjbcheck.audit.figures.contraction_figure,
 dt_sweep_figure).
 """
 
@@ -182,7 +182,7 @@ def figures(audit: MonteCarloAudit, task_name: str) -> dict[str, Figure]:
     task_name : str
         The audited task's name (Task.name), in the titles.
     """
-    from hjbcheck.figures import plot as figs
+    from hjbcheck.audit import figures as audit_figures
 
     title = f"{audit.source} · task {task_name}"
     label = audit.critic.algorithm  # the audited policy, in the sweep's legend
@@ -191,9 +191,9 @@ def figures(audit: MonteCarloAudit, task_name: str) -> dict[str, Figure]:
     if not isinstance(c.learned, Skipped):
         curves["learned next_state"] = (c.learned.max, c.learned.p95)
     return {
-        "contraction": figs.contraction_figure(c.dt_grid, curves, dt_range=c.dt_range,
+        "contraction": audit_figures.contraction_figure(c.dt_grid, curves, dt_range=c.dt_range,
                                                title=title),
-        "dt_sweep": figs.dt_sweep_figure(s.dt_grid, {label: s.mean_return}, None,
+        "dt_sweep": audit_figures.dt_sweep_figure(s.dt_grid, {label: s.mean_return}, None,
                                          {label: s.random_dt.mean_return},
                                          s.random_dt.dt_range, title=title),
     }

@@ -118,7 +118,7 @@ def write_audit(run, out_dir, *, states: int, dt: float, seed: int,
     UserError
         For a setting out of range (one line; nothing written).
     """
-    from hjbcheck.figures.plot import render  # matplotlib: only once there is something to draw
+    from hjbcheck.support.plotting import render  # matplotlib: only once there is something to draw
 
     check_settings(states, dt)
     if seed < 0:  # numpy's generators take non-negative seeds only
