@@ -8,7 +8,8 @@ import torch
 
 from hjbcheck import tasks
 from hjbcheck.algorithms.baselines.maddpg import MADDPG, MADDPGConfig
-from hjbcheck.algorithms.exploration import exploration_std
+from hjbcheck.algorithms.exploration import ExplorationConfig, exploration_std
+from hjbcheck.algorithms.registry import ALGORITHMS
 from hjbcheck.algorithms.vip import VIP, VIPConfig
 from hjbcheck.support.errors import UserError
 
@@ -35,6 +36,23 @@ def test_schedule_is_fixed_then_decays(config_class):
 def test_settings_outside_the_schedule_are_refused(config_class, bad):
     with pytest.raises(UserError, match="algo.exploration"):
         config_class(**bad)
+
+
+@pytest.mark.parametrize("name", list(ALGORITHMS))
+@pytest.mark.parametrize("bad", [{"exploration_steps": -1}, {"exploration_std": 0.0},
+                                 {"exploration_decay_steps": 0.0},
+                                 {"exploration_std_final": -0.1}])
+def test_every_config_checks_the_schedule_it_inherits(name, bad):
+    """Every registered config has the schedule's [algo] keys with the same defaults, and its
+    own checks do not skip the schedule's."""
+    spec = ALGORITHMS[name]
+    assert issubclass(spec.config, ExplorationConfig)
+    default = spec.make_config({})
+    assert {k: getattr(default, k) for k in SCHEDULE} == {
+        "exploration_steps": 1000, "exploration_std": 0.3, "exploration_std_final": 0.05,
+        "exploration_decay_steps": 2000.0}
+    with pytest.raises(UserError, match="algo.exploration"):
+        spec.make_config(bad)
 
 
 def _noise_std(algo, step, count=20000):

@@ -192,7 +192,7 @@ def _fitted_model_derivative_errors(activation: str) -> tuple[float, float]:
 
 def test_smooth_models_have_far_more_accurate_derivatives_than_relu_ones():
     # Why VIPConfig.model_activation defaults to silu: the VGI target is built from dx'/dx and
-    # grad_x r, and a ReLU network's derivatives are piecewise constant (hjbcheck/algorithms/vip.py).
+    # grad_x r, and a ReLU network's derivatives are piecewise constant (hjbcheck/algorithms/vip/).
     relu, silu = _fitted_model_derivative_errors("relu"), _fitted_model_derivative_errors("silu")
     assert silu[0] < 0.5 * relu[0] and silu[1] < 0.5 * relu[1], (relu, silu)
     assert silu[0] < 0.15 and silu[1] < 0.1, silu

@@ -192,12 +192,12 @@ def test_matd3_target_is_the_min_of_two_critics_at_a_smoothed_clipped_target_act
     terminal = np.zeros(32)
     terminal[:5] = 1.0
     batch = _batch(task, seed=3, terminal=terminal)
-    td = transitions(algo.lib, batch, algo.scale, algo.device)
+    td = transitions(algo.lib, batch, algo.u_scale, algo.device)
     loss = algo.loss
     torch.manual_seed(7)
     loss_q, meta = loss.value_loss(td)
     torch.manual_seed(7)  # the same smoothing noise, drawn as TD3 draws it
-    a = batch["u"] / algo.scale
+    a = batch["u"] / algo.u_scale
     noise = (torch.randn_like(a) * 2.0).clamp(-0.3, 0.3)
     x, x_next, R = batch["x"], batch["x_next"], batch["R"]
     with torch.no_grad():
@@ -234,10 +234,10 @@ def test_library_maddpg_target_and_losses_by_hand(task):
     for k in range(4):
         algo.update(_batch(task, seed=20 + k), k)
     batch = _batch(task, seed=4, terminal=(np.arange(32) % 4 == 0).astype(float))
-    td = transitions(algo.lib, batch, algo.scale, algo.device)
+    td = transitions(algo.lib, batch, algo.u_scale, algo.device)
     losses = algo._losses(td)
     loss = algo.loss
-    x, x_next, R, a = batch["x"], batch["x_next"], batch["R"], batch["u"] / algo.scale
+    x, x_next, R, a = batch["x"], batch["x_next"], batch["R"], batch["u"] / algo.u_scale
     with torch.no_grad():
         a_next = _with(loss.target_actor_network_params, loss.actor_network, x_next)
         q_next = _with(loss.target_value_network_params, loss.value_network, x_next, a_next)

@@ -191,12 +191,12 @@ def test_critic_loss_matches_its_terms(oscillator):
 
 
 def test_novgi_computes_no_vgi_target(oscillator, monkeypatch):
-    from hjbcheck.algorithms import vip
+    from hjbcheck.algorithms.vip import losses
 
     def refuse(*args, **kwargs):
         raise AssertionError("vip-novgi computed a VGI target")
 
-    monkeypatch.setattr(vip, "vgi_target", refuse)
+    monkeypatch.setattr(losses, "vgi_target", refuse)
     value, dyn, rew = _learned(oscillator)
     b = _random_batch(oscillator, 8)
     _, parts = critic_loss(value, value, dyn, rew, b, oscillator.rho,

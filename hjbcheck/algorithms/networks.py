@@ -5,7 +5,9 @@
 - `RewardModel`: the reward rate r(x, u) (paper eq. reward);
 - `ValueNetwork`: the critic V(x);
 - `TrueModel`: the task's own dynamics and reward behind the same interface as the two learned
-  models (`next_state`, `rate`, `reward`), for oracle runs and for tests.
+  models (`next_state`, `rate`, `reward`), for oracle runs and for tests;
+- `mlp`, the fully connected network every method builds on, with `near_zero_output` (the
+  actors' initialisation) and `soft_update` (the target networks').
 
 All of them work on batches: x (M, n), u (M, m), dt (M,).
 """
@@ -30,6 +32,8 @@ __all__ = [
     "TrueModel",
     "ValueNetwork",
     "mlp",
+    "near_zero_output",
+    "soft_update",
 ]
 
 ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh, "silu": nn.SiLU}
@@ -60,6 +64,26 @@ def mlp(in_dim: int, hidden: Sequence[int], out_dim: int, activation: str = "rel
         if i < len(dims) - 2:
             layers.append(ACTIVATIONS[activation]())
     return nn.Sequential(*layers)
+
+
+def near_zero_output(net: nn.Module) -> None:
+    """Scale the last layer's weights of an `mlp` by 0.01 and zero its bias: an actor's initial
+    action is then near zero, so that early rollouts explore around the uncontrolled system
+    instead of along a random constant force of a few u_max tenths."""
+    last = net[-1] if isinstance(net, nn.Sequential) else None
+    if not isinstance(last, nn.Linear):
+        raise TypeError(f"near_zero_output needs an mlp ending in a Linear layer, got {net!r}")
+    with torch.no_grad():
+        last.weight.mul_(0.01)
+        last.bias.zero_()
+
+
+@torch.no_grad()
+def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
+    """target <- target + tau (source - target), parameter by parameter (the soft update of a
+    target network, rate tau)."""
+    for p, q in zip(source.parameters(), target.parameters()):
+        q.lerp_(p, tau)
 
 
 class Standardiser(nn.Module):

@@ -260,7 +260,7 @@ def assert_model_derivatives_close(task: Problem, states, dt, dynamics=None, rew
     against the true map's; the identity part is exact in any x' = x + dt h model) and
     ||grad_x r_model - grad_x r|| <= rtol ||grad_x r||, relative L2 over the batch. A model's
     values can fit while its derivatives do not: on the oscillator a ReLU model with a 0.8%
-    rate error had its Jacobian 20% and grad_x r 19% off (hjbcheck/algorithms/vip.py).
+    rate error had its Jacobian 20% and grad_x r 19% off (hjbcheck/algorithms/vip/).
 
     Parameters
     ----------

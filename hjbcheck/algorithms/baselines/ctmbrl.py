@@ -47,16 +47,25 @@ import torch
 from torch import nn
 
 from analytic.problem import Problem
+from hjbcheck.algorithms.base import StateFeedbackBase
 from hjbcheck.algorithms.baselines.policy_iteration import relative_square
-from hjbcheck.algorithms.exploration import check_exploration, exploration_std
-from hjbcheck.algorithms.hjb import value_and_grad
-from hjbcheck.algorithms.networks import RewardModel, Standardiser, TrueModel, ValueNetwork, mlp
-from hjbcheck.algorithms.protocol import (
-    Requirements,
-    check_requirements,
-    complete_batch,
-    observation_indices,
+from hjbcheck.algorithms.config import (
+    as_widths,
+    check_at_least_one,
+    check_choices,
+    check_positive,
+    check_widths,
 )
+from hjbcheck.algorithms.exploration import ExplorationConfig
+from hjbcheck.algorithms.networks import (
+    RewardModel,
+    Standardiser,
+    TrueModel,
+    ValueNetwork,
+    mlp,
+    soft_update,
+)
+from hjbcheck.algorithms.protocol import Requirements, complete_batch
 from hjbcheck.support.errors import UserError
 from hjbcheck.tasks.protocol import Task
 
@@ -150,7 +159,7 @@ def imagine(x0: torch.Tensor, policy: Callable[[torch.Tensor], torch.Tensor],
 
 
 @dataclass
-class CTMBRLConfig:
+class CTMBRLConfig(ExplorationConfig):
     """Settings of CT-MBRL (ODE)."""
 
     ensemble_size: int = 3
@@ -211,50 +220,29 @@ class CTMBRLConfig:
     replay_size: int = 10_000
     """Replay buffer capacity in transitions."""
 
-    exploration_steps: int = 1000
-    """Environment steps during which the exploration noise stays at exploration_std (the
-    schedule every algorithm shares, hjbcheck.algorithms.exploration)."""
-
-    exploration_std: float = 0.3
-    """Std of the Gaussian exploration noise, fraction of u_max, during exploration_steps."""
-
-    exploration_std_final: float = 0.05
-    """The level the noise std decays to, same units."""
-
-    exploration_decay_steps: float = 2000.0
-    """Time constant (environment steps) of the exponential decay after exploration_steps."""
-
     observation: Literal["full", "local"] = "full"
     """What each actor sees: "full", the whole state; "local", the task's local observation."""
 
     def __post_init__(self):
-        for name in ("model_hidden", "critic_hidden", "actor_hidden"):
-            setattr(self, name, tuple(int(h) for h in getattr(self, name)))
-            if not getattr(self, name) or min(getattr(self, name)) < 1:
-                raise UserError(f"algo.{name} needs at least one positive width")
+        as_widths(self, ("model_hidden", "critic_hidden", "actor_hidden"))
+        check_widths(self, ("model_hidden", "critic_hidden", "actor_hidden"))
+        super().__post_init__()
         if self.actor_delay_steps < 0:
             raise UserError(f"algo.actor_delay_steps must be >= 0, got {self.actor_delay_steps}")
-        choices = {"reward": ("learned", "exact"),
-                   "model_activation": ("relu", "tanh", "silu"), "activation": ("tanh", "relu"),
-                   "actor_activation": ("relu", "tanh"), "observation": ("full", "local")}
-        for name, allowed in choices.items():
-            if getattr(self, name) not in allowed:
-                raise UserError(f"algo.{name} must be one of {', '.join(allowed)}, "
-                                f"got {getattr(self, name)!r}")
-        for name in ("ensemble_size", "model_substeps", "horizon_steps", "batch_size",
-                     "replay_size"):
-            if getattr(self, name) < 1:
-                raise UserError(f"algo.{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("imagination_dt", "lr_model", "lr_critic", "lr_actor"):
-            if not getattr(self, name) > 0:
-                raise UserError(f"algo.{name} must be > 0, got {getattr(self, name)}")
+        check_choices(self, {"reward": ("learned", "exact"),
+                             "model_activation": ("relu", "tanh", "silu"),
+                             "activation": ("tanh", "relu"), "actor_activation": ("relu", "tanh"),
+                             "observation": ("full", "local")})
+        check_at_least_one(self, ("ensemble_size", "model_substeps", "horizon_steps",
+                                  "batch_size", "replay_size"))
+        check_positive(self, ("imagination_dt", "lr_model", "lr_critic", "lr_actor"))
         if not 0 < self.tau <= 1:
             raise UserError(f"algo.tau must be in (0, 1], got {self.tau}")
-        check_exploration(self)
 
 
-class CTMBRL:
-    """CT-MBRL (ODE) on a task; implements hjbcheck.algorithms.protocol.Algorithm.
+class CTMBRL(StateFeedbackBase):
+    """CT-MBRL (ODE) on a task; implements hjbcheck.algorithms.protocol.Algorithm (acting and
+    values: hjbcheck.algorithms.base.StateFeedbackBase).
 
     Parameters
     ----------
@@ -268,17 +256,11 @@ class CTMBRL:
     name = "ctmbrl"
 
     def __init__(self, task: Task, config: CTMBRLConfig, seed: int = 0, device="cpu"):
-        self.task, self.config = task, config
-        self.requirements = Requirements(analytic_dynamics=config.reward == "exact",
-                                         local_observations=config.observation == "local",
-                                         terminations=True)
-        check_requirements(self.name, self.requirements, task)
-        self.device = torch.device(device)
-        self.rho = float(task.rho)
-        self.dtype = torch.get_default_dtype()
+        super().__init__(task, config,
+                         Requirements(analytic_dynamics=config.reward == "exact",
+                                      local_observations=config.observation == "local",
+                                      terminations=True), seed, device)
         n, m = task.state_dim, task.action_dim
-        self.generator = torch.Generator(device=self.device)
-        self.generator.manual_seed(int(seed))
         g, dev = self.generator, self.device
         self.ensemble = NeuralODEEnsemble(n, m, config.ensemble_size, config.model_hidden,
                                           config.model_activation, config.model_substeps, g, dev)
@@ -294,22 +276,7 @@ class CTMBRL:
             self.reward_model = self._learned_reward
         self.critic = ValueNetwork(n, config.critic_hidden, config.activation, g, dev)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
-        self.observations = observation_indices(task, config.observation)
-        self._obs_index = [torch.tensor(o, device=dev) for o in self.observations]
-        self._act_index = [torch.tensor(a, device=dev) for a in task.agent_actions]
-        self.actors = nn.ModuleList(
-            mlp(len(o), config.actor_hidden, len(a), config.actor_activation, g, dev)
-            for o, a in zip(self.observations, task.agent_actions)
-        )
-        with torch.no_grad():  # a near-zero initial policy, as VIP's
-            for actor in self.actors:
-                last = cast(nn.Sequential, actor)[-1]
-                assert isinstance(last, nn.Linear)
-                last.weight.mul_(0.01)
-                last.bias.zero_()
-        self.bounded = task.u_max is not None
-        self.u_scale = torch.as_tensor(np.ones(m) if task.u_max is None else task.u_max,
-                                       dtype=self.dtype, device=dev)
+        self.actors = self._feedback_actors(config.actor_hidden, config.actor_activation)
         learned = [*self.ensemble.parameters()]
         if self._learned_reward is not None:
             learned += [*self._learned_reward.parameters()]
@@ -318,42 +285,9 @@ class CTMBRL:
         self.actor_optim = torch.optim.Adam(self.actors.parameters(), lr=config.lr_actor)
         self.updates = 0
 
-    # -- the interface ------------------------------------------------------------------------
     @property
     def models(self):
         return self.ensemble, self.reward_model
-
-    def _tensor(self, v) -> torch.Tensor:
-        return torch.as_tensor(v, dtype=self.dtype, device=self.device)
-
-    def _policy(self, x: torch.Tensor) -> torch.Tensor:
-        u = x.new_zeros(x.shape[0], self.task.action_dim)
-        for actor, obs, acts in zip(self.actors, self._obs_index, self._act_index):
-            a = actor(x.index_select(1, obs))
-            u = u.index_copy(1, acts, self.u_scale[acts] * torch.tanh(a) if self.bounded else a)
-        return u
-
-    def value(self, x) -> torch.Tensor:
-        """V(x): (M,), differentiable with respect to a tensor x that requires grad."""
-        return self.critic(self._tensor(x))
-
-    def value_grad(self, x) -> torch.Tensor:
-        """grad V(x): (M, n), detached."""
-        return value_and_grad(self.critic, self._tensor(x))[1]
-
-    @torch.no_grad()
-    def policy(self, x, dt=None) -> torch.Tensor:
-        """pi(x): (M, m). dt is not an input: the policy is a state feedback."""
-        return self._policy(self._tensor(x))
-
-    @torch.no_grad()
-    def act(self, x, dt, step: int, explore: bool) -> torch.Tensor:
-        """pi(x), plus Gaussian noise of the shared schedule at `step` if exploring, clipped."""
-        u = self._policy(self._tensor(x))
-        if explore:
-            eps = torch.randn(u.shape, generator=self.generator, device=self.device, dtype=u.dtype)
-            u = u + exploration_std(self.config, int(step)) * self.u_scale * eps
-        return self.task.clip_action(u)
 
     # -- learning -----------------------------------------------------------------------------
     def _sampled_field(self, count: int) -> Rate:
@@ -409,9 +343,7 @@ class CTMBRL:
             actor_loss.backward()
             self.actor_optim.step()
             out["actor"] = actor_loss.item()
-        with torch.no_grad():
-            for p, q in zip(self.critic.parameters(), self.critic_target.parameters()):
-                q.lerp_(p, c.tau)
+        soft_update(self.critic_target, self.critic, c.tau)
         self.updates += 1
         return out
 

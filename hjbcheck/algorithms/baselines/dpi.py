@@ -49,15 +49,12 @@ from hjbcheck.algorithms.baselines.policy_iteration import (
     LQIteration,
     PolicyIteration,
     PolicyIterationConfig,
-    improve_lq,
-    least_squares_weights,
+    lq_policy_iteration,
     quadratic_features,
     quadratic_features_grad,
     relative_square,
-    weights_to_P,
 )
 from hjbcheck.algorithms.hjb import hjb_residual
-from hjbcheck.tasks.protocol import Task
 
 __all__ = ["DPI", "DPIConfig", "dpi_lq"]
 
@@ -83,19 +80,17 @@ def dpi_lq(A, B, Q, R, rho: float, K0, states: np.ndarray, iterations: int) -> l
         Per iteration the evaluated gain, its P and the least-squares residual; the last P is
         the approximation of the CARE solution.
     """
-    A, B, Q, R, K = (np.asarray(M, dtype=float) for M in (A, B, Q, R, K0))
+    A, B, Q, R = (np.asarray(M, dtype=float) for M in (A, B, Q, R))
     X = np.asarray(states, dtype=float)
     phi, dphi = quadratic_features(X), quadratic_features_grad(X)
-    out = []
-    for _ in range(iterations):
+
+    def evaluation(K):
         f = X @ (A - B @ K).T
         Phi = np.einsum("mkn,mn->mk", dphi, f) - rho * phi
         y = np.einsum("mi,ij,mj->m", X, Q + K.T @ R @ K, X)
-        w, residual = least_squares_weights(Phi, y)
-        P = weights_to_P(w, A.shape[0])
-        out.append(LQIteration(K=K, P=P, residual=residual))
-        K = improve_lq(B, R, P)
-    return out
+        return Phi, y
+
+    return lq_policy_iteration(B, R, K0, A.shape[0], iterations, evaluation)
 
 
 @dataclass
@@ -117,9 +112,6 @@ class DPI(PolicyIteration):
 
     name = "dpi"
     on_policy = False
-
-    def __init__(self, task: Task, config: DPIConfig, seed: int = 0, device="cpu"):
-        super().__init__(task, config, seed=seed, device=device)
 
     def evaluation_loss(self, batch: Mapping[str, torch.Tensor]) -> torch.Tensor:
         """mean R^2 / mean r^2 of R = -rho V + grad V' f(x, pi(x)) + r(x, pi(x)), over the

@@ -25,7 +25,7 @@ GAE runs along the rollout's chains (hjbcheck.algorithms.baselines.rollouts); a 
 ends its chain and its advantage is its TD error (the time limit bootstraps from V(x'), it is
 not terminal). A transition that ended in a terminal state (batch "terminal") ends its chain
 too, with no bootstrap (delta = R - V(x)), and has no HJB residual term (the ODE ends inside
-its step; DESIGN.md, "Terminal states").
+its step; docs/tasks.md, "Terminal states").
 
 Multi-agent: one Gaussian policy per agent, pi_i = N(mu_i(o_i), sigma^2), each agent's ratio
 clipped on its own with the shared advantage (as MAPPO does), one shared critic V(x).
@@ -49,34 +49,38 @@ from typing import Any, Literal, cast
 
 import numpy as np
 import torch
-from torch import nn
 
+from hjbcheck.algorithms.base import StateFeedbackBase
 from hjbcheck.algorithms.baselines.policy_iteration import relative_square
 from hjbcheck.algorithms.baselines.rollouts import rollout_successors
-from hjbcheck.algorithms.exploration import check_exploration, exploration_std
-from hjbcheck.algorithms.hjb import hjb_residual, value_and_grad
-from hjbcheck.algorithms.networks import ValueNetwork, mlp
-from hjbcheck.algorithms.protocol import (
-    Requirements,
-    check_requirements,
-    complete_batch,
-    observation_indices,
+from hjbcheck.algorithms.config import (
+    as_widths,
+    check_at_least_one,
+    check_choices,
+    check_positive,
+    check_widths,
 )
+from hjbcheck.algorithms.exploration import ExplorationConfig, exploration_std
+from hjbcheck.algorithms.hjb import hjb_residual
+from hjbcheck.algorithms.networks import ValueNetwork
+from hjbcheck.algorithms.protocol import Requirements, complete_batch
 from hjbcheck.support.errors import UserError
 from hjbcheck.tasks.protocol import Task
 
-__all__ = ["HJBPPO", "HJBPPOConfig", "generalised_advantages", "ppo_clip_objective"]
+__all__ = ["HJBPPO", "HJBPPOConfig", "PPOConfig", "generalised_advantages", "ppo_clip_objective"]
 
 
 @dataclass
-class HJBPPOConfig:
-    """Settings of HJBPPO (PPO-Clip's usual values where the HJBPPO paper gives none here)."""
+class PPOConfig(ExplorationConfig):
+    """PPO-Clip's settings (its usual values where the papers give none), shared by HJBPPO and
+    MAPPO (hjbcheck.algorithms.baselines.torchrl_mappo)."""
 
     critic_hidden: tuple[int, ...] = (128, 128)
-    """Hidden widths of the value network (VIP's critic: FC 128 - FC 128 - FC 1)."""
+    """Hidden widths of the value network V(x) on the global state (VIP's critic: FC 128 -
+    FC 128 - FC 1)."""
 
     activation: Literal["tanh", "relu"] = "tanh"
-    """Activation of the value network (tanh: a smooth grad V for the residual)."""
+    """Activation of the value network (tanh: a smooth grad V, for HJBPPO's residual)."""
 
     actor_hidden: tuple[int, ...] = (128, 128, 64)
     """Hidden widths of each agent's policy mean."""
@@ -96,9 +100,6 @@ class HJBPPOConfig:
     gae_lambda: float = 0.95
     """GAE's lambda per decision step (0: one-step TD advantages)."""
 
-    lambda_hjb: float = 1.0
-    """Weight of the HJB residual term in the critic loss (0: PPO's value regression only)."""
-
     epochs: int = 10
     """Passes over each rollout."""
 
@@ -109,46 +110,33 @@ class HJBPPOConfig:
     """Transitions per rollout, the data of one update (a multiple of train.n_envs; default
     one 50-step episode of 8 parallel copies)."""
 
-    exploration_steps: int = 1000
-    """Environment steps during which the policies' std stays at exploration_std (the
-    schedule every algorithm shares, hjbcheck.algorithms.exploration)."""
-
-    exploration_std: float = 0.3
-    """The policies' std during the first exploration_steps, as a fraction of u_max (in action
-    units for unbounded inputs)."""
-
-    exploration_std_final: float = 0.05
-    """The level the std decays to, same units."""
-
-    exploration_decay_steps: float = 2000.0
-    """Time constant (environment steps) of the std's exponential decay."""
-
     observation: Literal["full", "local"] = "full"
-    """What each actor sees: "full", the whole state; "local", the task's local observation."""
+    """What each actor sees (never dt): "full", the whole state; "local", the task's local
+    observation."""
 
     def __post_init__(self):
-        self.critic_hidden = tuple(int(h) for h in self.critic_hidden)
-        self.actor_hidden = tuple(int(h) for h in self.actor_hidden)
-        choices = {"activation": ("tanh", "relu"), "actor_activation": ("relu", "tanh"),
-                   "observation": ("full", "local")}
-        for name, allowed in choices.items():
-            if getattr(self, name) not in allowed:
-                raise UserError(f"algo.{name} must be one of {', '.join(allowed)}, "
-                                f"got {getattr(self, name)!r}")
-        for name in ("lr_critic", "lr_actor", "clip"):
-            if not getattr(self, name) > 0:
-                raise UserError(f"algo.{name} must be > 0, got {getattr(self, name)}")
+        as_widths(self, ("critic_hidden", "actor_hidden"))
+        super().__post_init__()
+        check_choices(self, {"activation": ("tanh", "relu"), "actor_activation": ("relu", "tanh"),
+                             "observation": ("full", "local")})
+        check_positive(self, ("lr_critic", "lr_actor", "clip"))
         if not 0 <= self.gae_lambda <= 1:
             raise UserError(f"algo.gae_lambda must be in [0, 1], got {self.gae_lambda}")
+        check_at_least_one(self, ("epochs", "batch_size", "replay_size"))
+        check_widths(self, ("critic_hidden", "actor_hidden"))
+
+
+@dataclass
+class HJBPPOConfig(PPOConfig):
+    """Settings of HJBPPO: PPO-Clip's and the weight of the HJB residual."""
+
+    lambda_hjb: float = 1.0
+    """Weight of the HJB residual term in the critic loss (0: PPO's value regression only)."""
+
+    def __post_init__(self):
+        super().__post_init__()
         if not self.lambda_hjb >= 0:
             raise UserError(f"algo.lambda_hjb must be >= 0, got {self.lambda_hjb}")
-        for name in ("epochs", "batch_size", "replay_size"):
-            if getattr(self, name) < 1:
-                raise UserError(f"algo.{name} must be >= 1, got {getattr(self, name)}")
-        check_exploration(self)
-        for name in ("critic_hidden", "actor_hidden"):
-            if not getattr(self, name) or min(getattr(self, name)) < 1:
-                raise UserError(f"algo.{name} needs at least one positive width")
 
 
 def ppo_clip_objective(logp, logp_old, advantage, clip: float) -> torch.Tensor:
@@ -174,8 +162,9 @@ def generalised_advantages(delta: torch.Tensor, discount: torch.Tensor, successo
     return A
 
 
-class HJBPPO:
-    """HJBPPO on a task; implements hjbcheck.algorithms.protocol.Algorithm (see the module docstring).
+class HJBPPO(StateFeedbackBase):
+    """HJBPPO on a task; implements hjbcheck.algorithms.protocol.Algorithm (see the module
+    docstring; acting and values: hjbcheck.algorithms.base.StateFeedbackBase).
 
     Parameters
     ----------
@@ -190,34 +179,12 @@ class HJBPPO:
     models = None  # model-free: the residual uses the observed rate
 
     def __init__(self, task: Task, config: HJBPPOConfig, seed: int = 0, device="cpu"):
-        self.task, self.config = task, config
-        self.requirements = Requirements(local_observations=config.observation == "local",
-                                         on_policy=True, terminations=True)
-        check_requirements(self.name, self.requirements, task)
-        self.device = torch.device(device)
-        self.rho = float(task.rho)
-        self.dtype = torch.get_default_dtype()
-        n, m = task.state_dim, task.action_dim
-        self.generator = torch.Generator(device=self.device)
-        self.generator.manual_seed(int(seed))
-        g, dev = self.generator, self.device
-        self.critic = ValueNetwork(n, config.critic_hidden, config.activation, g, dev)
-        self.observations = observation_indices(task, config.observation)
-        self._obs_index = [torch.tensor(o, device=dev) for o in self.observations]
-        self._act_index = [torch.tensor(a, device=dev) for a in task.agent_actions]
-        self.actors = nn.ModuleList(
-            mlp(len(o), config.actor_hidden, len(a), config.actor_activation, g, dev)
-            for o, a in zip(self.observations, task.agent_actions)
-        )
-        with torch.no_grad():  # a near-zero initial mean, as VIP's actors
-            for actor in self.actors:
-                last = cast(nn.Sequential, actor)[-1]
-                assert isinstance(last, nn.Linear)
-                last.weight.mul_(0.01)
-                last.bias.zero_()
-        self.bounded = task.u_max is not None
-        self.u_scale = torch.as_tensor(np.ones(m) if task.u_max is None else task.u_max,
-                                       dtype=self.dtype, device=dev)
+        super().__init__(task, config,
+                         Requirements(local_observations=config.observation == "local",
+                                      on_policy=True, terminations=True), seed, device)
+        self.critic = ValueNetwork(task.state_dim, config.critic_hidden, config.activation,
+                                   self.generator, self.device)
+        self.actors = self._feedback_actors(config.actor_hidden, config.actor_activation)
         self.critic_optim = torch.optim.Adam(self.critic.parameters(), lr=config.lr_critic)
         self.actor_optim = torch.optim.Adam(self.actors.parameters(), lr=config.lr_actor)
         # The policies' std (fraction of u_max) over the rollout in progress: the schedule's
@@ -225,53 +192,20 @@ class HJBPPO:
         self.rollout_std = exploration_std(config, 0)
         self.updates = 0
 
-    # -- policies -----------------------------------------------------------------------------
-    def _tensor(self, v) -> torch.Tensor:
-        return torch.as_tensor(v, dtype=self.dtype, device=self.device)
-
-    def _agent_mean(self, i: int, x: torch.Tensor) -> torch.Tensor:
-        a = self.actors[i](x.index_select(1, self._obs_index[i]))
-        return self.u_scale[self._act_index[i]] * torch.tanh(a) if self.bounded else a
-
-    def _mean(self, x: torch.Tensor) -> torch.Tensor:
-        u = x.new_zeros(x.shape[0], self.task.action_dim)
-        for i, acts in enumerate(self._act_index):
-            u = u.index_copy(1, acts, self._agent_mean(i, x))
-        return u
+    # -- policies: the means pi_i(o_i) (StateFeedbackBase), Gaussian with the rollout's std -----
+    def _exploration_std(self, step: int) -> float:
+        return self.rollout_std
 
     def log_probs(self, x: torch.Tensor, u: torch.Tensor, std: float) -> torch.Tensor:
         """log pi_i(u_i | o_i) per agent: (agents, M), with the std fraction `std`."""
         out = []
         for i, acts in enumerate(self._act_index):
             sigma = std * self.u_scale[acts]
-            z = (u.index_select(1, acts) - self._agent_mean(i, x)) / sigma
+            z = (u.index_select(1, acts) - self._agent_action(i, x)) / sigma
             out.append((-0.5 * z ** 2 - torch.log(sigma) - 0.5 * math.log(2 * math.pi)).sum(1))
         return torch.stack(out)
 
-    @torch.no_grad()
-    def policy(self, x, dt=None) -> torch.Tensor:
-        """The policies' means mu(x): (M, m). dt is not an input."""
-        return self._mean(self._tensor(x))
-
-    @torch.no_grad()
-    def act(self, x, dt, step: int, explore: bool) -> torch.Tensor:
-        """Exploring: a draw of the policies with the rollout's std (`rollout_std`, the shared
-        schedule held over the rollout); otherwise the mean; clipped to u_max."""
-        u = self._mean(self._tensor(x))
-        if explore:
-            eps = torch.randn(u.shape, generator=self.generator, device=self.device, dtype=u.dtype)
-            u = u + self.rollout_std * self.u_scale * eps
-        return self.task.clip_action(u)
-
     # -- values -------------------------------------------------------------------------------
-    def value(self, x) -> torch.Tensor:
-        """V(x): (M,), differentiable with respect to a tensor x that requires grad."""
-        return self.critic(self._tensor(x))
-
-    def value_grad(self, x) -> torch.Tensor:
-        """grad V(x): (M, n), detached."""
-        return value_and_grad(self.critic, self._tensor(x))[1]
-
     def hjb_residual(self, batch: Mapping[str, torch.Tensor]) -> torch.Tensor:
         """-rho V + grad V' (x' - x)/dt + r at the batch (M,): VIP's hjb_residual with the
         observed mean rate for f, differentiable in the critic's weights."""

@@ -56,15 +56,12 @@ from hjbcheck.algorithms.baselines.policy_iteration import (
     LQIteration,
     PolicyIteration,
     PolicyIterationConfig,
-    improve_lq,
-    least_squares_weights,
+    lq_policy_iteration,
     quadratic_features,
     relative_square,
-    weights_to_P,
 )
 from hjbcheck.algorithms.baselines.rollouts import rollout_successors, segments
 from hjbcheck.support.errors import UserError
-from hjbcheck.tasks.protocol import Task
 from hjbcheck.tasks.simulator import Simulator
 
 __all__ = ["IPI", "IPIConfig", "closed_loop_segments", "ipi_lq"]
@@ -113,18 +110,16 @@ def ipi_lq(B, R, rho: float, K0, segments: Segments, states: np.ndarray, T: floa
     -------
     list of LQIteration
     """
-    B, R, K = (np.asarray(M, dtype=float) for M in (B, R, K0))
+    B, R = (np.asarray(M, dtype=float) for M in (B, R))
     X = np.asarray(states, dtype=float)
     phi = quadratic_features(X)
-    out = []
-    for _ in range(iterations):
+
+    def evaluation(K):
         X_T, integral = segments(K, X, T)
         Phi = phi - np.exp(-rho * T) * quadratic_features(np.asarray(X_T, dtype=float))
-        w, residual = least_squares_weights(Phi, np.asarray(integral, dtype=float))
-        P = weights_to_P(w, X.shape[1])
-        out.append(LQIteration(K=K, P=P, residual=residual))
-        K = improve_lq(B, R, P)
-    return out
+        return Phi, np.asarray(integral, dtype=float)
+
+    return lq_policy_iteration(B, R, K0, X.shape[1], iterations, evaluation)
 
 
 @dataclass
@@ -170,9 +165,6 @@ class IPI(PolicyIteration):
     name = "ipi"
     on_policy = True
     config: IPIConfig
-
-    def __init__(self, task: Task, config: IPIConfig, seed: int = 0, device="cpu"):
-        super().__init__(task, config, seed=seed, device=device)
 
     def hamiltonian(self, x: torch.Tensor, u: torch.Tensor, grad_V: torch.Tensor) -> torch.Tensor:
         """r(x, u) + grad V' [f(x, u) - f(x, 0)]: the input-coupled part only (G(x) u for a

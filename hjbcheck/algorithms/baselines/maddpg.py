@@ -34,26 +34,21 @@ from typing import Any, Literal
 import torch
 from torch import nn
 
-from hjbcheck.algorithms.exploration import check_exploration, exploration_std
-from hjbcheck.algorithms.networks import mlp
-from hjbcheck.algorithms.protocol import (
-    Requirements,
-    check_requirements,
-    complete_batch,
-    observation_indices,
-)
+from hjbcheck.algorithms.base import AlgorithmBase, seeded_generator
+from hjbcheck.algorithms.config import FixedStepConfig, as_widths, check_at_least_one
+from hjbcheck.algorithms.networks import mlp, soft_update
+from hjbcheck.algorithms.protocol import Requirements, complete_batch
 from hjbcheck.support.errors import UserError
 from hjbcheck.tasks.protocol import Task
 
-__all__ = ["MADDPG", "MADDPGConfig"]
+__all__ = ["MADDPG", "DDPGConfig", "MADDPGConfig"]
 
 
 @dataclass
-class MADDPGConfig:
-    """Settings of the fixed-dt MADDPG baseline (paper hyper-parameter table where it has one)."""
-
-    train_dt: float = 0.05
-    """The fixed decision interval it is trained at (the DT-MARL comparison's dt_fixed)."""
+class DDPGConfig(FixedStepConfig):
+    """The DDPG family's settings at a fixed step (paper hyper-parameter table where it has
+    one): the hand-written MADDPG's and, with the same defaults, torchrl's
+    (hjbcheck.algorithms.baselines.torchrl_ddpg)."""
 
     critic_hidden: tuple[int, ...] = (128, 128)
     """Hidden widths of the centralised critic Q(x, u)."""
@@ -63,9 +58,6 @@ class MADDPGConfig:
 
     activation: Literal["relu", "tanh"] = "relu"
     """Hidden activation of actors and critics."""
-
-    shared_critic: bool = True
-    """One critic for all agents (cooperative reward); False: one critic Q_i per agent."""
 
     lr_actor: float = 1e-4
     """Adam learning rate of the actors (paper: 0.0001)."""
@@ -85,34 +77,17 @@ class MADDPGConfig:
     replay_size: int = 10_000
     """Replay buffer capacity in transitions (paper: 10^4)."""
 
-    exploration_steps: int = 1000
-    """Environment steps during which the exploration noise stays at exploration_std (paper:
-    1000); it decays afterwards (the schedule every algorithm shares, hjbcheck.algorithms.exploration)."""
-
-    exploration_std: float = 0.3
-    """Std of the Gaussian exploration noise during the first exploration_steps, as a fraction
-    of u_max (in action units for unbounded inputs)."""
-
-    exploration_std_final: float = 0.05
-    """The level the noise std decays to, same units."""
-
-    exploration_decay_steps: float = 2000.0
-    """Time constant (environment steps) of the exponential decay after exploration_steps."""
-
     observation: Literal["full", "local"] = "full"
     """What each actor sees (never dt): "full", the whole state; "local", the task's
     `local_observations` (as for VIP)."""
 
     def __post_init__(self):
-        if not (math.isfinite(self.train_dt) and self.train_dt > 0):
-            raise UserError(f"algo.train_dt must be positive, got {self.train_dt}")
-        for name in ("batch_size", "replay_size"):
-            if getattr(self, name) < 1:
-                raise UserError(f"algo.{name} must be >= 1, got {getattr(self, name)}")
-        check_exploration(self)
+        as_widths(self, ("critic_hidden", "actor_hidden"))
+        super().__post_init__()
+        check_at_least_one(self, ("batch_size", "replay_size"))
         if not 0 < self.tau <= 1:
             raise UserError(f"algo.tau must be in (0, 1], got {self.tau}")
-        if min(self.lr_actor, self.lr_critic) <= 0:
+        if not min(self.lr_actor, self.lr_critic) > 0:
             raise UserError("algo.lr_actor and algo.lr_critic must be positive")
         if self.observation not in ("full", "local"):
             raise UserError(f"algo.observation must be full or local, got {self.observation!r}")
@@ -122,15 +97,25 @@ class MADDPGConfig:
             raise UserError("hidden widths must be >= 1")
 
 
-class MADDPG:
-    """Fixed-dt MADDPG; implements hjbcheck.algorithms.protocol.Algorithm.
+@dataclass
+class MADDPGConfig(DDPGConfig):
+    """Settings of the fixed-dt MADDPG baseline: the DDPG family's and the critics' sharing."""
+
+    shared_critic: bool = True
+    """One critic for all agents (cooperative reward); False: one critic Q_i per agent."""
+
+
+class MADDPG(AlgorithmBase):
+    """Fixed-dt MADDPG; implements hjbcheck.algorithms.protocol.Algorithm (acting and grad V:
+    hjbcheck.algorithms.base.AlgorithmBase).
 
     Parameters
     ----------
     task : Task
     config : MADDPGConfig
     seed : int
-        Seeds the network initialisation and the exploration noise (the global RNG is untouched).
+        Seeds the network initialisation, and seed + 1 the exploration noise (the global RNG is
+        untouched).
     device : str or torch.device
     """
 
@@ -138,23 +123,16 @@ class MADDPG:
     models = None  # model-free: no learned dynamics or reward
 
     def __init__(self, task: Task, config: MADDPGConfig, seed: int = 0, device="cpu"):
-        self.task, self.config = task, config
-        self.requirements = Requirements(local_observations=config.observation == "local",
-                                         training_dt=config.train_dt, terminations=True)
-        check_requirements(self.name, self.requirements, task)
-        self.device = torch.device(device)
+        super().__init__(task, config,
+                         Requirements(local_observations=config.observation == "local",
+                                      training_dt=config.train_dt, terminations=True), device)
         self.gamma = math.exp(-task.rho * config.train_dt)
         n, m = task.state_dim, task.action_dim
         self.agent_actions = [list(a) for a in task.agent_actions]
-        self.observations = [list(o) for o in observation_indices(task, config.observation)]
         order = [j for a in self.agent_actions for j in a]
         self._joint = torch.argsort(torch.tensor(order)).to(self.device)  # concat -> joint order
-        bounded = task.u_max is not None
-        scale = torch.as_tensor(task.u_max if bounded else [1.0] * m, dtype=torch.get_default_dtype())
-        self.u_scale = scale.to(self.device)
-        self.bounded = bounded
         n_critics = 1 if config.shared_critic else task.n_agents
-        init = torch.Generator(device=self.device).manual_seed(int(seed))
+        init = seeded_generator(seed, self.device)
         self.actors = nn.ModuleList(
             mlp(len(o), config.actor_hidden, len(a), config.activation, init, self.device)
             for o, a in zip(self.observations, self.agent_actions)
@@ -167,17 +145,14 @@ class MADDPG:
         self.target_critics = _copy(self.critics)
         self.actor_opt = torch.optim.Adam(self.actors.parameters(), lr=config.lr_actor)
         self.critic_opt = torch.optim.Adam(self.critics.parameters(), lr=config.lr_critic)
-        self.noise = torch.Generator(device=self.device)
-        self.noise.manual_seed(int(seed) + 1)
+        # The exploration noise's own stream, apart from the weights'.
+        self.generator = seeded_generator(seed + 1, self.device)
         self.updates = 0
 
     # -- policies -------------------------------------------------------------------------
-    def _tensor(self, v) -> torch.Tensor:
-        return torch.as_tensor(v, dtype=torch.get_default_dtype(), device=self.device)
-
     def _agent_action(self, actor, i: int, x):
         """Agent i's deterministic action from its observation: (M, m_i), inside u_max."""
-        a = actor(x[:, self.observations[i]])
+        a = actor(x.index_select(1, self._obs_index[i]))
         return self.u_scale[self.agent_actions[i]] * torch.tanh(a) if self.bounded else a
 
     def _joint_action(self, actors, x):
@@ -191,31 +166,15 @@ class MADDPG:
 
     @torch.no_grad()
     def policy(self, x, dt=None):
-        """Deterministic joint action pi(x): (M, m). dt is not an input of a DT policy."""
+        """Deterministic joint action pi(x): (M, m). dt is not an input of a DT policy (the
+        shared interface passes it)."""
         return self._joint_action(self.actors, self._tensor(x))
-
-    @torch.no_grad()
-    def act(self, x, dt, step: int, explore: bool) -> torch.Tensor:
-        """The joint action, with Gaussian noise at env step `step` if exploring, clipped to
-        u_max. dt is not an input of a DT policy (the shared interface passes it)."""
-        u = self.policy(x)
-        if explore:
-            eps = torch.randn(u.shape, generator=self.noise, device=self.device, dtype=u.dtype)
-            u = u + exploration_std(self.config, step) * self.u_scale * eps
-        return self.task.clip_action(u)
 
     # -- values ---------------------------------------------------------------------------
     def value(self, x):
         """Q(x, pi(x)), averaged over the critics: the value V(x) on the same scale (module doc)."""
         x = self._tensor(x)
         return self._q(self.critics, x, self._joint_action(self.actors, x)).mean(dim=0)
-
-    def value_grad(self, x):
-        """d/dx Q(x, pi(x)) by autograd (total derivative through the actors): (M, n)."""
-        with torch.enable_grad():
-            x = self._tensor(x).detach().requires_grad_(True)
-            (g,) = torch.autograd.grad(self.value(x).sum(), x)
-        return g.detach()
 
     # -- learning -------------------------------------------------------------------------
     def update(self, batch: Mapping[str, Any], step: int) -> dict:
@@ -254,11 +213,8 @@ class MADDPG:
         actor_loss.backward()
         self.actor_opt.step()
 
-        with torch.no_grad():
-            for net, target in ((self.actors, self.target_actors),
-                                (self.critics, self.target_critics)):
-                for p, tp in zip(net.parameters(), target.parameters()):
-                    tp.lerp_(p, self.config.tau)
+        soft_update(self.target_actors, self.actors, self.config.tau)
+        soft_update(self.target_critics, self.critics, self.config.tau)
         self.updates += 1
         return {"critic": critic_loss.item(), "actor": actor_loss.item() / len(self.actors)}
 
@@ -271,7 +227,7 @@ class MADDPG:
             "target_critics": self.target_critics.state_dict(),
             "actor_opt": self.actor_opt.state_dict(),
             "critic_opt": self.critic_opt.state_dict(),
-            "noise_rng": self.noise.get_state(),
+            "noise_rng": self.generator.get_state(),
             "updates": self.updates,
         }
 
@@ -282,7 +238,7 @@ class MADDPG:
         self.target_critics.load_state_dict(state["target_critics"])
         self.actor_opt.load_state_dict(state["actor_opt"])
         self.critic_opt.load_state_dict(state["critic_opt"])
-        self.noise.set_state(state["noise_rng"].cpu())
+        self.generator.set_state(state["noise_rng"].cpu())
         self.updates = int(state["updates"])
 
 

@@ -34,25 +34,27 @@ from the transitions (algo.model "learned", VIP's hjbcheck.algorithms.networks n
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any, Literal, cast
+from typing import Any, Literal
 
 import numpy as np
 import scipy.linalg
 import torch
-from torch import nn
 
 from analytic.problem import Problem
-from hjbcheck.algorithms.exploration import check_exploration, exploration_std
-from hjbcheck.algorithms.hjb import value_and_grad
-from hjbcheck.algorithms.networks import DynamicsModel, RewardModel, TrueModel, ValueNetwork, mlp
-from hjbcheck.algorithms.protocol import (
-    Requirements,
-    check_requirements,
-    complete_batch,
-    observation_indices,
+from hjbcheck.algorithms.base import StateFeedbackBase
+from hjbcheck.algorithms.config import (
+    as_widths,
+    check_at_least_one,
+    check_choices,
+    check_positive,
+    check_widths,
 )
+from hjbcheck.algorithms.exploration import ExplorationConfig
+from hjbcheck.algorithms.hjb import value_and_grad
+from hjbcheck.algorithms.networks import DynamicsModel, RewardModel, TrueModel, ValueNetwork
+from hjbcheck.algorithms.protocol import Requirements, complete_batch
 from hjbcheck.support.errors import UserError
 from hjbcheck.tasks.protocol import Task
 
@@ -160,13 +162,30 @@ def least_squares_weights(Phi: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, f
     return w, float(np.linalg.norm(Phi @ w - y) / scale)
 
 
+def lq_policy_iteration(B, R, K0, n: int, iterations: int,
+                        evaluation: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
+                        ) -> list[LQIteration]:
+    """`iterations` linear-quadratic policy iterations from the gain K0: each evaluates the
+    gain by least squares, evaluation(K) -> (Phi, y) with Phi w = y for the quadratic weights w
+    of its value (DPI: the differential equation; IPI: the integral one), then improves it
+    (`improve_lq`, B and R only). n is the state dimension."""
+    K = np.asarray(K0, dtype=float)
+    out = []
+    for _ in range(iterations):
+        w, residual = least_squares_weights(*evaluation(K))
+        P = weights_to_P(w, n)
+        out.append(LQIteration(K=K, P=P, residual=residual))
+        K = improve_lq(B, R, P)
+    return out
+
+
 # --------------------------------------------------------------------------------------------
 # Neural form
 # --------------------------------------------------------------------------------------------
 
 
 @dataclass
-class PolicyIterationConfig:
+class PolicyIterationConfig(ExplorationConfig):
     """Settings shared by the neural DPI and IPI (`PolicyIteration`)."""
 
     model: Literal["learned", "exact"] = "learned"
@@ -213,49 +232,26 @@ class PolicyIterationConfig:
     replay_size: int = 10_000
     """Capacity of the trainer's buffer in transitions (see the method's own docstring)."""
 
-    exploration_steps: int = 1000
-    """Environment steps during which the exploration noise stays at exploration_std (the
-    schedule every algorithm shares, hjbcheck.algorithms.exploration)."""
-
-    exploration_std: float = 0.3
-    """Std of the Gaussian exploration noise during the first exploration_steps, as a fraction
-    of u_max (in action units for unbounded inputs)."""
-
-    exploration_std_final: float = 0.05
-    """The level the noise std decays to, same units."""
-
-    exploration_decay_steps: float = 2000.0
-    """Time constant (environment steps) of the exponential decay after exploration_steps."""
-
     observation: Literal["full", "local"] = "full"
     """What each actor sees: "full", the whole state; "local", the task's local observation."""
 
     def __post_init__(self):
-        self.critic_hidden = tuple(int(h) for h in self.critic_hidden)
-        self.actor_hidden = tuple(int(h) for h in self.actor_hidden)
-        self.model_hidden = tuple(int(h) for h in self.model_hidden)
-        choices = {"model": ("learned", "exact"), "activation": ("tanh", "relu"),
-                   "actor_activation": ("relu", "tanh"),
-                   "model_activation": ("relu", "tanh", "silu"), "observation": ("full", "local")}
-        for name, allowed in choices.items():
-            if getattr(self, name) not in allowed:
-                raise UserError(f"algo.{name} must be one of {', '.join(allowed)}, "
-                                f"got {getattr(self, name)!r}")
-        for name in ("lr_critic", "lr_actor", "lr_model"):
-            if not getattr(self, name) > 0:
-                raise UserError(f"algo.{name} must be > 0, got {getattr(self, name)}")
-        for name in ("evaluation_steps", "improvement_steps", "batch_size", "replay_size"):
-            if getattr(self, name) < 1:
-                raise UserError(f"algo.{name} must be >= 1, got {getattr(self, name)}")
-        check_exploration(self)
-        for name in ("critic_hidden", "actor_hidden", "model_hidden"):
-            if not getattr(self, name) or min(getattr(self, name)) < 1:
-                raise UserError(f"algo.{name} needs at least one positive width")
+        as_widths(self, ("critic_hidden", "actor_hidden", "model_hidden"))
+        super().__post_init__()
+        check_choices(self, {"model": ("learned", "exact"), "activation": ("tanh", "relu"),
+                             "actor_activation": ("relu", "tanh"),
+                             "model_activation": ("relu", "tanh", "silu"),
+                             "observation": ("full", "local")})
+        check_positive(self, ("lr_critic", "lr_actor", "lr_model"))
+        check_at_least_one(self, ("evaluation_steps", "improvement_steps", "batch_size",
+                                  "replay_size"))
+        check_widths(self, ("critic_hidden", "actor_hidden", "model_hidden"))
 
 
-class PolicyIteration:
-    """The neural policy iteration's networks, acting and improvement; DPI and IPI subclass it
-    with their evaluation (`evaluation_loss`) and their `update` schedule.
+class PolicyIteration(StateFeedbackBase):
+    """The neural policy iteration's networks and improvement (acting, values:
+    hjbcheck.algorithms.base.StateFeedbackBase); DPI and IPI subclass it with their
+    evaluation (`evaluation_loss`) and their `update` schedule.
 
     Parameters
     ----------
@@ -270,37 +266,17 @@ class PolicyIteration:
     on_policy = False
 
     def __init__(self, task: Task, config: PolicyIterationConfig, seed: int = 0, device="cpu"):
-        self.task, self.config = task, config
-        self.requirements = Requirements(analytic_dynamics=config.model == "exact",
-                                         local_observations=config.observation == "local",
-                                         on_policy=self.on_policy, terminations=True)
-        check_requirements(self.name, self.requirements, task)
-        self.device = torch.device(device)
-        self.rho = float(task.rho)
-        self.dtype = torch.get_default_dtype()
+        super().__init__(task, config,
+                         Requirements(analytic_dynamics=config.model == "exact",
+                                      local_observations=config.observation == "local",
+                                      on_policy=self.on_policy, terminations=True),
+                         seed, device)
         n, m = task.state_dim, task.action_dim
-        self.generator = torch.Generator(device=self.device)
-        self.generator.manual_seed(int(seed))
         g, dev = self.generator, self.device
         self.critic = ValueNetwork(n, config.critic_hidden, config.activation, g, dev)
-        self.observations = observation_indices(task, config.observation)
-        self._obs_index = [torch.tensor(o, device=dev) for o in self.observations]
-        self._act_index = [torch.tensor(a, device=dev) for a in task.agent_actions]
-        self.actors = nn.ModuleList(
-            mlp(len(o), config.actor_hidden, len(a), config.actor_activation, g, dev)
-            for o, a in zip(self.observations, task.agent_actions)
-        )
         # A near-zero initial policy: on a task whose uncontrolled system is stable (the
         # oscillator) it is the admissible pi_0 that policy iteration starts from.
-        with torch.no_grad():
-            for actor in self.actors:
-                last = cast(nn.Sequential, actor)[-1]
-                assert isinstance(last, nn.Linear)
-                last.weight.mul_(0.01)
-                last.bias.zero_()
-        self.bounded = task.u_max is not None
-        self.u_scale = torch.as_tensor(np.ones(m) if task.u_max is None else task.u_max,
-                                       dtype=self.dtype, device=dev)
+        self.actors = self._feedback_actors(config.actor_hidden, config.actor_activation)
         self.dynamics: DynamicsModel | TrueModel
         self.reward_model: RewardModel | TrueModel
         self._learned: tuple[DynamicsModel, RewardModel] | None = None
@@ -320,45 +296,9 @@ class PolicyIteration:
         self.updates = 0
         self.iterations = 0
 
-    # -- the interface ------------------------------------------------------------------------
     @property
     def models(self):
         return self.dynamics, self.reward_model
-
-    def _tensor(self, v) -> torch.Tensor:
-        return torch.as_tensor(v, dtype=self.dtype, device=self.device)
-
-    def _policy(self, x: torch.Tensor) -> torch.Tensor:
-        """The joint deterministic action pi(x) (M, m), differentiable in the actors' weights."""
-        u = x.new_zeros(x.shape[0], self.task.action_dim)
-        for actor, obs, acts in zip(self.actors, self._obs_index, self._act_index):
-            a = actor(x.index_select(1, obs))
-            if self.bounded:
-                a = self.u_scale[acts] * torch.tanh(a)
-            u = u.index_copy(1, acts, a)
-        return u
-
-    def value(self, x) -> torch.Tensor:
-        """V(x): (M,), differentiable with respect to a tensor x that requires grad."""
-        return self.critic(self._tensor(x))
-
-    def value_grad(self, x) -> torch.Tensor:
-        """grad V(x): (M, n), detached."""
-        return value_and_grad(self.critic, self._tensor(x))[1]
-
-    @torch.no_grad()
-    def policy(self, x, dt=None) -> torch.Tensor:
-        """pi(x): (M, m). dt is not an input: the policy is a state feedback."""
-        return self._policy(self._tensor(x))
-
-    @torch.no_grad()
-    def act(self, x, dt, step: int, explore: bool) -> torch.Tensor:
-        """pi(x), plus Gaussian noise of the shared schedule at `step` if exploring, clipped."""
-        u = self._policy(self._tensor(x))
-        if explore:
-            eps = torch.randn(u.shape, generator=self.generator, device=self.device, dtype=u.dtype)
-            u = u + exploration_std(self.config, int(step)) * self.u_scale * eps
-        return self.task.clip_action(u)
 
     # -- the phases ---------------------------------------------------------------------------
     def fit_models(self, batch: Mapping[str, torch.Tensor]) -> dict[str, float]:

@@ -36,8 +36,8 @@ from hjbcheck.algorithms.protocol import TERMINAL_KEY
 from hjbcheck.support.errors import UserError
 from hjbcheck.tasks.protocol import Task
 
-__all__ = ["CentralCritic", "DecentralisedActors", "action_scale", "check_fixed_dt", "library",
-           "private_rng", "transitions"]
+__all__ = ["CentralCritic", "DecentralisedActors", "check_fixed_dt", "library", "private_rng",
+           "transitions"]
 
 
 def library(name: str) -> types.SimpleNamespace:
@@ -56,13 +56,6 @@ def library(name: str) -> types.SimpleNamespace:
         ProbabilisticActor=ProbabilisticActor, ValueOperator=ValueOperator,
         ClipPPOLoss=ClipPPOLoss, DDPGLoss=DDPGLoss, TD3Loss=TD3Loss, SoftUpdate=SoftUpdate,
         ValueEstimators=ValueEstimators, GAE=GAE)
-
-
-def action_scale(task: Task, device) -> torch.Tensor:
-    """u_max per action (ones for an unbounded task): u = scale * a."""
-    m = task.action_dim
-    scale = task.u_max if task.u_max is not None else [1.0] * m
-    return torch.as_tensor(scale, dtype=torch.get_default_dtype(), device=device)
 
 
 class DecentralisedActors(nn.Module):

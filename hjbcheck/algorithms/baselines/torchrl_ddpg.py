@@ -30,26 +30,21 @@ import abc
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any
 
 import torch
 
+from hjbcheck.algorithms.base import AlgorithmBase, seeded_generator
+from hjbcheck.algorithms.baselines.maddpg import DDPGConfig
 from hjbcheck.algorithms.baselines.torchrl_common import (
     CentralCritic,
     DecentralisedActors,
-    action_scale,
     check_fixed_dt,
     library,
     private_rng,
     transitions,
 )
-from hjbcheck.algorithms.exploration import check_exploration, exploration_std
-from hjbcheck.algorithms.protocol import (
-    TERMINAL_KEY,
-    Requirements,
-    check_requirements,
-    observation_indices,
-)
+from hjbcheck.algorithms.protocol import TERMINAL_KEY, Requirements
 from hjbcheck.support.errors import UserError
 from hjbcheck.tasks.protocol import Task
 
@@ -57,73 +52,8 @@ __all__ = ["MATD3", "MATD3Config", "TorchRLMADDPG", "TorchRLMADDPGConfig"]
 
 
 @dataclass
-class TorchRLMADDPGConfig:
-    """Settings of the library MADDPG (the hand-written MADDPG's defaults)."""
-
-    train_dt: float = 0.05
-    """The fixed decision interval it is trained at (the DT-MARL comparison's dt_fixed)."""
-
-    critic_hidden: tuple[int, ...] = (128, 128)
-    """Hidden widths of the centralised critic Q(x, a)."""
-
-    actor_hidden: tuple[int, ...] = (128, 128, 64)
-    """Hidden widths of each actor."""
-
-    activation: Literal["relu", "tanh"] = "relu"
-    """Hidden activation of actors and critics."""
-
-    lr_actor: float = 1e-4
-    """Adam learning rate of the actors."""
-
-    lr_critic: float = 1e-3
-    """Adam learning rate of the critic(s)."""
-
-    tau: float = 0.01
-    """Soft update rate of the target networks (the hand-written MADDPG's; see its config)."""
-
-    batch_size: int = 256
-    """Minibatch size of each update."""
-
-    replay_size: int = 10_000
-    """Replay buffer capacity in transitions."""
-
-    exploration_steps: int = 1000
-    """Environment steps during which the exploration noise stays at exploration_std (the
-    schedule every algorithm shares, hjbcheck.algorithms.exploration)."""
-
-    exploration_std: float = 0.3
-    """Std of the Gaussian exploration noise during the first exploration_steps, as a fraction
-    of u_max (in action units for unbounded inputs)."""
-
-    exploration_std_final: float = 0.05
-    """The level the noise std decays to, same units."""
-
-    exploration_decay_steps: float = 2000.0
-    """Time constant (environment steps) of the exponential decay after exploration_steps."""
-
-    observation: Literal["full", "local"] = "full"
-    """What each actor sees (never dt): "full", the whole state; "local", the task's
-    `local_observations`."""
-
-    def __post_init__(self):
-        self.critic_hidden = tuple(int(h) for h in self.critic_hidden)
-        self.actor_hidden = tuple(int(h) for h in self.actor_hidden)
-        if not (math.isfinite(self.train_dt) and self.train_dt > 0):
-            raise UserError(f"algo.train_dt must be positive, got {self.train_dt}")
-        for name in ("batch_size", "replay_size"):
-            if getattr(self, name) < 1:
-                raise UserError(f"algo.{name} must be >= 1, got {getattr(self, name)}")
-        check_exploration(self)
-        if not 0 < self.tau <= 1:
-            raise UserError(f"algo.tau must be in (0, 1], got {self.tau}")
-        if not min(self.lr_actor, self.lr_critic) > 0:
-            raise UserError("algo.lr_actor and algo.lr_critic must be positive")
-        if self.observation not in ("full", "local"):
-            raise UserError(f"algo.observation must be full or local, got {self.observation!r}")
-        if self.activation not in ("relu", "tanh"):
-            raise UserError(f"algo.activation must be relu or tanh, got {self.activation!r}")
-        if any(w < 1 for w in (*self.critic_hidden, *self.actor_hidden)):
-            raise UserError("hidden widths must be >= 1")
+class TorchRLMADDPGConfig(DDPGConfig):
+    """Settings of the library MADDPG: the hand-written MADDPG's, with one critic."""
 
 
 @dataclass
@@ -148,15 +78,17 @@ class MATD3Config(TorchRLMADDPGConfig):
             raise UserError(f"algo.policy_delay must be >= 1, got {self.policy_delay}")
 
 
-class _CentralisedDeterministic(abc.ABC):
-    """The two methods' shared part; implements hjbcheck.algorithms.protocol.Algorithm.
+class _CentralisedDeterministic(AlgorithmBase, abc.ABC):
+    """The two methods' shared part; implements hjbcheck.algorithms.protocol.Algorithm (acting
+    and grad V: hjbcheck.algorithms.base.AlgorithmBase).
 
     Parameters
     ----------
     task : Task
     config : TorchRLMADDPGConfig or MATD3Config
     seed : int
-        Seeds the network initialisation, the exploration noise and the update's draws.
+        Seeds the network initialisation, and seed + 1 the exploration noise and the update's
+        draws.
     device : str or torch.device
     """
 
@@ -166,16 +98,13 @@ class _CentralisedDeterministic(abc.ABC):
 
     def __init__(self, task: Task, config: Any, seed: int = 0, device="cpu"):
         self.lib = lib = library(self.name)
-        self.task, self.config = task, config
-        self.requirements = Requirements(local_observations=config.observation == "local",
-                                         training_dt=config.train_dt, terminations=True)
-        check_requirements(self.name, self.requirements, task)
-        self.device = torch.device(device)
+        super().__init__(task, config,
+                         Requirements(local_observations=config.observation == "local",
+                                      training_dt=config.train_dt, terminations=True), device)
         self.gamma = math.exp(-task.rho * config.train_dt)
-        self.scale = action_scale(task, self.device)
-        init = torch.Generator(device=self.device).manual_seed(int(seed))
-        actors = DecentralisedActors(task, observation_indices(task, config.observation),
-                                     config.actor_hidden, config.activation, init, self.device)
+        init = seeded_generator(seed, self.device)
+        actors = DecentralisedActors(task, self.observations, config.actor_hidden,
+                                     config.activation, init, self.device)
         critic = CentralCritic(task.state_dim + task.action_dim, config.critic_hidden,
                                config.activation, init, self.device)
         actor = lib.TensorDictModule(actors, in_keys=["observation"], out_keys=["action"])
@@ -192,7 +121,8 @@ class _CentralisedDeterministic(abc.ABC):
         self.critic_opt = torch.optim.Adam(
             [p for k, p in params.items() if not k.startswith("actor_network_params.")],
             lr=config.lr_critic)
-        self.generator = torch.Generator(device=self.device).manual_seed(int(seed) + 1)
+        # The exploration noise's and the update's draws, apart from the weights'.
+        self.generator = seeded_generator(seed + 1, self.device)
         self.updates = 0
 
     @abc.abstractmethod
@@ -208,9 +138,6 @@ class _CentralisedDeterministic(abc.ABC):
         """This update's losses (names as the trainer's curves show them)."""
 
     # -- policies -------------------------------------------------------------------------
-    def _tensor(self, v) -> torch.Tensor:
-        return torch.as_tensor(v, dtype=torch.get_default_dtype(), device=self.device)
-
     def _normalised_policy(self, x: torch.Tensor) -> torch.Tensor:
         with self.loss.actor_network_params.to_module(self.loss.actor_network):
             return self.loss.actor_network.module(x)
@@ -218,18 +145,7 @@ class _CentralisedDeterministic(abc.ABC):
     @torch.no_grad()
     def policy(self, x, dt=None) -> torch.Tensor:
         """Deterministic joint action pi(x): (M, m). dt is not an input of a DT policy."""
-        return self.scale * self._normalised_policy(self._tensor(x))
-
-    @torch.no_grad()
-    def act(self, x, dt, step: int, explore: bool) -> torch.Tensor:
-        """pi(x), with Gaussian noise of the shared schedule at env step `step` if exploring,
-        clipped to u_max. dt is not an input of a DT policy."""
-        u = self.policy(x)
-        if explore:
-            eps = torch.randn(u.shape, generator=self.generator, device=self.device,
-                              dtype=u.dtype)
-            u = u + exploration_std(self.config, step) * self.scale * eps
-        return self.task.clip_action(u)
+        return self.u_scale * self._normalised_policy(self._tensor(x))
 
     # -- values ---------------------------------------------------------------------------
     def value(self, x) -> torch.Tensor:
@@ -244,20 +160,13 @@ class _CentralisedDeterministic(abc.ABC):
                 values.append(network.module(x, a)[:, 0])
         return torch.stack(values).mean(dim=0)
 
-    def value_grad(self, x) -> torch.Tensor:
-        """d/dx Q(x, pi(x)) by autograd (total derivative through the actors): (M, n)."""
-        with torch.enable_grad():
-            x = self._tensor(x).detach().requires_grad_(True)
-            (g,) = torch.autograd.grad(self.value(x).sum(), x)
-        return g.detach()
-
     # -- learning -------------------------------------------------------------------------
     def update(self, batch: Mapping[str, Any], step: int) -> dict[str, float]:
         """One step of the library's losses on a replay batch at the fixed dt; nothing of it
         depends on the environment step (the shared interface's `step`)."""
         check_fixed_dt(self.name, self._tensor(batch["dt"]), self.config.train_dt,
                        batch.get(TERMINAL_KEY))
-        td = transitions(self.lib, batch, self.scale, self.device)
+        td = transitions(self.lib, batch, self.u_scale, self.device)
         with private_rng(self.generator):
             losses = self._losses(td)
         self.actor_opt.zero_grad(set_to_none=True)

@@ -34,115 +34,34 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, Literal, cast
+from typing import Any
 
 import numpy as np
 import torch
 from torch import nn
 
+from hjbcheck.algorithms.base import AlgorithmBase, seeded_generator
+from hjbcheck.algorithms.baselines.hjbppo import PPOConfig
 from hjbcheck.algorithms.baselines.rollouts import rollout_successors
 from hjbcheck.algorithms.baselines.torchrl_common import (
     CentralCritic,
     DecentralisedActors,
-    action_scale,
     check_fixed_dt,
     library,
     transitions,
 )
-from hjbcheck.algorithms.exploration import check_exploration, exploration_std
-from hjbcheck.algorithms.protocol import (
-    TERMINAL_KEY,
-    Requirements,
-    check_requirements,
-    observation_indices,
-)
-from hjbcheck.support.errors import UserError
+from hjbcheck.algorithms.config import FixedStepConfig
+from hjbcheck.algorithms.exploration import exploration_std
+from hjbcheck.algorithms.networks import near_zero_output
+from hjbcheck.algorithms.protocol import TERMINAL_KEY, Requirements
 from hjbcheck.tasks.protocol import Task
 
 __all__ = ["MAPPO", "MAPPOConfig", "chain_order"]
 
 
 @dataclass
-class MAPPOConfig:
-    """Settings of MAPPO (PPO's usual values, hjbcheck's HJBPPO's where they are shared)."""
-
-    train_dt: float = 0.05
-    """The fixed decision interval it is trained at (the DT-MARL comparison's dt_fixed)."""
-
-    critic_hidden: tuple[int, ...] = (128, 128)
-    """Hidden widths of the centralised value network V(x)."""
-
-    activation: Literal["tanh", "relu"] = "tanh"
-    """Activation of the value network."""
-
-    actor_hidden: tuple[int, ...] = (128, 128, 64)
-    """Hidden widths of each agent's policy mean."""
-
-    actor_activation: Literal["relu", "tanh"] = "relu"
-    """Activation of the policy networks."""
-
-    lr_critic: float = 1e-3
-    """Adam learning rate of the value network."""
-
-    lr_actor: float = 3e-4
-    """Adam learning rate of the policies (PPO's usual 3e-4)."""
-
-    clip: float = 0.2
-    """PPO's clip range eps."""
-
-    gae_lambda: float = 0.95
-    """GAE's lambda per decision step (0: one-step TD advantages)."""
-
-    epochs: int = 10
-    """Passes over each rollout."""
-
-    batch_size: int = 100
-    """Minibatch size of each gradient step within an epoch."""
-
-    replay_size: int = 400
-    """Transitions per rollout, the data of one update (a multiple of train.n_envs)."""
-
-    exploration_steps: int = 1000
-    """Environment steps during which the policies' std stays at exploration_std (the
-    schedule every algorithm shares, hjbcheck.algorithms.exploration)."""
-
-    exploration_std: float = 0.3
-    """The policies' std during the first exploration_steps, as a fraction of u_max (in action
-    units for unbounded inputs)."""
-
-    exploration_std_final: float = 0.05
-    """The level the std decays to, same units."""
-
-    exploration_decay_steps: float = 2000.0
-    """Time constant (environment steps) of the std's exponential decay."""
-
-    observation: Literal["full", "local"] = "full"
-    """What each actor sees (never dt): "full", the whole state; "local", the task's local
-    observation."""
-
-    def __post_init__(self):
-        self.critic_hidden = tuple(int(h) for h in self.critic_hidden)
-        self.actor_hidden = tuple(int(h) for h in self.actor_hidden)
-        if not (math.isfinite(self.train_dt) and self.train_dt > 0):
-            raise UserError(f"algo.train_dt must be positive, got {self.train_dt}")
-        choices = {"activation": ("tanh", "relu"), "actor_activation": ("relu", "tanh"),
-                   "observation": ("full", "local")}
-        for name, allowed in choices.items():
-            if getattr(self, name) not in allowed:
-                raise UserError(f"algo.{name} must be one of {', '.join(allowed)}, "
-                                f"got {getattr(self, name)!r}")
-        for name in ("lr_critic", "lr_actor", "clip"):
-            if not getattr(self, name) > 0:
-                raise UserError(f"algo.{name} must be > 0, got {getattr(self, name)}")
-        if not 0 <= self.gae_lambda <= 1:
-            raise UserError(f"algo.gae_lambda must be in [0, 1], got {self.gae_lambda}")
-        for name in ("epochs", "batch_size", "replay_size"):
-            if getattr(self, name) < 1:
-                raise UserError(f"algo.{name} must be >= 1, got {getattr(self, name)}")
-        check_exploration(self)
-        for name in ("critic_hidden", "actor_hidden"):
-            if not getattr(self, name) or min(getattr(self, name)) < 1:
-                raise UserError(f"algo.{name} needs at least one positive width")
+class MAPPOConfig(PPOConfig, FixedStepConfig):
+    """Settings of MAPPO: PPO-Clip's (hjbcheck's HJBPPO's) at a fixed step."""
 
 
 def chain_order(successors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -188,15 +107,17 @@ class _GaussianHead(nn.Module):
         return loc, torch.full_like(loc, self.std)
 
 
-class MAPPO:
-    """MAPPO on torchrl's losses; implements hjbcheck.algorithms.protocol.Algorithm (module docstring).
+class MAPPO(AlgorithmBase):
+    """MAPPO on torchrl's losses; implements hjbcheck.algorithms.protocol.Algorithm (module
+    docstring; acting and grad V: hjbcheck.algorithms.base.AlgorithmBase).
 
     Parameters
     ----------
     task : Task
     config : MAPPOConfig
     seed : int
-        Seeds the network initialisation, the exploration and the minibatch order.
+        Seeds the network initialisation, and seed + 1 the exploration and the minibatch
+        order.
     device : str or torch.device
     """
 
@@ -206,24 +127,16 @@ class MAPPO:
 
     def __init__(self, task: Task, config: MAPPOConfig, seed: int = 0, device="cpu"):
         self.lib = lib = library(self.name)
-        self.task, self.config = task, config
-        self.requirements = Requirements(local_observations=config.observation == "local",
-                                         training_dt=config.train_dt, on_policy=True,
-                                         terminations=True)
-        check_requirements(self.name, self.requirements, task)
-        self.device = torch.device(device)
+        super().__init__(task, config,
+                         Requirements(local_observations=config.observation == "local",
+                                      training_dt=config.train_dt, on_policy=True,
+                                      terminations=True), device)
         self.gamma = math.exp(-task.rho * config.train_dt)
-        self.scale = action_scale(task, self.device)
-        init = torch.Generator(device=self.device).manual_seed(int(seed))
-        self.actors = DecentralisedActors(task, observation_indices(task, config.observation),
-                                          config.actor_hidden, config.actor_activation, init,
-                                          self.device)
-        with torch.no_grad():  # a near-zero initial mean, as VIP's and HJBPPO's actors
-            for actor in self.actors.actors:
-                last = cast(nn.Sequential, actor)[-1]
-                assert isinstance(last, nn.Linear)
-                last.weight.mul_(0.01)
-                last.bias.zero_()
+        init = seeded_generator(seed, self.device)
+        self.actors = DecentralisedActors(task, self.observations, config.actor_hidden,
+                                          config.actor_activation, init, self.device)
+        for actor in self.actors.actors:  # a near-zero initial mean, as VIP's and HJBPPO's
+            near_zero_output(actor)
         self.critic = CentralCritic(task.state_dim, config.critic_hidden, config.activation,
                                     init, self.device)
         self.rollout_std = exploration_std(config, 0)
@@ -243,46 +156,30 @@ class MAPPO:
                            average_gae=False)
         self.actor_opt = torch.optim.Adam(self.actors.parameters(), lr=config.lr_actor)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=config.lr_critic)
-        self.generator = torch.Generator(device=self.device).manual_seed(int(seed) + 1)
+        # The exploration noise's and the minibatch order's draws, apart from the weights'.
+        self.generator = seeded_generator(seed + 1, self.device)
         self.updates = 0
 
     # -- policies -------------------------------------------------------------------------
-    def _tensor(self, v) -> torch.Tensor:
-        return torch.as_tensor(v, dtype=torch.get_default_dtype(), device=self.device)
-
     @torch.no_grad()
     def policy(self, x, dt=None) -> torch.Tensor:
         """The policies' means: (M, m). dt is not an input of a DT policy."""
-        return self.scale * self.actors(self._tensor(x))
+        return self.u_scale * self.actors(self._tensor(x))
 
-    @torch.no_grad()
-    def act(self, x, dt, step: int, explore: bool) -> torch.Tensor:
-        """Exploring: a draw of the policies with the rollout's std (the shared schedule held
-        over the rollout); otherwise the mean; clipped to u_max."""
-        u = self.policy(x)
-        if explore:
-            eps = torch.randn(u.shape, generator=self.generator, device=self.device,
-                              dtype=u.dtype)
-            u = u + self.rollout_std * self.scale * eps
-        return self.task.clip_action(u)
+    def _exploration_std(self, step: int) -> float:
+        """The rollout's std: the shared schedule held over the rollout (module docstring)."""
+        return self.rollout_std
 
     # -- values ---------------------------------------------------------------------------
     def value(self, x) -> torch.Tensor:
         """V(x): (M,), differentiable with respect to a tensor x that requires grad."""
         return self.critic(self._tensor(x))[:, 0]
 
-    def value_grad(self, x) -> torch.Tensor:
-        """grad V(x) by autograd: (M, n), detached."""
-        with torch.enable_grad():
-            x = self._tensor(x).detach().requires_grad_(True)
-            (g,) = torch.autograd.grad(self.value(x).sum(), x)
-        return g.detach()
-
     # -- learning -------------------------------------------------------------------------
     def rollout(self, batch: Mapping[str, Any]) -> Any:
         """The rollout as a torchrl TensorDict in chain order, with GAE's advantage (normalised
         over the rollout), value_target and the behaviour policy's log densities per agent."""
-        td = transitions(self.lib, batch, self.scale, self.device)
+        td = transitions(self.lib, batch, self.u_scale, self.device)
         order, ends = chain_order(rollout_successors(td["observation"],
                                                      td["next", "observation"]))
         td = td[torch.as_tensor(order, device=self.device)]
