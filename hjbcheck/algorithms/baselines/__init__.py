@@ -1,11 +1,10 @@
-"""Comparison methods; each implements the algorithm protocol (hjbcheck.algorithms.protocol.Algorithm).
+"""The comparison methods; each implements the algorithm protocol
+(hjbcheck.algorithms.protocol.Algorithm) and is registered by name in
+hjbcheck.algorithms.registry.ALGORITHMS, where the list of them lives.
 
-- `MADDPG`: multi-agent DDPG trained at a fixed dt, the paper's discrete-time (DT-MARL) baseline.
-- `DPI`, `IPI`: differential and integral policy iteration in continuous time (Lee & Sutton,
-  2021), model-based and partially model-free; shared parts in `policy_iteration`.
-- `HJBPPO`: a PINN (HJB-residual) critic with PPO-clip actors (Mukherjee & Liu, 2023).
-- `CTMBRL`: continuous-time model-based actor-critic on a neural-ODE ensemble (Yildiz et al.,
-  2021), with a deterministic ensemble in place of the Bayesian one.
+Each module's docstring says what it implements, from which paper, and links its page under
+docs/algorithms/. What several share: `policy_iteration` (DPI and IPI), `rollouts` (the time
+structure of an on-policy rollout), `torchrl_common` (the methods on torchrl's losses).
 """
 
 from hjbcheck.algorithms.baselines.ctmbrl import CTMBRL, CTMBRLConfig

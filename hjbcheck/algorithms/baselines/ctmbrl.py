@@ -1,6 +1,9 @@
 """CT-MBRL (ODE): continuous-time model-based actor-critic with a neural-ODE model (the paper's
 reference "oderl").
 
+Documentation: docs/algorithms/ctmbrl.md (the paper's settings and ours, and the measurements
+behind each default).
+
 C. Yildiz, M. Heinonen and H. Lahdesmaki, "Continuous-time model-based reinforcement
 learning", ICML 2021, arXiv:2102.04764: learn the vector field x' = f(x, u) with an ensemble
 of neural ODEs, then train a policy and a value function on trajectories imagined by solving

@@ -1,5 +1,8 @@
 """DPI, differential policy iteration (Lee & Sutton, 2021; the paper's "baseline1"): model-based.
 
+Documentation: docs/algorithms/dpi.md (the paper's settings and ours, and the measurements
+behind each default).
+
 Rewards, not costs: V_pi(x) = integral_0^inf e^{-rho s} r(x(s), pi(x(s))) ds along
 x' = f(x, pi(x)). For a policy pi whose value is C^1, differentiating V_pi(x(t)) along the
 closed loop gives the policy's differential Bellman equation

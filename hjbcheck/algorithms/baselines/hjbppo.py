@@ -1,5 +1,8 @@
 """HJBPPO: a PINN (HJB-residual) critic with a PPO-clip actor (the paper's reference "hjb1").
 
+Documentation: docs/algorithms/hjbppo.md (the paper's settings and ours, and the measurements
+behind each default).
+
 A. Mukherjee and J. Liu, "Bridging physics-informed neural networks with reinforcement
 learning: Hamilton-Jacobi-Bellman proximal policy optimization (HJBPPO)", ICML 2023 workshop
 "New Frontiers in Learning, Control, and Dynamical Systems", arXiv:2302.00237. Its abstract

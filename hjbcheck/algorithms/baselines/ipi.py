@@ -1,6 +1,9 @@
 """IPI, integral policy iteration (Lee & Sutton, 2021; the paper's "baseline1"): partially
 model-free.
 
+Documentation: docs/algorithms/ipi.md (the paper's settings and ours, and the measurements
+behind each default).
+
 Along a trajectory of the closed loop x' = f(x, pi(x)), splitting V_pi's integral at t + T
 gives the policy's integral Bellman equation
 

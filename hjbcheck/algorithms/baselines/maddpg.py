@@ -1,5 +1,8 @@
 """MADDPG at a fixed step: the paper's discrete-time MARL (DT-MARL) comparison.
 
+Documentation: docs/algorithms/maddpg.md (the paper's settings and ours, and the measurements
+behind each default).
+
 Lowe et al. (2017), multi-agent DDPG: decentralised deterministic actors a_i = pi_i(o_i) and a
 centralised critic Q(x, u) on the global state and the joint action. The task is cooperative
 (one shared reward), so by default all agents share one critic; `shared_critic = False` gives

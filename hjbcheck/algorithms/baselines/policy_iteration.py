@@ -1,5 +1,7 @@
 """What DPI and IPI share: continuous-time policy iteration (Lee & Sutton, 2021).
 
+Documentation: docs/algorithms/dpi.md and docs/algorithms/ipi.md.
+
 J. Lee and R. S. Sutton, "Policy iterations for reinforcement learning problems in continuous
 time and space: fundamental theory and methods", Automatica 126 (2021), arXiv:1705.03520: the
 paper's reference "baseline1". Both methods alternate, from an admissible (here: stabilising)

@@ -1,5 +1,8 @@
 """MADDPG and MATD3 on torchrl's losses: the paper's discrete-time off-policy comparisons.
 
+Documentation: docs/algorithms/matd3.md (matd3 and maddpg-torchrl: the paper's settings and
+ours, and the measurements behind each default).
+
 Both have decentralised deterministic actors a_i = pi_i(o_i) (hjbcheck.algorithms.baselines.torchrl_common)
 and a centralised critic Q(x, a) on the global state and the joint action (normalised by
 u_max), trained at one fixed decision interval dt_fixed (`train_dt`) with the per-step discount

@@ -1,5 +1,8 @@
 """MAPPO on torchrl's ClipPPOLoss and GAE: the paper's discrete-time on-policy comparison.
 
+Documentation: docs/algorithms/mappo.md (the paper's settings and ours, and the measurements
+behind each default).
+
 Yu et al. (2022), multi-agent PPO with a centralised value function: decentralised Gaussian
 policies pi_i(a_i | o_i) = N(mu_i(o_i), sigma^2) (hjbcheck.algorithms.baselines.torchrl_common; actions
 normalised by u_max) and one critic V(x) on the global state. It is trained at one fixed
