@@ -257,7 +257,8 @@ def test_contraction_against_hand_computation(exact, task):
         assert c["first_order"]["max"][i] == pytest.approx(first, rel=1e-9)
         bound = np.exp(-rho * dt) * (1 + np.linalg.svd(A)[1][0] * dt)
         assert c["paper_bound"][i] == pytest.approx(bound, rel=1e-9)
-    # DESIGN.md's numbers for the first-order map at rho 0.95: 0.99, 0.88, 0.58
+    # docs/algorithms/vip.md's numbers ("VGI contraction on the oscillator")
+    # for the first-order map at rho 0.95: 0.99, 0.88, 0.58
     assert np.round(c["first_order"]["max"], 2).tolist() == [0.99, 0.88, 0.58]
     # the paper's bound exceeds 1 at small dt here (L_f = ||A|| > rho): it proves nothing
     # there, while the log-norm condition holds (mu_2(A) = 0 < rho) and the exact map contracts
@@ -269,7 +270,7 @@ def test_contraction_against_hand_computation(exact, task):
 
 
 def test_first_order_map_stops_contracting_at_small_rho():
-    # DESIGN.md: at rho 0.05 the first-order modulus exceeds 1 from dt 0.1
+    # docs/algorithms/vip.md: at rho 0.05 the first-order modulus exceeds 1 from dt 0.1
     A = make("oscillator").A
     dts = np.array([0.05, 0.1, 0.2])
     jac = np.eye(4)[None] + dts[:, None, None] * A[None]

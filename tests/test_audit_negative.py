@@ -11,9 +11,9 @@ that the only difference between the runs is the planted defect:
 The fast tests start from the exact critic (a quadratic form at the CARE solution) and train it
 briefly: the correct loss keeps it where it is, each defect drives it off, and the audit's verdict
 says so. They use eq. critic_loss as the paper writes it with lambda_g = 300, the weight at which
-VGI matters on this task (DESIGN.md); with the default relative scaling the correct loss itself
-moves the exact critic (see test_relative_scaling_moves_the_exact_critic). The slow tests train
-VIP's network from scratch.
+VGI matters on this task (docs/algorithms/vip.md, "Loss scales"); with the default relative
+scaling the correct loss itself moves the exact critic (see
+test_relative_scaling_moves_the_exact_critic). The slow tests train VIP's network from scratch.
 """
 
 from __future__ import annotations

@@ -59,7 +59,7 @@ def test_rk4_on_a_linear_task_is_close_to_its_exact_step():
 
 STUDIES = Path(__file__).resolve().parents[1] / "studies"
 
-# The paper's values, written out here from paper/vip_paper.tex (not read from PRESETS), so
+# The paper's values, written out here from the paper's text (not read from PRESETS), so
 # that a preset that drifts from the paper fails.
 PAPER_ALGO = {
     "loss_scale": "paper", "lambda_anchor": 1.0, "lambda_g": 1.0,

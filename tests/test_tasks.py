@@ -187,7 +187,8 @@ def test_oscillator_defaults_are_the_papers_task():
     np.testing.assert_array_equal(p.u_max, [10.0, 10.0])
     assert p.rho == 0.95 and p.episode_steps == 50
     assert p.state_dim == 4 and p.agent_actions == ((0,), (1,))
-    # Project choice (DESIGN.md, not stated for this task in the paper): dt uniform in [0.01, 0.1].
+    # Project choice (docs/tasks.md, not stated for this task in the paper):
+    # dt uniform in [0.01, 0.1].
     assert p.dt_range == (0.01, 0.1)
     # State layout (x1, v1, x2, v2): x_i' = v_i, v_i' = -k x_i - b v_i + u_i.
     A = np.array([[0, 1, 0, 0], [-1, -0.5, 0, 0], [0, 0, 0, 1], [0, 0, -1, -0.5]], dtype=float)

@@ -259,7 +259,7 @@ def test_failure_messages_carry_the_measured_number():
 
 
 def test_lqr_ground_truth_is_refused_where_the_bound_is_active():
-    task = make("oscillator")  # u_max = 10: a third of the box violates it (DESIGN.md)
+    task = make("oscillator")  # u_max = 10: a third of the box violates it (docs/tasks.md)
     x = task.sample_box(np.random.default_rng(0), 32)
     with pytest.raises(UserError, match="input bound u_max = .* is active"):
         assert_gradient_close(exact_critic(task), task, x)
@@ -369,12 +369,13 @@ def test_exact_oscillator_map_contracts_at_every_dt(task, data):
 def test_first_order_map_fails_to_contract_at_small_rho():
     task = make("oscillator", rho=0.05)
     x = task.sample_box(np.random.default_rng(0), 16)
-    # DESIGN.md: at rho 0.05 the first-order modulus exceeds 1 from dt 0.1.
+    # docs/algorithms/vip.md: at rho 0.05 the first-order modulus exceeds 1 from dt 0.1.
     with pytest.raises(AssertionError, match=r"not a contraction: .* = 1\.\d+ >= 1 \(true model, euler map"):
         assert_vgi_contraction(task, 0.5, x, one_step="euler")
     paper = make("oscillator", rho=0.95)
     modulus = contraction_modulus(paper, 0.01, x, one_step="euler")
-    assert 0.98 < modulus.max() < 1.0  # 0.99 at dt 0.01 (DESIGN.md)
+    assert 0.98 < modulus.max() < 1.0
+    # 0.99 at dt 0.01 (docs/algorithms/vip.md, "VGI contraction on the oscillator")
 
 
 def test_unstable_exact_map_fails_to_contract():

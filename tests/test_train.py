@@ -500,7 +500,7 @@ def test_short_vip_run_lowers_the_gradient_error_against_lqr(tmp_path):
 
 @pytest.mark.slow
 def test_default_vip_run_gets_grad_v_within_10_percent_of_lqr(tmp_path):
-    # benchmarks/RESULTS.md: 4% on average over seeds 111-120 at 5000 steps; 10% leaves room
+    # docs/algorithms/vip.md: 4% on average over seeds 111-120 at 5000 steps; 10% leaves room
     # for another machine's floating point without letting a regression pass.
     errors = _vip_grad_errors(tmp_path, 5000)
     assert errors[-1] < 0.10, errors

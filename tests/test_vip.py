@@ -272,7 +272,7 @@ def test_config_defaults_follow_the_paper_and_bad_values_are_user_errors():
     assert c.activation == "tanh" and c.use_vgi and not VIPConfig(variant="vip-novgi").use_vgi
     assert (c.residual_action, c.vgi_action, c.vgi_quadrature) == ("policy", "policy", "trapezoid")
     assert c.state_jitter == 0.3
-    # departures measured in DESIGN.md ("The paper's settings and ours")
+    # departures measured in docs/algorithms/vip.md ("The paper's settings and ours")
     assert (c.model_activation, c.lr_final_fraction, c.lr_decay_steps) == ("silu", 0.1, 1000.0)
     assert c.actor_delay_steps == 500
     for bad in ({"variant": "vipp"}, {"tau": 0.0}, {"lr_critic": -1.0}, {"lambda_g": 0.0},

@@ -1,6 +1,6 @@
 """The audit result as typed sections: one dataclass per audit.json section, with to_json/from_json.
 
-`Audit` holds one section per key of audit.json (DESIGN.md, "The audit contract"); every section
+`Audit` holds one section per key of audit.json (docs/audit-json.md); every section
 writes itself with `to_json()` and reads itself back with `from_json()`, so audit.json is written
 and read in one place (`read_audit` for files). The key paths of schema "hjbcheck.audit/1" are
 kept as they were; sections only gained keys.

@@ -18,7 +18,8 @@ Defaults and why:
   shift or on another reward scale. LQR reaches ~1e-14; trajectory optimisation ~3e-5 on the
   oscillator's box (the control at t = 0 is extrapolated from the collocation points).
 - value.rel_l2 <= 0.10, gradient.rel_l2 <= 0.10: the critic's value and gradient within 10 %.
-  A 128x128 network fitted to the exact V and grad V reaches 1 to 5 % in seconds (DESIGN.md),
+  A 128x128 network fitted to the exact V and grad V reaches 1 to 5 % in seconds
+  (benchmarks/results/vip-time-to-accuracy.md),
   so 10 % leaves room for training from data while failing a wrong gradient direction or scale.
 - policy.rel_l2 <= 0.20: the greedy joint action within 20 % of u*.
 - policy.return_gap <= 0.05: the policy's mean return under the task's random dt within 5 % of

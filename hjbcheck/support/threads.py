@@ -3,7 +3,8 @@
 One thread is the default of `hjbcheck train`, `audit` and `groundtruth`: their matrices are
 small (n + m up to a few dozen) and their networks narrow, so extra threads mostly add
 synchronisation, which on a machine shared with another CPU-bound job costs far more than it
-gains (the measurements are in DESIGN.md). `--threads N` asks for more.
+gains (the measurement is in docs/architecture.md, "Training, checkpoints and
+resume"). `--threads N` asks for more.
 """
 
 from __future__ import annotations

@@ -35,7 +35,7 @@ strictly inside healthy_z_range and healthy_angle_range) are evaluated after eve
 only at the step's end, so that the exit time (to within one frame h) and everything after it
 do not depend on the decision steps' lengths. A copy that becomes unhealthy stops at that
 frame: its Step has terminal True, x_next the unhealthy state, dt the frames run, R the reward
-up to it; after it no reward accrues and the value is 0 (DESIGN.md, "Terminal states"): the
+up to it; after it no reward accrues and the value is 0 (docs/tasks.md, "Terminal states"): the
 healthy reward rate simply stops, and there is no further terminal penalty.
 
 State (the critic's input; `get_state`, `set_state`): (qpos, qvel) of the model, the x (and

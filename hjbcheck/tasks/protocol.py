@@ -1,6 +1,6 @@
 """The task protocol: what the trainer, the algorithms and the audit may ask of any task.
 
-Two kinds of task stand behind one protocol (DESIGN.md, "Two kinds of task"):
+Two kinds of task stand behind one protocol (docs/architecture.md, "Two kinds of task"):
 
 - an **analytic task** is an `analytic.problem.Problem`: f(x, u) and r(x, u) in closed form over
   an array namespace, a batched exact/RK4 simulator (hjbcheck.tasks.Simulator) and ground truth

@@ -101,10 +101,11 @@ class RunConfig:
 # Presets
 # --------------------------------------------------------------------------------------------
 
-# The paper's settings ("Value Iteration via PINN", ICLR 2026), for VIP and its ablation.
+# The paper's settings ("Continuous-Time Value Iteration for Multi-Agent RL", ICLR 2026), for
+# VIP and its ablation.
 # Every departure of VIPConfig's defaults is set back, and every value the paper states is
 # written out even where the default already has it. What the paper does not state keeps our
-# default (DESIGN.md, "The paper's settings and ours", lists both).
+# default (docs/algorithms/vip.md, "The paper's settings and ours", lists both).
 _PAPER_VIP = {
     "train": {
         "checkpoint_every": 1000,       # Table hyperparams: model save interval 1000

@@ -74,7 +74,7 @@ __all__ = [
 ]
 
 DEFAULT_STEPS = 5000
-# `hjbcheck train`'s exit status when training diverged (DESIGN.md, "Exit statuses").
+# `hjbcheck train`'s exit status when training diverged (docs/cli.md, "Exit statuses").
 EXIT_DIVERGED = 3
 
 
