@@ -566,7 +566,7 @@ def check_dt_figure(path: Path, other: Path, out: Path) -> None:
     err = io.StringIO()
     with pytest.MonkeyPatch.context() as mp, hang_guard(), contextlib.redirect_stderr(err), \
             contextlib.redirect_stdout(io.StringIO()):
-        mp.setattr(fig.plot, "dt_sweep_figure", reached)
+        mp.setattr(fig.audit_figures, "dt_sweep_figure", reached)
         try:
             status = run_main(fig.main, ["--vip", str(path), "--maddpg", str(other), "--out",
                                          str(out)])
