@@ -1,6 +1,6 @@
 # Two entry points for a fresh machine; each creates .venv on first use.
 #   make demo   train a default VIP run on the oscillator and audit it
-#   make test   run the test suite
+#   make test   run the test suite (one worker per core)
 PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
@@ -32,11 +32,15 @@ demo: venv
 		$$(test -f $(RUN_DIR)/run.pt && echo --resume)
 	$(BIN)/hjbcheck audit $(RUN_DIR)/run.pt
 
+# One worker per core (pytest-xdist); a test file stays on one worker, so that its module-scoped
+# fixtures (tiny trainings, audits, studies) are built once, not once per worker.
+XDIST := -n auto --dist loadfile
+
 test: $(VENV)/.installed-test
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest $(XDIST)
 
 test-slow: $(VENV)/.installed-test
-	$(BIN)/python -m pytest -m slow
+	$(BIN)/python -m pytest $(XDIST) -m slow
 
 lint: venv
 	$(BIN)/ruff check .

@@ -1,5 +1,7 @@
 """Test-session settings shared by every test module."""
 
+import contextlib
+import io
 import os
 
 # Threaded BLAS makes the many small matrix operations of these tests orders of magnitude slower
@@ -7,6 +9,7 @@ import os
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
+import pytest
 import torch
 from hypothesis import settings
 
@@ -17,3 +20,60 @@ torch.set_num_threads(1)
 settings.register_profile("ci", derandomize=True)
 settings.register_profile("explore", derandomize=False)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
+
+
+@pytest.fixture(scope="session", autouse=True)
+def ground_truth_cache(tmp_path_factory):
+    """$HJBCHECK_CACHE for the whole run: one directory per test session, shared by its xdist
+    workers, never ~/.cache/hjbcheck.
+
+    A user's cache would make a result depend on what earlier runs (or other sessions of this
+    suite) left there; one per worker would compute each shared reference once per worker. The
+    cache's entries are written atomically under a lock, so workers share them safely. Tests
+    that check the cache's own behaviour (miss, hit, damage) pass a directory of their own."""
+    root = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        root = root.parent  # the session's directory above its workers' popen-gwN
+    path = root / "ground-truth-cache"
+    path.mkdir(exist_ok=True)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("HJBCHECK_CACHE", str(path))
+        yield path
+
+
+# -- a real run file and its audit.json: the fuzz tests' raw material ---------------------------
+# Session-scoped: tests/test_fuzz_runfile.py and tests/test_fuzz_figures.py damage the same bytes.
+
+
+@pytest.fixture(scope="session")
+def real_run(tmp_path_factory) -> bytes:
+    """The bytes of a real run.pt with training state (12 steps, tiny networks)."""
+    from hjbcheck import tasks
+    from hjbcheck.algorithms.registry import get_algorithm
+    from hjbcheck.support.config import RunConfig, TrainConfig
+    from hjbcheck.training.loop import train
+
+    out = tmp_path_factory.mktemp("real") / "run.pt"
+    algo = get_algorithm("vip").make_config({"batch_size": 8, "replay_size": 128,
+                                             "critic_hidden": [8], "model_hidden": [8],
+                                             "actor_hidden": [8]})
+    config = RunConfig(train=TrainConfig(probe_states=4, log_every=4, checkpoint_every=6,
+                                         n_envs=2), algo=algo)
+    train(tasks.make("oscillator"), "vip", config, seed=1, steps=12, out=out, progress=False)
+    return out.read_bytes()
+
+
+@pytest.fixture(scope="session")
+def real_audit(real_run, tmp_path_factory) -> bytes:
+    """The bytes of the audit.json of the tiny run (small audit settings, own cache)."""
+    from hjbcheck import cli
+
+    root = tmp_path_factory.mktemp("audit")
+    (root / "run.pt").write_bytes(real_run)
+    err = io.StringIO()
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(err):
+        status = cli.main(["audit", str(root / "run.pt"), "--states", "16",
+                           "--slice-resolution", "5", "--dt-grid", "0.05,0.1", "--out",
+                           str(root / "out"), "--cache-dir", str(root / "cache")])
+    assert status == 0, err.getvalue()
+    return (root / "out" / "audit.json").read_bytes()

@@ -111,7 +111,8 @@ def test_exact_return_is_near_optimal_and_degrades_with_dt(exact):
     assert gaps[0] < gaps[1] < gaps[2]
 
 
-def test_scaled_gradient_fails(task, sol, cache_dir):
+def test_scaled_gradient_fails(task, sol, cache_dir, exact):
+    # `exact` is audited into cache_dir first: the hit below does not depend on the tests' order
     res = hjbcheck.audit_critic(QuadraticCritic(1.3 * sol.P), task, lqr_policy(sol),
                                 cache_dir=cache_dir, **SMALL)
     assert not res.passed

@@ -43,10 +43,9 @@ from hjbcheck.algorithms.registry import get_algorithm
 from hjbcheck.support.config import RunConfig, TrainConfig
 from hjbcheck.training.loop import train
 
-# The fixtures of tests/test_fuzz_runfile.py: its real run.pt and audit.json, the marker file.
+# The marker file of tests/test_fuzz_runfile.py (its real run.pt and audit.json, real_run and
+# real_audit, are the session's, in conftest.py).
 marker = test_fuzz_runfile.marker
-real_run = test_fuzz_runfile.real_run
-real_audit = test_fuzz_runfile.real_audit
 
 # Cheap settings of every case: a 3 x 3 slice of LQR ground truth, a 3-step trajectory, a
 # two-dt sweep from 2 states.

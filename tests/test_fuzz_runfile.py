@@ -64,19 +64,6 @@ def hang_guard(seconds: int = HANG_GUARD_S):
 
 
 @pytest.fixture(scope="module")
-def real_run(tmp_path_factory) -> bytes:
-    """The bytes of a real run.pt with training state (12 steps, tiny networks)."""
-    out = tmp_path_factory.mktemp("real") / "run.pt"
-    algo = get_algorithm("vip").make_config({"batch_size": 8, "replay_size": 128,
-                                             "critic_hidden": [8], "model_hidden": [8],
-                                             "actor_hidden": [8]})
-    config = RunConfig(train=TrainConfig(probe_states=4, log_every=4, checkpoint_every=6,
-                                         n_envs=2), algo=algo)
-    train(tasks.make("oscillator"), "vip", config, seed=1, steps=12, out=out, progress=False)
-    return out.read_bytes()
-
-
-@pytest.fixture(scope="module")
 def marker(tmp_path_factory) -> Path:
     """The file every payload would create; payload modules live beside it."""
     root = tmp_path_factory.mktemp("payload")
@@ -525,20 +512,6 @@ def test_corrupt_cache_entries_are_recomputed(cache_entry, tmp_path):
 # --------------------------------------------------------------------------------------------
 # audit.json read back (paper_figs/fig_dt_sensitivity plots the dt sweeps of two audits)
 # --------------------------------------------------------------------------------------------
-
-
-@pytest.fixture(scope="module")
-def real_audit(real_run, tmp_path_factory) -> bytes:
-    """The bytes of the audit.json of the tiny run (small audit settings, own cache)."""
-    root = tmp_path_factory.mktemp("audit")
-    (root / "run.pt").write_bytes(real_run)
-    err = io.StringIO()
-    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(err):
-        status = cli.main(["audit", str(root / "run.pt"), "--states", "16",
-                           "--slice-resolution", "5", "--dt-grid", "0.05,0.1", "--out",
-                           str(root / "out"), "--cache-dir", str(root / "cache")])
-    assert status == 0, err.getvalue()
-    return (root / "out" / "audit.json").read_bytes()
 
 
 JSON_VALUES = st.recursive(
