@@ -118,7 +118,7 @@ def assert_written(out: Path, name: str) -> None:
 
 
 def listing(out: Path) -> dict:
-    doc = json.loads((out / "plot.json").read_text())
+    doc = json.loads((out / "figures.json").read_text())
     assert doc["schema"] == "hjbcheck.figures/1"
     return {f["name"]: f for f in doc["figures"]} | {"_skipped": doc["skipped"]}
 

@@ -6,7 +6,7 @@ their differences to the ground truth, grad V along an optimal trajectory, the d
 each run's training curves. Each study directory gets its own figures (hjbcheck.figures.study):
 metrics per variant over seeds, paired differences against a baseline, the dt sweep per variant,
 the learning curves.
-Every figure is written as PNG and PDF; DIR/plot.json lists them with their inputs and the
+Every figure is written as PNG and PDF; DIR/figures.json lists them with their inputs and the
 numbers they show, and the figures that do not apply to the inputs with the reason.
 
 Everything is read and drawn before anything is written: bad input is one line with exit
@@ -246,6 +246,6 @@ def run(args) -> int:
               + (f" and {len(d.inputs) - 3} more" if len(d.inputs) > 3 else ""))
     for s in skipped:
         print(f"skipped {s['name']}: {s['reason']}")
-    write_json(out / "plot.json", {"schema": SCHEMA, "figures": listing, "skipped": skipped})
-    print(f"wrote {len(drawn)} figures (PNG and PDF) and plot.json in {out}")
+    write_json(out / "figures.json", {"schema": SCHEMA, "figures": listing, "skipped": skipped})
+    print(f"wrote {len(drawn)} figures (PNG and PDF) and figures.json in {out}")
     return 0
