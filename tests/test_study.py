@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import pathlib
+import time
 
 import pytest
 
@@ -174,7 +175,7 @@ def test_bad_options_exit_2_without_running(tmp_path, capsys):
 
 def test_the_progress_line_counts_runs_and_shows_the_eta(capsys, monkeypatch):
     clock = iter([0.0, 60.0, 90.0])
-    monkeypatch.setattr(hstudy.time, "monotonic", lambda: next(clock))
+    monkeypatch.setattr(time, "monotonic", lambda: next(clock))
     bar = hstudy.RunProgress(total=4, skipped=1, enabled=True)
     bar.update({"variant": "vip", "seed": 1, "status": "ok", "error": None})
     bar.update({"variant": "relu", "seed": 1, "status": "failed", "error": "boom"})

@@ -1,0 +1,276 @@
+"""A study's numbers: each run's metrics read from its audit.json and curves, their aggregate
+per variant (and paired against the baseline on the same seed), and the results files
+(results.csv, results.json, results.md), which only the study process writes."""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+from pathlib import Path
+from typing import Any
+
+from hjbcheck.study.jobs import Job
+from hjbcheck.study.spec import Study
+from hjbcheck.support import files
+
+__all__ = ["METRICS", "SCHEMA", "aggregate", "read_metrics", "results_header", "write_results"]
+
+SCHEMA = "hjbcheck.study/1"
+
+# The headline metrics, in the order of the tables (read_metrics adds one return gap per dt of
+# the audit's dt sweep after them): the analytic audit's, the Monte-Carlo audit's (environment
+# tasks), the training's own. A run has None for those its kind of audit does not give.
+METRICS = ("value_rel_l2", "gradient_rel_l2", "policy_rel_l2", "return_gap", "pass",
+           "mc_value_rel_err", "mc_value_uncertainty", "fd_gradient_rel_err",
+           "fd_gradient_uncertainty", "fd_gradient_cosine", "mc_return", "eval_return",
+           "train_return", "train_time_s")
+_LABELS = {"value_rel_l2": "V rel L2", "gradient_rel_l2": "grad V rel L2",
+           "policy_rel_l2": "u rel L2", "return_gap": "return gap", "pass": "pass rate",
+           "mc_value_rel_err": "V rel L2 (MC)", "mc_value_uncertainty": "± (MC)",
+           "fd_gradient_rel_err": "grad V rel L2 (FD)", "fd_gradient_uncertainty": "± (FD)",
+           "fd_gradient_cosine": "grad V cos (FD)", "mc_return": "return (MC)",
+           "eval_return": "return (episodes)", "train_return": "train return",
+           "train_time_s": "train s"}
+
+
+def read_metrics(audit: dict, curves: dict, policy_return: dict | None = None) -> dict:
+    """The study's numbers of one run, from its audit.json dictionary and training curves.
+
+    The only place that knows the audit's key paths. The analytic audit (schema
+    hjbcheck.audit/1): value.rel_l2, gradient.rel_l2, policy.rel_l2, policy.return_gap,
+    verdict.pass and dt_sweep's return gap per dt (as ``return_gap@dt=<dt>``, and beyond the
+    LQR law's at that dt as ``excess_gap@dt=<dt>``). The Monte-Carlo
+    audit of an environment task (`_monte_carlo_metrics`), with `policy_return` (the
+    policy-return.json beside it) for mc_return and eval_return. From the curves: the training
+    time (the last time_s) and train_return, the last logged mean discounted return of the
+    training's own (exploring) episodes. A metric the run's kind of audit does not give, or a
+    part it skipped, is None.
+    """
+    from hjbcheck.audit.environment import MONTE_CARLO_SCHEMA
+
+    def get(section: str, key: str):
+        value = audit.get(section, {}).get(key)
+        return None if value is None else float(value)
+
+    out: dict = dict.fromkeys(METRICS)
+    returns = [float(v) for v in curves.get("return_discounted", []) if _finite(v)]
+    out.update(train_return=returns[-1] if returns else None,
+               train_time_s=float(curves["time_s"][-1]) if curves.get("time_s") else None)
+    if audit.get("schema") == MONTE_CARLO_SCHEMA:
+        out.update(_monte_carlo_metrics(audit))
+        r = policy_return or {}
+        for key, value in (("mc_return", r.get("mean")),
+                           ("eval_return", r.get("episodes", {}).get("mean"))):
+            out[key] = None if value is None else float(value)
+        return out
+    out.update(value_rel_l2=get("value", "rel_l2"), gradient_rel_l2=get("gradient", "rel_l2"),
+               policy_rel_l2=get("policy", "rel_l2"), return_gap=get("policy", "return_gap"),
+               **{"pass": float(bool(audit["verdict"]["pass"]))})
+    sweep = audit.get("dt_sweep", {})
+    if "skipped" not in sweep and "audited" in sweep.get("policies", {}):
+        for dt, gap in zip(sweep["dt_grid"], sweep["policies"]["audited"]["return_gap"]):
+            out[f"return_gap@dt={dt:g}"] = None if gap is None else float(gap)
+        # Any policy held over dt falls short of V*; the optimal (LQR) law held the same way
+        # is the reference that tells a method's own loss from the zero-order hold's.
+        lqr = sweep.get("lqr_law") or {}
+        for dt, gap, ref in zip(sweep["dt_grid"], sweep["policies"]["audited"]["return_gap"],
+                                lqr.get("return_gap") or []):
+            out[f"excess_gap@dt={dt:g}"] = (None if gap is None or ref is None
+                                            else float(gap) - float(ref))
+    return out
+
+
+def _monte_carlo_metrics(audit: dict) -> dict:
+    """A Monte-Carlo audit.json's numbers (schema hjbcheck.audit.monte_carlo/1): value.rel_l2
+    and .uncertainty, gradient.all.rel_l2, .uncertainty and .cosine_mean. Only these keys are
+    read, so sections the audit adds do not matter; one it lacks gives None."""
+
+    def get(*path: str):
+        node: Any = audit
+        for key in path:
+            node = node.get(key) if isinstance(node, dict) else None
+        return None if node is None else float(node)
+
+    return {"mc_value_rel_err": get("value", "rel_l2"),
+            "mc_value_uncertainty": get("value", "uncertainty"),
+            "fd_gradient_rel_err": get("gradient", "all", "rel_l2"),
+            "fd_gradient_uncertainty": get("gradient", "all", "uncertainty"),
+            "fd_gradient_cosine": get("gradient", "all", "cosine_mean")}
+
+
+
+
+def _stats(values: list[float]) -> dict:
+    n = len(values)
+    if n == 0:
+        return {"n": 0, "mean": None, "std": None, "min": None, "max": None}
+    mean = math.fsum(values) / n
+    std = math.sqrt(math.fsum((v - mean) ** 2 for v in values) / (n - 1)) if n > 1 else None
+    return {"n": n, "mean": mean, "std": std, "min": min(values), "max": max(values)}
+
+
+def _finite(value) -> bool:
+    return value is not None and math.isfinite(value)
+
+
+def aggregate(records: list[dict], variants: list[str]) -> dict:
+    """Per variant and metric: n, mean, std (sample, n - 1), min, max over the successful
+    runs; and the paired differences (variant - baseline, the first variant) over the seeds
+    where both succeeded with a finite value.
+
+    Returns {"metrics": [...], "per_variant": {v: {m: stats}}, "paired": {v: {m: stats}}}.
+    """
+    ok = [r for r in records if r["status"] == "ok"]
+    metrics = list(METRICS)
+    for r in ok:
+        metrics += [k for k in r["metrics"] if k not in metrics]
+    by = {(r["variant"], r["seed"]): r["metrics"] for r in ok}
+    per_variant: dict[str, dict] = {}
+    paired: dict[str, dict] = {}
+    base = variants[0]
+    for v in variants:
+        runs = [r["metrics"] for r in ok if r["variant"] == v]
+        per_variant[v] = {m: _stats([x[m] for x in runs if _finite(x.get(m))]) for m in metrics}
+        if v == base:
+            continue
+        paired[v] = {}
+        for m in metrics:
+            diffs = []
+            for (variant, seed), values in by.items():
+                b = by.get((base, seed), {}).get(m)
+                if variant == v and _finite(values.get(m)) and _finite(b):
+                    diffs.append(values[m] - b)
+            paired[v][m] = _stats(diffs)
+    return {"metrics": metrics, "per_variant": per_variant, "paired": paired}
+
+
+def _g(value) -> str:
+    return "" if value is None else f"{value:.4g}"
+
+
+def _results_csv(agg: dict) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    keys = ("n", "mean", "std", "min", "max")
+    w.writerow(["variant", "metric", *keys, *(f"diff_{k}" for k in keys)])
+    for v, stats in agg["per_variant"].items():
+        for m in agg["metrics"]:
+            s, d = stats[m], agg["paired"].get(v, {}).get(m)
+            w.writerow([v, m, *(_g(s[k]) if k != "n" else s[k] for k in keys),
+                        *((_g(d[k]) if k != "n" else d[k]) if d else "" for k in keys)])
+    return buf.getvalue()
+
+
+def _cell(s: dict) -> str:
+    if s["n"] == 0:
+        return "-"
+    spread = f" ± {s['std']:.3g}" if s["std"] is not None else ""
+    return f"{s['mean']:.3g}{spread} [{s['min']:.3g}, {s['max']:.3g}] ({s['n']})"
+
+
+def _results_md(header: dict, records: list[dict], agg: dict) -> str:
+    variants = list(agg["per_variant"])
+    # The columns some run has (an environment task's study has no analytic metrics).
+    head = [m for m in METRICS if any(s[m]["n"] for s in agg["per_variant"].values())] \
+        or list(METRICS)
+    counts = {s: sum(r["status"] == s for r in records)
+              for s in ("ok", "failed", "interrupted", "pending")}
+    lines = [f"# Study {header['name']}", ""]
+    if header["description"]:
+        lines += [header["description"], ""]
+    lines += [
+        (f"Study file `{header['file']}`: task {header['task']}, {header['steps']} steps per "
+         f"run ({header['budget']} budget), seeds {', '.join(map(str, header['seeds']))}. "
+         f"{len(records)} runs: {counts['ok']} ok, {counts['failed']} failed, "
+         + (f"{counts['interrupted']} interrupted (a rerun resumes them), "
+            if counts["interrupted"] else "")
+         + f"{counts['pending']} not run yet."), "",
+        "## Per variant", "",
+        ("mean ± std [min, max] (n) over the seeds' successful runs; the audit's relative L2 "
+         "errors and return gap (lower is better), the share of runs whose audit passed, the "
+         "last logged return of the training's exploring episodes, and the training time."
+         if (header["audit"] or {}).get("method") != "monte_carlo" else
+         "mean ± std [min, max] (n) over the seeds' successful runs; the Monte-Carlo audit's "
+         "relative L2 errors of V and grad V (lower is better) with their stated "
+         "uncertainty (±) and the mean cosine of grad V, the deterministic policy's "
+         "discounted return from the audit's states (return (MC), each run's own states) and "
+         "over the task's episodes (return (episodes), the same episodes for every run), the "
+         "last logged return of the training's exploring episodes (at the training's dt: a "
+         "fixed-dt method's is not comparable), and the training time."), "",
+        "| variant | algo | " + " | ".join(_LABELS[m] for m in head) + " |",
+        "|---|---|" + "---|" * len(head)]
+    algos = header["algos"]
+    for v in variants:
+        lines.append(f"| {v} | {algos[v]} | "
+                     + " | ".join(_cell(agg["per_variant"][v][m]) for m in head) + " |")
+    if agg["paired"]:
+        lines += ["", f"## Paired differences against {variants[0]}", "",
+                  f"variant - {variants[0]} on the same seed: mean ± std [min, max] (n seeds).",
+                  "", "| variant | " + " | ".join(_LABELS[m] for m in head) + " |",
+                  "|---|" + "---|" * len(head)]
+        for v, stats in agg["paired"].items():
+            lines.append(f"| {v} | " + " | ".join(_cell(stats[m]) for m in head) + " |")
+    for prefix, title, text in (
+            ("return_gap@dt=", "Return gap by decision interval",
+             ("The audit's dt sweep: relative shortfall of the policy's mean return at a fixed "
+              "dt from the optimum, mean ± std over seeds.")),
+            ("excess_gap@dt=", "Return gap beyond the optimal law's, by decision interval",
+             ("The same gap minus that of the optimal (LQR) law held over the same dt (the "
+              "zero-order hold's own loss), mean ± std over seeds: what the method loses."))):
+        by_dt = [m for m in agg["metrics"] if m.startswith(prefix)]
+        if not by_dt:
+            continue
+        lines += ["", f"## {title}", "", text, "",
+                  "| variant | " + " | ".join(m.split("=", 1)[1] for m in by_dt) + " |",
+                  "|---|" + "---|" * len(by_dt)]
+        for v in variants:
+            cells = []
+            for m in by_dt:
+                s = agg["per_variant"][v][m]
+                cells.append("-" if s["n"] == 0 else f"{s['mean']:.3g}"
+                             + (f" ± {s['std']:.2g}" if s["std"] is not None else ""))
+            lines.append(f"| {v} | " + " | ".join(cells) + " |")
+    lines += ["", "## Runs", "",
+              "| variant | seed | status | " + " | ".join(_LABELS[m] for m in head)
+              + " | error or note |", "|---|---|---|" + "---|" * (len(head) + 1)]
+    for r in records:
+        cells = [_g(r["metrics"].get(m)) for m in head]
+        note = f"copied from {r['reused_from']} (--reuse)" if r.get("reused_from") else ""
+        if r["status"] == "interrupted":
+            note = f"{r['signal']} at step {r['step']} of {header['steps']}; a rerun resumes it"
+        error = (r["error"] or note).replace("|", "\\|")
+        lines.append(f"| {r['variant']} | {r['seed']} | {r['status']} | " + " | ".join(cells)
+                     + f" | {error} |")
+    return "\n".join(lines) + "\n"
+
+
+def write_results(out, header: dict, records: list[dict]) -> dict:
+    """results.csv, results.json and results.md in `out`, each atomically; their paths."""
+    out = Path(out)
+    agg = aggregate(records, list(header["algos"]))
+    paths = {"csv": out / "results.csv", "json": out / "results.json", "md": out / "results.md"}
+    files.write_text(paths["csv"], _results_csv(agg))
+    files.write_json(paths["json"], {"schema": SCHEMA, "study": header, "runs": records,
+                                   "metrics": agg["metrics"], "per_variant": agg["per_variant"],
+                                   "paired": agg["paired"]})
+    files.write_text(paths["md"], _results_md(header, records, agg))
+    return paths
+
+
+
+def results_header(study: Study, jobs: list[Job], budget: str) -> dict:
+    """The study part of results.json (name, file, task, budget, steps, seeds, each variant's
+    settings, the audit's): what the results files say the runs are."""
+    return {"name": study.name, "file": str(study.path), "description": study.description,
+            "task": study.task, "budget": budget, "steps": jobs[0].steps if jobs else None,
+            "seeds": sorted({j.seed for j in jobs}),
+            "algos": {v.name: v.algo for v in study.variants.values()},
+            "variants": {v.name: {"algo": v.algo, "preset": v.preset,
+                                  "config": str(v.config or study.config or "") or None,
+                                  "set": {**study.sets, **v.sets},
+                                  "task_params": {**study.task_params, **v.task_params}}
+                         for v in study.variants.values()},
+            "audit": jobs[0].audit if jobs else None}
+
+
