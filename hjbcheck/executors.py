@@ -9,6 +9,8 @@ receives every result through it, so only the caller writes what is shared betwe
 - `LocalExecutor`: a `concurrent.futures.ProcessPoolExecutor` on fresh interpreters (the
   forkserver start method where the platform has it, spawn otherwise: a forked child would
   inherit the parent's torch and BLAS thread pools), `workers` processes (default: one per core).
+- `SerialExecutor`: the jobs in this process, one after another in the order given (tests,
+  debugging: no process boundary, and the same numbers as the others).
 - `DaskExecutor`: Dask distributed (``pip install hjbcheck[dist]``); a `LocalCluster` of
   `workers` processes with one thread each, or the existing cluster at a scheduler address
   (``tcp://HOST:PORT``). On a cluster the workers must import the same hjbcheck and see the
@@ -61,8 +63,8 @@ from typing import Any, Protocol, TypeVar
 
 from hjbcheck.support.errors import UserError
 
-__all__ = ["EXECUTORS", "DaskExecutor", "Executor", "LocalExecutor", "check_executor_options",
-           "make_executor"]
+__all__ = ["EXECUTORS", "DaskExecutor", "Executor", "LocalExecutor", "SerialExecutor",
+           "check_executor_options", "make_executor"]
 
 T = TypeVar("T")
 
@@ -185,6 +187,34 @@ def _start_forkserver() -> None:
         multiprocessing.forkserver.ensure_running()
     finally:
         signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+
+
+class SerialExecutor:
+    """Jobs in this process, one after another in the order given, each with this process's
+    signal handlers (a training's own handler stops it after its step, as on a local worker).
+
+    `interrupt` lets the job in progress end and starts no other. `ran` lists the items
+    started, in order (what a test checks was run, or skipped).
+    """
+
+    workers = 1
+
+    def __init__(self) -> None:
+        self.ran: list = []
+        self._interrupted = False
+
+    def interrupt(self) -> None:
+        self._interrupted = True
+
+    def map_unordered(self, fn, items):
+        for item in items:
+            if self._interrupted:
+                return
+            self.ran.append(item)
+            yield item, fn(item)
+
+    def close(self) -> None:
+        pass
 
 
 class LocalExecutor:

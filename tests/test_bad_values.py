@@ -15,6 +15,7 @@ import signal
 from pathlib import Path
 
 import pytest
+from conftest import run_serial
 
 from hjbcheck import cli, tasks
 from hjbcheck.algorithms.registry import get_algorithm
@@ -200,19 +201,6 @@ algo = "vip"
 """
 
 
-class Serial:
-    """Runs each study job in this process."""
-
-    workers = 1
-
-    def map_unordered(self, fn, items):
-        for item in items:
-            yield item, fn(item)
-
-    def close(self):
-        pass
-
-
 @pytest.fixture(scope="module")
 def env_run_file(tmp_path_factory) -> bytes:
     """A tiny mpe-spread run (4 steps): what the environment audit cases audit."""
@@ -230,17 +218,12 @@ def env_run_file(tmp_path_factory) -> bytes:
 
 
 @pytest.fixture(scope="module")
-def study_dir(tmp_path_factory) -> Path:
+def study_dir(tmp_path_factory, study_cache) -> Path:
     """A finished study of one tiny run: what the figures --baseline cases draw."""
-    from hjbcheck import study as hstudy
-
     root = tmp_path_factory.mktemp("study")
     (root / "tiny.toml").write_text(TINY_STUDY)
-    study = hstudy.load_study(root / "tiny.toml")
-    with pytest.MonkeyPatch.context() as mp, contextlib.redirect_stdout(io.StringIO()):
-        mp.setenv("HJBCHECK_CACHE", str(root / "cache"))
-        records = hstudy.run_study(study, root / "out", Serial(),
-                                   hstudy.expand(study, root / "out"), progress=False)
+    with contextlib.redirect_stdout(io.StringIO()):
+        records = run_serial(root / "tiny.toml", root / "out")
     assert [r["status"] for r in records] == ["ok"], records
     return root / "out"
 

@@ -13,9 +13,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import run_serial, tiny_study
 
 from hjbcheck import cli
-from hjbcheck import study as hstudy
 from hjbcheck.algorithms.registry import get_algorithm
 from hjbcheck.figures import inputs as figure_inputs
 from hjbcheck.figures import run as run_figures
@@ -31,51 +31,18 @@ PNG = b"\x89PNG\r\n\x1a\n"
 TASK = {"episode_steps": 10}
 ALGO = {"critic_hidden": [16, 16], "model_hidden": [16], "actor_hidden": [8], "batch_size": 32}
 
-STUDY = """
+# vip against vip-novgi (conftest.tiny_study).
+STUDY = tiny_study("""
 description = "vip against vip-novgi on tiny networks"
 task = "oscillator"
 steps = 30
 seeds = [1, 2]
-[task_params]
-episode_steps = 10
-[set]
-"algo.critic_hidden" = [16, 16]
-"algo.model_hidden" = [16]
-"algo.actor_hidden" = [8]
-"algo.batch_size" = 32
-"train.log_every" = 10
-"train.checkpoint_every" = 10
-"train.probe_states" = 8
-[audit]
-states = 32
-dt_grid = [0.05, 0.2]
-slice_resolution = 5
+""", """\
 [variants.vip]
 algo = "vip"
 [variants.novgi]
 algo = "vip-novgi"
-"""
-
-
-class Serial:
-    """Runs each study job in this process."""
-
-    workers = 1
-
-    def map_unordered(self, fn, items):
-        for item in items:
-            yield item, fn(item)
-
-    def close(self):
-        pass
-
-
-@pytest.fixture(scope="module")
-def cache(tmp_path_factory):
-    with pytest.MonkeyPatch.context() as mp:
-        d = tmp_path_factory.mktemp("figures-cache")
-        mp.setenv("HJBCHECK_CACHE", str(d))
-        yield d
+""", probe_states=8, states=32)
 
 
 def _train(path: Path, algo: str, steps: int = 60, **task) -> Path:
@@ -87,7 +54,7 @@ def _train(path: Path, algo: str, steps: int = 60, **task) -> Path:
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory, cache):
+def runs(tmp_path_factory, study_cache):
     """Tiny vip and vip-novgi runs of one task, the vip run audited beside it (run-audit/)."""
     root = tmp_path_factory.mktemp("runs")
     paths = {algo: _train(root / algo / "run.pt", algo) for algo in ("vip", "vip-novgi")}
@@ -98,12 +65,11 @@ def runs(tmp_path_factory, cache):
 
 
 @pytest.fixture(scope="module")
-def study_dir(tmp_path_factory, cache):
+def study_dir(tmp_path_factory, study_cache):
     root = tmp_path_factory.mktemp("study")
     (root / "tiny.toml").write_text(STUDY)
-    study = hstudy.load_study(root / "tiny.toml")
     out = root / "out"
-    records = hstudy.run_study(study, out, Serial(), hstudy.expand(study, out), progress=False)
+    records = run_serial(root / "tiny.toml", out)
     assert all(r["status"] == "ok" for r in records), records
     return out
 
@@ -530,13 +496,12 @@ MONTE_CARLO = ["mc_value_rel_err", "fd_gradient_rel_err", "fd_gradient_cosine", 
 
 
 @pytest.fixture(scope="module")
-def mpe_study(tmp_path_factory, cache):
+def mpe_study(tmp_path_factory, study_cache):
     pytest.importorskip("mpe2")
     root = tmp_path_factory.mktemp("mpe-study")
     (root / "mpe.toml").write_text(MPE_STUDY)
-    study = hstudy.load_study(root / "mpe.toml")
     out = root / "out"
-    records = hstudy.run_study(study, out, Serial(), hstudy.expand(study, out), progress=False)
+    records = run_serial(root / "mpe.toml", out)
     assert all(r["status"] == "ok" for r in records), records
     return out
 

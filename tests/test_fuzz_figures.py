@@ -23,6 +23,7 @@ from pathlib import Path
 
 import pytest
 import test_fuzz_runfile
+from conftest import run_serial
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from test_fuzz_runfile import (
@@ -81,32 +82,14 @@ algo = "vip-novgi"
 """
 
 
-class Serial:
-    """Runs each study job in this process."""
-
-    workers = 1
-
-    def map_unordered(self, fn, items):
-        for item in items:
-            yield item, fn(item)
-
-    def close(self):
-        pass
-
-
 @pytest.fixture(scope="module")
-def study_dir(tmp_path_factory) -> Path:
+def study_dir(tmp_path_factory, study_cache) -> Path:
     """A finished tiny study (2 variants x 1 seed, 4 steps, audits of 16 states)."""
-    from hjbcheck import study as hstudy
-
     root = tmp_path_factory.mktemp("study")
     (root / "tiny.toml").write_text(STUDY)
-    study = hstudy.load_study(root / "tiny.toml")
     out = root / "out"
-    with pytest.MonkeyPatch.context() as mp, contextlib.redirect_stdout(io.StringIO()):
-        mp.setenv("HJBCHECK_CACHE", str(root / "cache"))
-        records = hstudy.run_study(study, out, Serial(), hstudy.expand(study, out),
-                                   progress=False)
+    with contextlib.redirect_stdout(io.StringIO()):
+        records = run_serial(root / "tiny.toml", out)
     assert all(r["status"] == "ok" for r in records), [r.get("error") for r in records]
     return out
 

@@ -8,67 +8,32 @@ import pathlib
 import time
 
 import pytest
+from conftest import tiny_study
 
 from hjbcheck import cli
 from hjbcheck import study as hstudy
+from hjbcheck.executors import SerialExecutor
 from hjbcheck.support import config as hconfig
 from hjbcheck.support.errors import UserError
 from hjbcheck.training.config import SECTIONS
 
 STUDIES = pathlib.Path(__file__).resolve().parent.parent / "studies"
 
-# Tiny networks and a small audit: a run trains in about a second and audits in a few.
-TINY = """
+# Two variants of the tiny study (conftest.tiny_study).
+TINY = tiny_study("""
 description = "two variants on tiny networks"
 task = "oscillator"
 steps = 30
 paper_steps = 60
 seeds = [1, 2]
-[task_params]
-episode_steps = 10
-[set]
-"algo.critic_hidden" = [16, 16]
-"algo.model_hidden" = [16]
-"algo.actor_hidden" = [8]
-"algo.batch_size" = 32
-"train.log_every" = 10
-"train.checkpoint_every" = 10
-"train.probe_states" = 16
-[audit]
-states = 64
-dt_grid = [0.05, 0.2]
-slice_resolution = 5
+""", """\
 [variants.vip]
 algo = "vip"
 [variants.relu]
 algo = "vip"
 set = { algo = { activation = "relu" } }
 task_params = { rho = 0.5 }
-"""
-
-
-class Serial:
-    """An executor that runs each job in this process and remembers what it ran."""
-
-    workers = 1
-
-    def __init__(self):
-        self.ran = []
-
-    def map_unordered(self, fn, items):
-        for item in items:
-            self.ran.append((item.variant, item.seed))
-            yield item, fn(item)
-
-    def close(self):
-        pass
-
-
-@pytest.fixture
-def cache(tmp_path_factory, monkeypatch):
-    d = tmp_path_factory.getbasetemp() / "study-cache"
-    monkeypatch.setenv("HJBCHECK_CACHE", str(d))
-    return d
+""")
 
 
 def _write(path, text=TINY):
@@ -79,13 +44,13 @@ def _write(path, text=TINY):
 def _run(path, out, seeds=None, steps=None, reuse=()):
     study = hstudy.load_study(path)
     jobs = hstudy.expand(study, out, seeds=seeds, steps=steps)
-    executor = Serial()
+    executor = SerialExecutor()
     if reuse:
         records = hstudy.run_jobs(study, pathlib.Path(out), executor, jobs, "laptop", False,
                                     [pathlib.Path(d) for d in reuse])
     else:
         records = hstudy.run_study(study, out, executor, jobs, progress=False)
-    return records, executor
+    return records, [(job.variant, job.seed) for job in executor.ran]
 
 
 def _numbers(records):
@@ -249,11 +214,11 @@ def test_aggregate_mean_spread_and_paired_differences():
 # --------------------------------------------------------------------------------------------
 
 
-def test_a_study_runs_then_skips_what_is_finished(tmp_path, cache):
+def test_a_study_runs_then_skips_what_is_finished(tmp_path, study_cache):
     path = _write(tmp_path / "s.toml")
     out = tmp_path / "out"
-    records, ex = _run(path, out, seeds=[1])
-    assert ex.ran == [("vip", 1), ("relu", 1)]
+    records, ran = _run(path, out, seeds=[1])
+    assert ran == [("vip", 1), ("relu", 1)]
     assert [r["status"] for r in records] == ["ok", "ok"], records
     for r in records:
         assert pathlib.Path(r["run"]).is_file() and (pathlib.Path(r["audit"]) / "audit.json").is_file()
@@ -280,21 +245,21 @@ def test_a_study_runs_then_skips_what_is_finished(tmp_path, cache):
     assert any(row.startswith("relu,gradient_rel_l2,1,") for row in csv_rows)
     assert not list(out.glob(".*.tmp"))
 
-    again, ex = _run(path, out, seeds=[1])
-    assert ex.ran == [] and [r["state"] for r in again] == ["done", "done"]
+    again, ran = _run(path, out, seeds=[1])
+    assert ran == [] and [r["state"] for r in again] == ["done", "done"]
     assert _numbers(again) == _numbers(records)
 
     # A missing audit is redone; a changed audit setting redoes the audits, not the training.
     (pathlib.Path(records[0]["audit"]) / "audit.json").unlink()
-    again, ex = _run(path, out, seeds=[1])
-    assert ex.ran == [("vip", 1)] and again[0]["state"] == "audit"
+    again, ran = _run(path, out, seeds=[1])
+    assert ran == [("vip", 1)] and again[0]["state"] == "audit"
     assert _numbers(again) == _numbers(records)
-    again, ex = _run(_write(tmp_path / "s.toml", TINY.replace("states = 64", "states = 48")),
+    again, ran = _run(_write(tmp_path / "s.toml", TINY.replace("states = 64", "states = 48")),
                      out, seeds=[1])
     assert [r["state"] for r in again] == ["audit", "audit"]
 
 
-def test_reuse_copies_only_runs_of_the_same_settings(tmp_path, cache, capsys):
+def test_reuse_copies_only_runs_of_the_same_settings(tmp_path, study_cache, capsys):
     first = tmp_path / "first"
     records, _ = _run(_write(tmp_path / "a.toml"), first, seeds=[1])
     # Another study: its "tanh" arm is the first's vip, "small" differs in one setting, and
@@ -303,8 +268,8 @@ def test_reuse_copies_only_runs_of_the_same_settings(tmp_path, cache, capsys):
         '[variants.tanh]\nalgo = "vip"\n'
         '[variants.small]\nalgo = "vip"\nset = { "algo.batch_size" = 31 }\n')
     out = tmp_path / "second"
-    again, ex = _run(_write(tmp_path / "b.toml", other), out, seeds=[1], reuse=[first])
-    assert ex.ran == [("small", 1)]
+    again, ran = _run(_write(tmp_path / "b.toml", other), out, seeds=[1], reuse=[first])
+    assert ran == [("small", 1)]
     assert [r["state"] for r in again] == ["reused", "new"]
     assert _numbers(again)[("tanh", 1)] == _numbers(records)[("vip", 1)]
     src = first / "runs" / "vip" / "seed-1"
@@ -315,20 +280,20 @@ def test_reuse_copies_only_runs_of_the_same_settings(tmp_path, cache, capsys):
     assert f"copied from {src / 'run.pt'} (--reuse)" in (out / "results.md").read_text()
     assert not list(out.rglob(".*.tmp"))
     # Finished now: a second start skips it like any run of its own.
-    again, ex = _run(tmp_path / "b.toml", out, seeds=[1], reuse=[first])
-    assert ex.ran == [] and [r["state"] for r in again] == ["done", "done"]
+    again, ran = _run(tmp_path / "b.toml", out, seeds=[1], reuse=[first])
+    assert ran == [] and [r["state"] for r in again] == ["done", "done"]
     assert again[0]["reused_from"] == str(src / "run.pt")  # said on every later start too
 
     # Other audit settings: the training is copied, the audit done here.
     third = tmp_path / "third"
-    again, ex = _run(_write(tmp_path / "c.toml", other.replace("states = 64", "states = 48")),
+    again, ran = _run(_write(tmp_path / "c.toml", other.replace("states = 64", "states = 48")),
                      third, seeds=[1], reuse=[first])
-    assert ex.ran == [("tanh", 1), ("small", 1)] and again[0]["state"] == "audit"
+    assert ran == [("tanh", 1), ("small", 1)] and again[0]["state"] == "audit"
     assert (third / "runs" / "tanh" / "seed-1" / "run.pt").read_bytes() == \
         (src / "run.pt").read_bytes()
     # Other steps: nothing to copy.
-    _, ex = _run(tmp_path / "b.toml", tmp_path / "fourth", seeds=[1], steps=20, reuse=[first])
-    assert ex.ran == [("tanh", 1), ("small", 1)]
+    _, ran = _run(tmp_path / "b.toml", tmp_path / "fourth", seeds=[1], steps=20, reuse=[first])
+    assert ran == [("tanh", 1), ("small", 1)]
 
     code = cli.main(["study", str(tmp_path / "b.toml"), "--out", str(tmp_path / "fifth"),
                      "--reuse", str(tmp_path / "a.toml")])
@@ -336,7 +301,7 @@ def test_reuse_copies_only_runs_of_the_same_settings(tmp_path, cache, capsys):
     assert not (tmp_path / "fifth").exists()
 
 
-def test_an_interrupted_study_resumes_to_the_same_numbers(tmp_path, cache):
+def test_an_interrupted_study_resumes_to_the_same_numbers(tmp_path, study_cache):
     path = _write(tmp_path / "s.toml", TINY.split("[variants.relu]")[0])  # one variant
     whole, _ = _run(path, tmp_path / "whole", seeds=[2])
     # The first study stopped after 20 of 30 steps of its run (a checkpoint every 10).
@@ -350,7 +315,7 @@ def test_an_interrupted_study_resumes_to_the_same_numbers(tmp_path, cache):
     assert _numbers(part) != _numbers(whole)  # 20 steps are not 30
 
 
-def test_a_failed_run_is_recorded_and_the_others_go_on(tmp_path, cache, capsys):
+def test_a_failed_run_is_recorded_and_the_others_go_on(tmp_path, study_cache, capsys):
     path = _write(tmp_path / "s.toml")
     out = tmp_path / "out"
     bad = out / "runs" / "vip" / "seed-1" / "run.pt"

@@ -30,22 +30,20 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import run_serial
 from test_study_reliability import (  # the study, its reference and the helpers
     STUDY,
-    Serial,
     _argv,
     _env,
     _gone,
     _numbers,
     _Reader,
-    cache,
     reference,
 )
 
-from hjbcheck import study as hstudy
 from hjbcheck.training.runfile import read_run_file
 
-__all__ = ["cache", "reference"]  # fixtures, imported for this module's tests
+__all__ = ["reference"]  # a fixture, imported for this module's tests
 
 pytest.importorskip("dask.distributed")
 psutil = pytest.importorskip("psutil")
@@ -100,20 +98,19 @@ def _every_file_reads(out: Path) -> None:
 
 def _rerun(path: Path, out: Path, cache: Path, monkeypatch) -> list[dict]:
     monkeypatch.setenv("HJBCHECK_CACHE", str(cache))
-    study = hstudy.load_study(path)
-    return hstudy.run_study(study, out, Serial(), hstudy.expand(study, out), progress=False)
+    return run_serial(path, out)
 
 
 @pytest.mark.parametrize("seed", [0, *(pytest.param(s, marks=pytest.mark.slow) for s in (1, 2))])
-def test_a_killed_dask_study_reruns_to_the_same_results(tmp_path, cache, reference, monkeypatch,
-                                                        seed):
+def test_a_killed_dask_study_reruns_to_the_same_results(tmp_path, study_cache, reference,
+                                                        monkeypatch, seed):
     rng = random.Random(seed)
     path = tmp_path / "s.toml"
     path.write_text(STUDY)
     out = tmp_path / "out"
     reader = _Reader(out / "results.json")
     reader.start()
-    proc = _start(_dask(path, out), tmp_path, cache, "stderr")
+    proc = _start(_dask(path, out), tmp_path, study_cache, "stderr")
     try:
         target = rng.randint(1, 2)
         while reader.ok < target and proc.poll() is None:
@@ -126,7 +123,7 @@ def test_a_killed_dask_study_reruns_to_the_same_results(tmp_path, cache, referen
         _every_file_reads(out)
         killed = json.loads((out / "results.json").read_text())
         assert 1 <= sum(r["status"] == "ok" for r in killed["runs"]) < 4, killed["runs"]
-        records = _rerun(path, out, cache, monkeypatch)
+        records = _rerun(path, out, study_cache, monkeypatch)
     finally:
         reader.stop.set()
         reader.join()
@@ -138,11 +135,11 @@ def test_a_killed_dask_study_reruns_to_the_same_results(tmp_path, cache, referen
 
 
 @pytest.mark.slow
-def test_a_killed_dask_worker_is_replaced_and_its_run_resumed(tmp_path, cache, reference):
+def test_a_killed_dask_worker_is_replaced_and_its_run_resumed(tmp_path, study_cache, reference):
     path = tmp_path / "s.toml"
     path.write_text(STUDY)
     out = tmp_path / "out"
-    proc = _start(_dask(path, out), tmp_path, cache, "stderr")
+    proc = _start(_dask(path, out), tmp_path, study_cache, "stderr")
     try:
         worker = _trainer(proc)
         assert worker is not None, (tmp_path / "stderr").read_text()
@@ -159,17 +156,17 @@ def test_a_killed_dask_worker_is_replaced_and_its_run_resumed(tmp_path, cache, r
 
 
 @pytest.mark.slow
-def test_two_dask_studies_into_one_directory(tmp_path, cache, reference):
+def test_two_dask_studies_into_one_directory(tmp_path, study_cache, reference):
     """The second refuses (exit 2, one line) while the first runs; the first's results are
     the reference's."""
     path = tmp_path / "s.toml"
     path.write_text(STUDY)
     out = tmp_path / "out"
-    first = _start(_dask(path, out), tmp_path, cache, "first")
+    first = _start(_dask(path, out), tmp_path, study_cache, "first")
     try:
         while not (out / ".study.lock").exists() and first.poll() is None:
             time.sleep(0.01)
-        second = subprocess.run(_dask(path, out), cwd=tmp_path, env=_env(tmp_path, cache),
+        second = subprocess.run(_dask(path, out), cwd=tmp_path, env=_env(tmp_path, study_cache),
                                 capture_output=True, text=True, check=False)
         code = first.wait(timeout=600)  # a hang guard, not a speed limit
     finally:
@@ -183,8 +180,8 @@ def test_two_dask_studies_into_one_directory(tmp_path, cache, reference):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", [0, 1])
-def test_a_study_killed_again_and_again_ends_with_the_same_results(tmp_path, cache, reference,
-                                                                   seed):
+def test_a_study_killed_again_and_again_ends_with_the_same_results(tmp_path, study_cache,
+                                                                   reference, seed):
     """Four SIGKILLs at drawn points (a drawn delay after a start, so in a training, an audit or
     a results write), each followed by a rerun on a drawn executor; after every kill every file
     reads, and the results file reads at every moment."""
@@ -198,7 +195,7 @@ def test_a_study_killed_again_and_again_ends_with_the_same_results(tmp_path, cac
     try:
         for attempt in range(6):
             argv = _dask(path, out) if rng.random() < 0.5 else _argv(path, out)
-            proc = _start(argv, tmp_path, cache, f"stderr{attempt}")
+            proc = _start(argv, tmp_path, study_cache, f"stderr{attempt}")
             if kills < 4:
                 time.sleep(rng.uniform(1.0, 12.0))
                 if proc.poll() is None:

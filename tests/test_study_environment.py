@@ -18,7 +18,7 @@ pytest.importorskip("mpe2")
 
 from hjbcheck import study as hstudy
 from hjbcheck.audit.environment import MONTE_CARLO_SCHEMA
-from hjbcheck.executors import make_executor
+from hjbcheck.executors import SerialExecutor, make_executor
 from hjbcheck.support.errors import UserError
 
 pytestmark = pytest.mark.marl
@@ -54,23 +54,6 @@ set = { "algo.critic_hidden" = [8], "algo.actor_hidden" = [8] }
 """
 
 ANALYTIC = ("value_rel_l2", "gradient_rel_l2", "policy_rel_l2", "return_gap", "pass")
-
-
-class Serial:
-    """Each job in this process; remembers what it ran (as tests/test_study.py)."""
-
-    workers = 1
-
-    def __init__(self):
-        self.ran = []
-
-    def map_unordered(self, fn, items):
-        for item in items:
-            self.ran.append((item.variant, item.seed))
-            yield item, fn(item)
-
-    def close(self):
-        pass
 
 
 def _run(path: Path, out: Path, executor, steps=None) -> list[dict]:
@@ -190,9 +173,10 @@ def test_each_run_gets_the_monte_carlo_audit_and_its_metrics(finished):
 
 def test_a_second_study_skips_every_run(finished):
     path, out, records = finished
-    ex = Serial()
+    ex = SerialExecutor()
     again = _run(path, out, ex)
-    assert ex.ran == [] and [r["state"] for r in again] == ["done", "done"]
+    assert [(j.variant, j.seed) for j in ex.ran] == []
+    assert [r["state"] for r in again] == ["done", "done"]
     assert _numbers(again) == _numbers(records)
 
 
@@ -205,9 +189,10 @@ def test_a_partial_or_stale_audit_is_redone_without_training(finished, tmp_path)
     # Killed between audit.json and policy-return.json: that run's audit is redone.
     vip_audit = Path(str(records[0]["audit"]).replace(str(out), str(out2)))
     (vip_audit / hstudy.POLICY_RETURN).unlink()
-    ex = Serial()
+    ex = SerialExecutor()
     again = _run(path, out2, ex)
-    assert ex.ran == [("vip", 1)] and [r["state"] for r in again] == ["audit", "done"]
+    assert [(j.variant, j.seed) for j in ex.ran] == [("vip", 1)]
+    assert [r["state"] for r in again] == ["audit", "done"]
     assert _numbers(again) == _numbers(records)
     # Other Monte-Carlo settings: every audit again, no training.
     for edit in (("mc_dt = 0.25", "mc_dt = 0.5"), ("mc_states = 2", "mc_states = 3"),
@@ -223,9 +208,9 @@ def test_an_interrupted_training_resumes_to_the_same_numbers(finished, tmp_path)
     _, _, records = finished
     one = tmp_path / "s.toml"
     one.write_text(STUDY.split("[variants.maddpg]")[0])
-    part = _run(one, tmp_path / "out", Serial(), steps=8)  # stopped at its checkpoint at 8
+    part = _run(one, tmp_path / "out", SerialExecutor(), steps=8)  # stopped at its checkpoint at 8
     assert [r["status"] for r in part] == ["ok"]
-    resumed = _run(one, tmp_path / "out", Serial())
+    resumed = _run(one, tmp_path / "out", SerialExecutor())
     assert [r["state"] for r in resumed] == ["resume"]
     assert _numbers(resumed)[("vip", 1)] == _numbers(records)[("vip", 1)]
 

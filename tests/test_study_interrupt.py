@@ -23,41 +23,30 @@ import time
 from pathlib import Path
 
 import pytest
-from test_study_reliability import Serial, _env, _gone, _numbers
+from conftest import run_serial, tiny_study
+from test_study_reliability import _env, _gone, _numbers
 
 from hjbcheck import cli
-from hjbcheck import study as hstudy
 from hjbcheck.training.runfile import read_run_file
 
 psutil = pytest.importorskip("psutil")
 
 STEPS = 100
-STUDY = f"""
+# One variant, a checkpoint every 5 (conftest.tiny_study).
+STUDY = tiny_study(f"""
 task = "oscillator"
 steps = {STEPS}
 seeds = [1, 2]
-[task_params]
-episode_steps = 10
-[set]
-"algo.critic_hidden" = [16, 16]
-"algo.model_hidden" = [16]
-"algo.actor_hidden" = [8]
-"algo.batch_size" = 32
-"train.log_every" = 5
-"train.checkpoint_every" = 5
-"train.probe_states" = 16
-[audit]
-states = 64
-dt_grid = [0.05, 0.2]
-slice_resolution = 5
+""", """\
 [variants.vip]
 algo = "vip"
-"""
-# (signal, to the whole process group?, executor) of each interrupted study.
-CASES = {"sigint": (signal.SIGINT, False, "local"), "ctrl-c": (signal.SIGINT, True, "local"),
-         "sigterm-group": (signal.SIGTERM, True, "local")}
-SLOW_CASES = {"sigterm": (signal.SIGTERM, False, "local"),
-              "dask-ctrl-c": (signal.SIGINT, True, "dask")}
+""", every=5)
+# (signal, to whom, executor) of each interrupted study: the study process alone ("study"),
+# its whole process group ("group", a terminal's Ctrl-C), or its workers alone ("workers").
+CASES = {"sigint": (signal.SIGINT, "study", "local"), "ctrl-c": (signal.SIGINT, "group", "local"),
+         "sigterm-group": (signal.SIGTERM, "group", "local")}
+SLOW_CASES = {"sigterm": (signal.SIGTERM, "study", "local"),
+              "dask-ctrl-c": (signal.SIGINT, "group", "dask")}
 
 
 def _argv(path: Path, out: Path, executor: str) -> list[str]:
@@ -66,26 +55,11 @@ def _argv(path: Path, out: Path, executor: str) -> list[str]:
 
 
 @pytest.fixture(scope="module")
-def cache(tmp_path_factory):
-    return tmp_path_factory.mktemp("study-cache")
-
-
-@pytest.fixture(scope="module")
-def reference(tmp_path_factory, cache):
+def reference(tmp_path_factory, study_cache):
     """The uninterrupted study's results.json, run in this process."""
     d = tmp_path_factory.mktemp("reference")
     (d / "s.toml").write_text(STUDY)
-    saved = os.environ.get("HJBCHECK_CACHE")
-    os.environ["HJBCHECK_CACHE"] = str(cache)
-    try:
-        study = hstudy.load_study(d / "s.toml")
-        hstudy.run_study(study, d / "out", Serial(), hstudy.expand(study, d / "out"),
-                         progress=False)
-    finally:
-        if saved is None:
-            del os.environ["HJBCHECK_CACHE"]
-        else:
-            os.environ["HJBCHECK_CACHE"] = saved
+    run_serial(d / "s.toml", d / "out")
     results = json.loads((d / "out" / "results.json").read_text())
     assert [r["status"] for r in results["runs"]] == ["ok", "ok"]
     return results
@@ -120,18 +94,33 @@ def _freeze(proc: subprocess.Popen) -> None:
         time.sleep(0.01)
 
 
-def _interrupt(cases: dict, tmp_path_factory, cache) -> dict:
+def _send(proc: subprocess.Popen, signum: int, to: str) -> None:
+    """`signum` to the study process, its process group, or every process it started."""
+    if to == "group":
+        os.killpg(proc.pid, signum)
+        return
+    if to == "study":
+        os.kill(proc.pid, signum)
+        return
+    for child in psutil.Process(proc.pid).children(recursive=True):
+        try:
+            child.send_signal(signum)
+        except psutil.NoSuchProcess:  # a git of the run file's provenance, ended
+            pass
+
+
+def _interrupt(cases: dict, tmp_path_factory, study_cache) -> dict:
     """{case: (argv, out, exit status, stderr, the step the first run was frozen at)}: one
     study per case, started together (their imports overlap), each signalled once its first
     run has checkpointed a few steps."""
     started = {}
-    for name, (signum, group, executor) in cases.items():
+    for name, (signum, to, executor) in cases.items():
         d = tmp_path_factory.mktemp(name)
         (d / "s.toml").write_text(STUDY)
         argv = _argv(d / "s.toml", d / "out", executor)
         # stderr to a file: a pipe would stay open as long as any process of the study lives.
         with open(d / "stderr", "w") as err:
-            proc = subprocess.Popen(argv, cwd=d, env=_env(d, cache), stdout=subprocess.DEVNULL,
+            proc = subprocess.Popen(argv, cwd=d, env=_env(d, study_cache), stdout=subprocess.DEVNULL,
                                     stderr=err, start_new_session=True)
         started[name] = (d, argv, proc)
     frozen: dict[str, int] = {}
@@ -142,14 +131,14 @@ def _interrupt(cases: dict, tmp_path_factory, cache) -> dict:
                 if name in frozen or (_last_step(csv) < 5 and proc.poll() is None):
                     continue
                 assert proc.poll() is None, (d / "stderr").read_text()
-                signum, group, _ = cases[name]
+                signum, to, _ = cases[name]
                 _freeze(proc)
                 try:
                     frozen[name] = _last_step(csv)
                     # The stop reaches the training within a few steps (SIGCONT to the study
                     # process, its poll, the worker's): far more than that are left.
                     assert frozen[name] <= STEPS // 2, f"{name}: the run was too far on"
-                    (os.killpg if group else os.kill)(proc.pid, signum)
+                    _send(proc, signum, to)
                 finally:
                     os.killpg(proc.pid, signal.SIGCONT)
             time.sleep(0.02)
@@ -168,16 +157,15 @@ def _interrupt(cases: dict, tmp_path_factory, cache) -> dict:
 
 
 @pytest.fixture(scope="module")
-def interrupted(tmp_path_factory, cache):
-    return _interrupt(CASES, tmp_path_factory, cache)
+def interrupted(tmp_path_factory, study_cache):
+    return _interrupt(CASES, tmp_path_factory, study_cache)
 
 
 def _check_stopped(case: tuple, signum: int, local: bool = True) -> dict:
     """The checks every interrupted study passes; its results.json.
 
-    On Dask the run in progress is cut when the study ends the cluster, a few seconds after the
-    signal (the workers' grace period): its record is what its files hold then, interrupted or
-    (rarely, when its training and audit ended in that time) ok.
+    With `local` False (Ctrl-C to a Dask study) the record may also be ok: the training, which
+    the study stops through the scheduler, may have ended (and its audit) in that time.
     """
     argv, out, code, err, frozen = case
     name = signal.Signals(signum).name
@@ -206,14 +194,14 @@ def _check_stopped(case: tuple, signum: int, local: bool = True) -> dict:
 
 
 def test_sigint_to_the_study_process_stops_it_and_the_rerun_resumes(interrupted, reference,
-                                                                     cache, monkeypatch,
+                                                                     study_cache, monkeypatch,
                                                                      capsys):
     """SIGINT to the study process alone: it stops its worker's training (which checkpoints
     the step it is in); the same command run again resumes that run from its checkpoint and
     ends with the uninterrupted study's numbers (exit 0)."""
     argv, out, *_ = case = interrupted["sigint"]
     _check_stopped(case, signal.SIGINT)
-    monkeypatch.setenv("HJBCHECK_CACHE", str(cache))
+    monkeypatch.setenv("HJBCHECK_CACHE", str(study_cache))
     monkeypatch.chdir(out.parent)
     assert cli.main(argv[3:]) == 0
     assert "2 runs, 2 ok, 0 failed" in capsys.readouterr().out
@@ -235,27 +223,26 @@ def test_sigterm_to_the_process_group_stops_the_study(interrupted, reference, mo
     case = interrupted["sigterm-group"]
     _check_stopped(case, signal.SIGTERM)
     out = case[1]
-    study = hstudy.load_study(out.parent / "s.toml")
-    records = hstudy.run_study(study, out, Serial(), hstudy.expand(study, out), progress=False)
+    records = run_serial(out.parent / "s.toml", out)
     assert [r["state"] for r in records] == ["resume", "new"]
     assert _numbers(json.loads((out / "results.json").read_text())) == _numbers(reference)
 
 
 @pytest.mark.slow
-def test_sigterm_to_the_study_process_and_ctrl_c_to_a_dask_study(tmp_path_factory, cache,
+def test_sigterm_to_the_study_process_and_ctrl_c_to_a_dask_study(tmp_path_factory, study_cache,
                                                                  reference, monkeypatch):
     """SIGTERM to the study process alone (exit 143); Ctrl-C to a study on a Dask LocalCluster
-    (its workers ignore the signal; the study cancels the jobs and ends the cluster, so the
-    run in progress keeps its last checkpoint): exit 130. Both reruns end with the
+    and SIGINT to its workers alone (their trainings stop after their step, and the study
+    stops the others through the scheduler): exit 130. Both reruns end with the
     uninterrupted study's numbers and leave no temporary or lock file."""
     pytest.importorskip("dask.distributed")
-    done = _interrupt(SLOW_CASES, tmp_path_factory, cache)
+    done = _interrupt(SLOW_CASES, tmp_path_factory, study_cache)
     _check_stopped(done["sigterm"], signal.SIGTERM)
     _check_stopped(done["dask-ctrl-c"], signal.SIGINT, local=False)
-    monkeypatch.setenv("HJBCHECK_CACHE", str(cache))
+    monkeypatch.setenv("HJBCHECK_CACHE", str(study_cache))
     for case in done.values():
         out = case[1]
-        study = hstudy.load_study(out.parent / "s.toml")
-        hstudy.run_study(study, out, Serial(), hstudy.expand(study, out), progress=False)
+        run_serial(out.parent / "s.toml", out)
         assert _numbers(json.loads((out / "results.json").read_text())) == _numbers(reference)
         assert not list(out.rglob("*.tmp")) and not list(out.rglob(".*.lock"))
+

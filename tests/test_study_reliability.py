@@ -18,49 +18,24 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import run_serial, tiny_study
 
 from hjbcheck import cli
-from hjbcheck import study as hstudy
 
 ROOT = Path(__file__).resolve().parents[1]
 
-STUDY = """
+# Two variants, 20 steps, a checkpoint every 5 (conftest.tiny_study).
+STUDY = tiny_study("""
 task = "oscillator"
 steps = 20
 seeds = [1, 2]
-[task_params]
-episode_steps = 10
-[set]
-"algo.critic_hidden" = [16, 16]
-"algo.model_hidden" = [16]
-"algo.actor_hidden" = [8]
-"algo.batch_size" = 32
-"train.log_every" = 5
-"train.checkpoint_every" = 5
-"train.probe_states" = 16
-[audit]
-states = 64
-dt_grid = [0.05, 0.2]
-slice_resolution = 5
+""", """\
 [variants.vip]
 algo = "vip"
 [variants.relu]
 algo = "vip"
 set = { algo = { activation = "relu" } }
-"""
-
-
-class Serial:
-    """Each job in this process (as tests/test_study.py)."""
-
-    workers = 1
-
-    def map_unordered(self, fn, items):
-        for item in items:
-            yield item, fn(item)
-
-    def close(self):
-        pass
+""", every=5)
 
 
 def _numbers(results: dict) -> dict:
@@ -81,26 +56,11 @@ def _argv(path: Path, out: Path) -> list[str]:
 
 
 @pytest.fixture(scope="module")
-def cache(tmp_path_factory):
-    return tmp_path_factory.mktemp("study-cache")
-
-
-@pytest.fixture(scope="module")
-def reference(tmp_path_factory, cache):
+def reference(tmp_path_factory, study_cache):
     """The uninterrupted study's results.json, run in this process."""
     d = tmp_path_factory.mktemp("reference")
     (d / "s.toml").write_text(STUDY)
-    saved = os.environ.get("HJBCHECK_CACHE")
-    os.environ["HJBCHECK_CACHE"] = str(cache)
-    try:
-        study = hstudy.load_study(d / "s.toml")
-        hstudy.run_study(study, d / "out", Serial(), hstudy.expand(study, d / "out"),
-                         progress=False)
-    finally:
-        if saved is None:
-            del os.environ["HJBCHECK_CACHE"]
-        else:
-            os.environ["HJBCHECK_CACHE"] = saved
+    run_serial(d / "s.toml", d / "out")
     results = json.loads((d / "out" / "results.json").read_text())
     assert [r["status"] for r in results["runs"]] == ["ok"] * 4
     return results
@@ -144,7 +104,7 @@ def _gone(pgid: int, patience: float = 60.0) -> bool:
 
 # Seed 0 in the default suite; three more kill points in the slow one.
 @pytest.mark.parametrize("seed", [0, *(pytest.param(s, marks=pytest.mark.slow) for s in (1, 2, 3))])
-def test_a_killed_study_reruns_to_the_same_results(tmp_path, cache, reference, monkeypatch, seed):
+def test_a_killed_study_reruns_to_the_same_results(tmp_path, study_cache, reference, monkeypatch, seed):
     """SIGKILL to the study process (no handler runs) after a drawn number of finished runs
     plus a drawn delay (so often inside a training or an audit): its worker ends too, the
     results file is readable at every moment, and a rerun ends with the reference's numbers."""
@@ -156,7 +116,7 @@ def test_a_killed_study_reruns_to_the_same_results(tmp_path, cache, reference, m
     reader.start()
     # stderr to a file: a pipe would stay open as long as any process of the study lives.
     with open(tmp_path / "stderr", "w") as err:
-        proc = subprocess.Popen(_argv(path, out), cwd=tmp_path, env=_env(tmp_path, cache),
+        proc = subprocess.Popen(_argv(path, out), cwd=tmp_path, env=_env(tmp_path, study_cache),
                                 stdout=subprocess.DEVNULL, stderr=err, start_new_session=True)
     try:
         target = rng.randint(1, 2)
@@ -170,10 +130,8 @@ def test_a_killed_study_reruns_to_the_same_results(tmp_path, cache, reference, m
         killed = json.loads((out / "results.json").read_text())
         assert 1 <= sum(r["status"] == "ok" for r in killed["runs"]) < 4, killed["runs"]
 
-        monkeypatch.setenv("HJBCHECK_CACHE", str(cache))
-        study = hstudy.load_study(path)
-        records = hstudy.run_study(study, out, Serial(), hstudy.expand(study, out),
-                                   progress=False)
+        monkeypatch.setenv("HJBCHECK_CACHE", str(study_cache))
+        records = run_serial(path, out)
     finally:
         reader.stop.set()
         reader.join()
@@ -186,7 +144,7 @@ def test_a_killed_study_reruns_to_the_same_results(tmp_path, cache, reference, m
     assert _numbers(json.loads((out / "results.json").read_text())) == _numbers(reference)
 
 
-def test_a_diverged_variant_is_recorded_and_the_others_go_on(tmp_path, cache, reference,
+def test_a_diverged_variant_is_recorded_and_the_others_go_on(tmp_path, study_cache, reference,
                                                              monkeypatch, capsys):
     """A variant whose critic learning rate blows up (TrainingDiverged in hjbcheck.training.loop) is a
     failed run with the one-line divergence message in results.json and results.md; the other
@@ -195,7 +153,7 @@ def test_a_diverged_variant_is_recorded_and_the_others_go_on(tmp_path, cache, re
     path.write_text(STUDY.split("[variants.relu]")[0]
                     + '[variants.hot]\nalgo = "vip"\nset = { "algo.lr_critic" = 1e30 }\n')
     out = tmp_path / "out"
-    monkeypatch.setenv("HJBCHECK_CACHE", str(cache))
+    monkeypatch.setenv("HJBCHECK_CACHE", str(study_cache))
     code = cli.main(["study", str(path), "--out", str(out), "--seeds", "1", "--workers", "1",
                      "--quiet"])
     assert code == 1 and "2 runs, 1 ok, 1 failed" in capsys.readouterr().out
@@ -210,13 +168,13 @@ def test_a_diverged_variant_is_recorded_and_the_others_go_on(tmp_path, cache, re
     assert _numbers(results)[("vip", 1)] == _numbers(reference)[("vip", 1)]
 
 
-def test_two_studies_into_one_directory(tmp_path, cache, reference):
+def test_two_studies_into_one_directory(tmp_path, study_cache, reference):
     """Two `hjbcheck study` at once on one --out: one runs the study, the other refuses in one
     line (exit 2) before writing anything; the results are the reference's, no run lost."""
     path = tmp_path / "s.toml"
     path.write_text(STUDY)
     out = tmp_path / "out"
-    procs = [subprocess.Popen(_argv(path, out), cwd=tmp_path, env=_env(tmp_path, cache),
+    procs = [subprocess.Popen(_argv(path, out), cwd=tmp_path, env=_env(tmp_path, study_cache),
                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
              for _ in range(2)]
     done = [(p.wait(), p.stderr.read()) for p in procs]

@@ -155,8 +155,6 @@ def run_jobs(study: Study, out: Path, executor, jobs: list[Job], budget: str,
             records[i] = outcome
             bar.update(outcome)
             write_results(out, header, ordered())
-            if stop.signum is not None and not stop.interrupts:
-                break  # an executor that runs the jobs here: the job in progress has ended
         if stop.signum is None:
             return ordered()
         for i in todo:
@@ -190,18 +188,11 @@ class _StopStudy(SignalScope):
 
     def __init__(self, executor) -> None:
         super().__init__()
-        # An executor without interrupt() runs the jobs in this process (tests): the loop ends
-        # after the job in progress, which a training's own handler stops.
-        self._interrupt = getattr(executor, "interrupt", None)
-
-    @property
-    def interrupts(self) -> bool:
-        return self._interrupt is not None
+        self._executor = executor
 
     def stop(self, signum: int) -> None:
         self.signum = signum
-        if self._interrupt is not None:
-            self._interrupt()
+        self._executor.interrupt()
 
     def _handle(self, signum: int, frame) -> None:
         if self.signum is None:
