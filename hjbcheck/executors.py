@@ -36,14 +36,17 @@ themselves on a terminal's Ctrl-C, which reaches the whole process group:
   follows within `_TERM_GRACE` seconds ends the worker as by default (the pool ends the other
   workers of a broken pool so). The forkserver is started with SIGTERM blocked: the pool learns
   its workers' exit codes through it, and takes them all for dead when it is gone.
-- Dask: the jobs run in the workers' threads, where no signal reaches them: on `interrupt`,
-  `map_unordered` cancels the jobs not finished and closes the client and a LocalCluster
-  before it returns, ending its workers after their grace period (a few seconds, in which the
-  jobs in progress go on) and cutting the jobs in progress; what they wrote is atomic
-  (hjbcheck.support.files), and they resume from their last checkpoint when run again. The LocalCluster's
-  workers ignore SIGINT and SIGTERM (a worker plugin), so a Ctrl-C to the group leaves the stop
-  to the caller. The workers of a cluster given by its scheduler address are not stopped:
-  their jobs in progress go on to the end (the caller reads their files before that).
+- Dask: the jobs run in the workers' threads, where no signal handler runs: each job watches,
+  from a thread of its own, the study's stop (a Dask Event that `map_unordered` sets once
+  interrupted) and its own task on the worker, which the scheduler cancels when nobody wants
+  its outcome any more (its client is gone: a killed study). Either stops a training in it
+  after its step, checkpointed, as a signal would (hjbcheck.support.signals.stoppable), and a
+  job begun after the stop returns without running; `map_unordered` yields the outcomes of the
+  jobs that ran, as the local executor does. So on a cluster given by its scheduler address
+  too, a stopped or killed study leaves no training running. A SIGINT or SIGTERM to a
+  LocalCluster's worker (a worker plugin; a terminal's Ctrl-C reaches the whole group) stops
+  the trainings in it the same way instead of ending the worker. The workers of a cluster
+  given by its address are the cluster's: a signal to them is theirs to handle.
 """
 
 from __future__ import annotations
@@ -58,9 +61,11 @@ import os
 import signal
 import threading
 import time
+import uuid
 from collections.abc import Callable, Iterable, Iterator
 from typing import Any, Protocol, TypeVar
 
+from hjbcheck.support import signals
 from hjbcheck.support.errors import UserError
 
 __all__ = ["EXECUTORS", "DaskExecutor", "Executor", "LocalExecutor", "SerialExecutor",
@@ -75,6 +80,8 @@ _THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS
 _POLL_S = 0.1
 # A SIGTERM to a local worker that the caller's stop does not follow within this time ends it.
 _TERM_GRACE = 10.0
+# A Dask job looks at the study's stop (a call to the scheduler) every this many polls.
+_EVENT_POLLS = 5
 
 
 def _one_thread_environment() -> None:
@@ -316,13 +323,16 @@ class DaskExecutor:
             # One thread per worker environment as well as per worker: the nanny starts each
             # worker process with these variables.
             env = dict.fromkeys(_THREAD_VARIABLES, "1")
+            # dashboard_address ":0": any free port (the scheduler serves HTTP even without a
+            # dashboard, on 8787 by default; a second cluster there warns on stderr).
             # silence_logs: the workers' warnings on shutdown (a torch pool that outlives the
             # 4 s grace period) are not the study's business; errors still show.
             self._cluster = distributed.LocalCluster(
                 n_workers=self.workers, threads_per_worker=1, processes=True,
-                host="127.0.0.1", dashboard_address=None, env=env, silence_logs=logging.ERROR)
+                host="127.0.0.1", dashboard_address=":0", env=env, silence_logs=logging.ERROR)
             self.client = distributed.Client(self._cluster)
-            self.client.register_plugin(_ignore_stop_signals(distributed), name="hjbcheck-ignore-signals")
+            self.client.register_plugin(_stop_on_signals(distributed),
+                                       name="hjbcheck-stop-on-signals")
         self._interrupted = False
 
     def interrupt(self) -> None:
@@ -332,16 +342,32 @@ class DaskExecutor:
         items = list(items)
         if not items or self._interrupted:
             return
-        # pure=False: every job runs, even two with equal arguments.
-        futures = {self.client.submit(fn, item, pure=False): item for item in items}
-        completed = self._distributed.as_completed(list(futures))
+        # The study's stop, which the jobs look at (`_dask_job`): set from this loop, not from
+        # `interrupt` (a signal handler), since setting it is a call to the scheduler.
+        stop = self._distributed.Event(f"hjbcheck-stop-{uuid.uuid4().hex}", client=self.client)
+        todo = collections.deque(items)
+        futures: dict = {}
+        completed = self._distributed.as_completed()
+
+        def submit() -> None:
+            item = todo.popleft()
+            # pure=False: every job runs, even two with equal arguments.
+            future = self.client.submit(_dask_job, fn, item, stop.name, pure=False)
+            futures[future] = item
+            completed.add(future)
+
+        # As on local workers, a job is handed over only when a thread is free, and only while
+        # the caller has not stopped, which it may do on the outcome before: a job queued on a
+        # worker would start there before the caller had seen that outcome.
+        for _ in range(min(self.workers, len(todo))):
+            submit()
+        stopping = False
         while completed.count():
-            if self._interrupted:
-                # The scheduler's cancel reaches no running thread: a LocalCluster's workers
-                # are ended here, so that nothing writes after the caller reads the files.
-                self.client.cancel(list(futures))
-                self.close()
-                return
+            if self._interrupted and not stopping:
+                # A job not begun returns without running, the trainings in progress
+                # checkpoint their step and end; their outcomes come back as any other.
+                stop.set()
+                stopping = True
             if not completed.has_ready():
                 time.sleep(_POLL_S)
                 continue
@@ -350,7 +376,10 @@ class DaskExecutor:
                     outcome = future.result()
                 except Exception as exc:  # noqa: BLE001  a lost worker: the caller records it
                     outcome = exc
-                yield futures[future], outcome
+                if not isinstance(outcome, _NotStarted):
+                    yield futures[future], outcome
+                if todo and not self._interrupted:
+                    submit()
 
     def close(self) -> None:
         if self.client is None:
@@ -362,17 +391,56 @@ class DaskExecutor:
             self._cluster = None
 
 
-def _ignore_stop_signals(distributed):
-    """A Dask worker plugin: the LocalCluster's workers ignore SIGINT and SIGTERM (a terminal's
-    Ctrl-C reaches the whole process group); the study stops them through the client."""
+def _dask_job(fn: Callable[[T], Any], item: T, stop_name: str) -> Any:
+    """A job on a Dask worker: fn(item) in a worker thread, where no signal handler runs; a
+    training in it stops after its step (checkpointed, hjbcheck.training.loop) as on a signal
+    once the study stops (the Event `stop_name`) or nobody wants its outcome any more (the
+    scheduler cancelled it: its client is gone, a killed study). A job begun after the study
+    stopped returns without running."""
+    from distributed import Event, get_worker
+    from distributed.worker import thread_state
 
-    class IgnoreStopSignals(distributed.WorkerPlugin):
+    stop = Event(stop_name)
+    if stop.is_set():
+        return _NotStarted()
+    worker, key = get_worker(), thread_state.key
+    with signals.stoppable() as handle:
+        done = threading.Event()
+
+        def watch() -> None:
+            polls = 0
+            while not done.wait(_POLL_S):
+                task = worker.state.tasks.get(key)
+                polls += 1
+                # The Event is the scheduler's (a call to it): looked at less often.
+                if (task is None or task.state == "cancelled"
+                        or (polls % _EVENT_POLLS == 0 and stop.is_set())):
+                    handle.stop(signal.SIGINT)
+                    return
+
+        threading.Thread(target=watch, daemon=True).start()
+        try:
+            return fn(item)
+        finally:
+            done.set()
+
+
+def _stop_on_signals(distributed):
+    """A Dask worker plugin: a SIGINT or SIGTERM to a LocalCluster's worker stops the trainings
+    in it after their step (`signals.stop_all`) instead of ending the worker: their records come
+    back interrupted and the study stops (a terminal's Ctrl-C reaches the whole process group,
+    and the study stops the jobs through the client as well)."""
+
+    def handler(signum: int, frame) -> None:
+        signals.stop_all(signum)
+
+    class StopOnSignals(distributed.WorkerPlugin):
         def setup(self, worker) -> None:
             if threading.current_thread() is threading.main_thread():
-                signal.signal(signal.SIGINT, signal.SIG_IGN)
-                signal.signal(signal.SIGTERM, signal.SIG_IGN)
+                signal.signal(signal.SIGINT, handler)
+                signal.signal(signal.SIGTERM, handler)
 
-    return IgnoreStopSignals()
+    return StopOnSignals()
 
 
 EXECUTORS = ("local", "dask")

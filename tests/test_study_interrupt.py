@@ -4,11 +4,16 @@ Real `python -m hjbcheck.cli study` processes (one local worker each, in their o
 train a study of one variant and two seeds. Once the first run has checkpointed, the test
 freezes the study's process group (SIGSTOP), checks that the run is still far from its last
 step (so the signal cannot land after its training ended), sends the signal to the study
-process alone or to the whole group (a terminal's Ctrl-C), and lets the group go on (SIGCONT).
+process alone, to the whole group (a terminal's Ctrl-C) or to its workers alone, and lets the
+group go on (SIGCONT).
 Each study must then end with 130 (SIGINT) or 143 (SIGTERM), one line that names the command
 that resumes it, the first run recorded as interrupted at the step its run file holds, the
 second not started, no temporary or lock file left and no process of it left; the rerun of the
 same command ends with the numbers of an uninterrupted study.
+
+Beside them: a run whose run file another process holds (running elsewhere) is interrupted, not
+failed; and a study on a Dask cluster given by its scheduler address, SIGKILLed, leaves no
+training running there.
 """
 
 from __future__ import annotations
@@ -44,8 +49,10 @@ algo = "vip"
 # (signal, to whom, executor) of each interrupted study: the study process alone ("study"),
 # its whole process group ("group", a terminal's Ctrl-C), or its workers alone ("workers").
 CASES = {"sigint": (signal.SIGINT, "study", "local"), "ctrl-c": (signal.SIGINT, "group", "local"),
-         "sigterm-group": (signal.SIGTERM, "group", "local")}
+         "sigterm-group": (signal.SIGTERM, "group", "local"),
+         "sigint-workers": (signal.SIGINT, "workers", "local")}
 SLOW_CASES = {"sigterm": (signal.SIGTERM, "study", "local"),
+              "dask-sigint-workers": (signal.SIGINT, "workers", "dask"),
               "dask-ctrl-c": (signal.SIGINT, "group", "dask")}
 
 
@@ -217,6 +224,13 @@ def test_ctrl_c_to_the_process_group_stops_the_study(interrupted):
     _check_stopped(interrupted["ctrl-c"], signal.SIGINT)
 
 
+def test_sigint_to_the_workers_alone_stops_the_study(interrupted):
+    """SIGINT to the study's workers and no other process: the training stops itself
+    (checkpointed), its run is interrupted, not failed, and the study starts no other run: it
+    ends as with SIGINT to the study process."""
+    _check_stopped(interrupted["sigint-workers"], signal.SIGINT)
+
+
 def test_sigterm_to_the_process_group_stops_the_study(interrupted, reference, monkeypatch):
     """SIGTERM to every process of the study: exit 143, the same records; the local pool's
     forkserver outlives it (else the pool takes its workers for dead). The rerun resumes."""
@@ -239,6 +253,9 @@ def test_sigterm_to_the_study_process_and_ctrl_c_to_a_dask_study(tmp_path_factor
     done = _interrupt(SLOW_CASES, tmp_path_factory, study_cache)
     _check_stopped(done["sigterm"], signal.SIGTERM)
     _check_stopped(done["dask-ctrl-c"], signal.SIGINT, local=False)
+    # A LocalCluster's workers alone: their trainings stop after their step (a worker plugin)
+    # as a local worker's do; before, the workers ignored it and the study ran on.
+    _check_stopped(done["dask-sigint-workers"], signal.SIGINT)
     monkeypatch.setenv("HJBCHECK_CACHE", str(study_cache))
     for case in done.values():
         out = case[1]
@@ -246,3 +263,95 @@ def test_sigterm_to_the_study_process_and_ctrl_c_to_a_dask_study(tmp_path_factor
         assert _numbers(json.loads((out / "results.json").read_text())) == _numbers(reference)
         assert not list(out.rglob("*.tmp")) and not list(out.rglob(".*.lock"))
 
+
+HOLD_LOCK = """
+import sys
+from pathlib import Path
+from hjbcheck.support.locks import exclusive_lock
+with exclusive_lock(Path(sys.argv[1]), "busy"):
+    print("held", flush=True)
+    sys.stdin.read()
+"""
+
+
+def test_a_run_whose_file_another_process_holds_is_not_failed(tmp_path, study_cache, reference,
+                                                              capsys):
+    """Seed 2's run file locked by another process (a training of a killed study's job still
+    running on a cluster, say): the study records that run interrupted with no signal at the
+    steps its run file holds, not failed; it trains the other to the reference's numbers and
+    exits 1 saying how many ran elsewhere. Once the lock is free a rerun trains it."""
+    path = tmp_path / "s.toml"
+    path.write_text(STUDY)
+    out = tmp_path / "out"
+    lock = out / "runs" / "vip" / "seed-2" / ".run.pt.lock"
+    holder = subprocess.Popen([sys.executable, "-c", HOLD_LOCK, str(lock)], env=_env(
+        tmp_path, study_cache), stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline() == "held\n"
+        code = cli.main(["study", str(path), "--out", str(out), "--workers", "1", "--quiet"])
+    finally:
+        holder.stdin.close()
+        holder.wait()
+    assert code == 1
+    assert ("2 runs, 1 ok, 0 failed, 1 running elsewhere (run the study again once they "
+            "stop, to resume them)") in capsys.readouterr().out
+    results = json.loads((out / "results.json").read_text())
+    first, second = results["runs"]
+    assert first["status"] == "ok", first
+    assert second["status"] == "interrupted" and second["signal"] is None, second
+    assert second["error"] is None and second["step"] == 0 and second["metrics"] == {}
+    assert "running elsewhere (another process holds its run file) at step 0 of 100" in (
+        out / "results.md").read_text()
+    assert _numbers(results)[("vip", 1)] == _numbers(reference)[("vip", 1)]
+    assert cli.main(["study", str(path), "--out", str(out), "--workers", "1", "--quiet"]) == 0
+    assert _numbers(json.loads((out / "results.json").read_text())) == _numbers(reference)
+
+
+@pytest.mark.slow
+def test_a_killed_study_on_a_scheduler_leaves_no_training_running(tmp_path, study_cache,
+                                                                  reference, monkeypatch,
+                                                                  capsys):
+    """`--executor dask --scheduler ADDRESS`: the study process SIGKILLed while both runs
+    train on the cluster's two workers. The scheduler drops the dead client's jobs and each
+    training stops after its step (checkpointed) instead of running on to its end; the rerun
+    resumes them to the uninterrupted study's numbers."""
+    distributed = pytest.importorskip("dask.distributed")
+    path = tmp_path / "s.toml"
+    path.write_text(STUDY)
+    out = tmp_path / "out"
+    runs = [out / "runs" / "vip" / f"seed-{seed}" for seed in (1, 2)]
+    env = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  host="127.0.0.1", dashboard_address=":0", env=env) as cluster:
+        argv = [sys.executable, "-m", "hjbcheck.cli", "study", str(path), "--out", str(out),
+                "--executor", "dask", "--scheduler", cluster.scheduler_address, "--quiet"]
+        with open(tmp_path / "stderr", "w") as err:
+            proc = subprocess.Popen(argv, cwd=tmp_path, env=_env(tmp_path, study_cache),
+                                    stdout=subprocess.DEVNULL, stderr=err,
+                                    start_new_session=True)
+        try:
+            while (min(_last_step(r / "run.csv") for r in runs) < 5
+                   and proc.poll() is None):
+                time.sleep(0.02)
+            assert proc.poll() is None, (tmp_path / "stderr").read_text()
+            proc.kill()
+            proc.wait()
+            # The trainings end within a step or so: their run files' locks go (a hang guard).
+            end = time.monotonic() + 60
+            while any((r / ".run.pt.lock").exists() for r in runs) and time.monotonic() < end:
+                time.sleep(0.05)
+            time.sleep(1.0)  # and nothing takes them again
+            steps = [read_run_file(r / "run.pt")["steps"] for r in runs]
+            assert not any((r / ".run.pt.lock").exists() for r in runs), steps
+            assert max(steps) <= STEPS // 2, f"the trainings ran on: {steps}"
+            monkeypatch.chdir(tmp_path)
+            assert cli.main(argv[3:]) == 0
+        finally:
+            try:
+                os.killpg(proc.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+    assert "2 runs, 2 ok, 0 failed" in capsys.readouterr().out
+    results = json.loads((out / "results.json").read_text())
+    assert [r["state"] for r in results["runs"]] == ["resume", "resume"]
+    assert _numbers(results) == _numbers(reference)

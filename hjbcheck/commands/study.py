@@ -1,7 +1,7 @@
 """`hjbcheck study FILE --out DIR`: train and audit every run of a study file (hjbcheck.study).
 
-Exit status: 0 when every run succeeded, 1 when some failed (the results are written either
-way), 2 bad input (nothing run), 130 or 143 interrupted.
+Exit status: 0 when every run succeeded, 1 when some failed or ran elsewhere (the results are
+written either way), 2 bad input (nothing run), 130 or 143 interrupted.
 """
 
 from __future__ import annotations
@@ -39,8 +39,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "Ctrl-C (SIGINT) or SIGTERM: no run starts after it, the trainings in progress\n"
         "  checkpoint their step and end (interrupted runs), the results are written and\n"
         "  the command exits (130, 143); run it again to resume.\n"
-        "exit status: 0 every run ok, 1 some runs failed (see results.md), 2 bad input,\n"
-        "  130 or 143 interrupted."
+        "exit status: 0 every run ok, 1 some runs failed or ran elsewhere (see results.md),\n"
+        "  2 bad input, 130 or 143 interrupted."
     )
     p.add_argument("study", help="the study file (TOML; see studies/)")
     p.add_argument("--out", required=True, help="study directory (created; reused to resume)")
@@ -112,7 +112,11 @@ def run(args) -> int:
             f"resume with: {command_line(getattr(args, '_argv', sys.argv[1:]))}\n")
         return 128 + signum
     failed = [r for r in records if r["status"] == "failed"]
+    # Interrupted without a signal: another process holds their run files (hjbcheck.study.runner).
+    elsewhere = [r for r in records if r["status"] == "interrupted"]
+    note = (f", {len(elsewhere)} running elsewhere (run the study again once they stop, to "
+            "resume them)" if elsewhere else "")
     print(f"wrote {out / 'results.md'}, results.csv and results.json: {len(records)} runs, "
-          f"{len(records) - len(failed)} ok, {len(failed)} failed")
-    return 1 if failed else 0
+          f"{len(records) - len(failed) - len(elsewhere)} ok, {len(failed)} failed{note}")
+    return 1 if failed or elsewhere else 0
 

@@ -36,7 +36,7 @@ from hjbcheck.support import config as hconfig
 from hjbcheck.support import files
 from hjbcheck.support.config import first_difference
 from hjbcheck.support.errors import UserError
-from hjbcheck.support.locks import exclusive_lock
+from hjbcheck.support.locks import Busy, exclusive_lock
 from hjbcheck.training.config import RunConfig, TrainConfig
 
 __all__ = ["execute", "finished_metrics", "job_state", "one_line", "reuse_finished", "run_record"]
@@ -191,6 +191,20 @@ def run_record(job: Job, status: str, state: str = "", metrics: dict | None = No
             "signal": signame}
 
 
+def _elsewhere_record(job: Job, state: str, seconds: float | None = None) -> dict:
+    """The record of a run that another process is training or auditing now (it holds the run
+    file's or the audit's lock): on a cluster, the job of an earlier study whose process was
+    killed, which stops after its step. Interrupted, not failed: no signal, the steps its run
+    file holds; a rerun resumes it."""
+    from hjbcheck.training.runfile import read_run_file
+
+    try:
+        step = int(read_run_file(job.run)["steps"])
+    except (UserError, OSError, ValueError, KeyError):
+        step = 0
+    return run_record(job, "interrupted", state, seconds=seconds, step=step)
+
+
 def _train_and_audit(job: Job, state: str) -> None:
     """Train (state "new") or resume the run as `state` says, then audit it."""
     from hjbcheck import tasks
@@ -233,8 +247,10 @@ def execute(job: Job) -> dict:
     The record: variant, seed, status ("ok", "failed" or "interrupted"), state (what was done:
     "new", "resume", "audit", "done"), error (one line, or None), metrics (read_metrics), run,
     audit, seconds, reused_from (the run file --reuse copied, or None), and for an interrupted
-    training the step saved and the signal's name (step, signal; else None). Any error of the
-    run is caught and recorded: the study goes on.
+    training the step saved and the signal's name (step, signal; else None). A run that another
+    process holds (its run file's or audit's lock) is interrupted with no signal: running
+    elsewhere (`_elsewhere_record`). Any error of the run is caught and recorded: the study
+    goes on.
     """
     import torch
     from threadpoolctl import threadpool_limits
@@ -255,6 +271,8 @@ def execute(job: Job) -> dict:
     except TrainingInterrupted as stop:  # checkpointed: a rerun resumes it
         return run_record(job, "interrupted", state, seconds=time.perf_counter() - t0,
                           step=stop.step, signame=signal.Signals(stop.signum).name)
+    except Busy:  # running elsewhere: a job of an earlier study whose process was killed
+        return _elsewhere_record(job, state, seconds=time.perf_counter() - t0)
     except Exception as exc:  # noqa: BLE001  a failed run is recorded; the others go on
         return run_record(job, "failed", state, error=one_line(exc),
                           seconds=time.perf_counter() - t0)

@@ -238,7 +238,8 @@ def _results_md(header: dict, records: list[dict], agg: dict) -> str:
         cells = [_g(r["metrics"].get(m)) for m in head]
         note = f"copied from {r['reused_from']} (--reuse)" if r.get("reused_from") else ""
         if r["status"] == "interrupted":
-            note = f"{r['signal']} at step {r['step']} of {header['steps']}; a rerun resumes it"
+            why = r["signal"] or "running elsewhere (another process holds its run file)"
+            note = f"{why} at step {r['step']} of {header['steps']}; a rerun resumes it"
         error = (r["error"] or note).replace("|", "\\|")
         lines.append(f"| {r['variant']} | {r['seed']} | {r['status']} | " + " | ".join(cells)
                      + f" | {error} |")

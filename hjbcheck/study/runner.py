@@ -16,7 +16,16 @@ exit status is 130 (SIGINT) or 143 (SIGTERM). An interrupted run is no failure: 
 leaves it out as it does a pending one, and running the study again resumes it from its
 checkpoint, to the numbers of an uninterrupted study. A second signal stops the study at once
 (the runs in progress keep their last checkpoint). A training that a signal to its worker alone
-interrupts stops the study likewise.
+interrupts (a local worker, or a Dask LocalCluster's) stops the study likewise.
+
+A killed study (SIGKILL, no handler runs): its local workers and its own LocalCluster end with
+it; on a cluster given by --scheduler the scheduler drops the dead client's jobs, and the
+trainings in progress stop after their step as on a signal (hjbcheck.executors), their run
+files at that checkpoint. Running elsewhere: a rerun started while such a job still holds a run
+file's lock (or a user's own `hjbcheck train` into it) records that run "interrupted" with no
+signal and the steps its run file holds, never "failed": another process is doing it, and a
+rerun once it stops resumes it. The study goes on with the other runs (nothing else waits on
+that one), and the command exits 1, saying how many ran elsewhere.
 """
 
 from __future__ import annotations
@@ -59,8 +68,9 @@ class RunProgress:
     def update(self, record: dict) -> None:
         if record["status"] == "interrupted":
             if self.enabled:
+                why = record["signal"] or "running elsewhere"
                 sys.stderr.write(f"study: {record['variant']} seed {record['seed']} "
-                                 f"interrupted ({record['signal']}) at step {record['step']}\n")
+                                 f"interrupted ({why}) at step {record['step']}\n")
                 sys.stderr.flush()
             return
         self.done += 1
@@ -147,7 +157,7 @@ def run_jobs(study: Study, out: Path, executor, jobs: list[Job], budget: str,
             if isinstance(outcome, BaseException):  # the engine lost the job (a dead worker)
                 outcome = (_stopped_record(job, stop.name) if stop.signum is not None
                            else run_record(job, "failed", error=one_line(outcome)))
-            if outcome["status"] == "interrupted":
+            if outcome["status"] == "interrupted" and outcome["signal"] is not None:
                 if stop.signum is None:  # a signal to its worker alone
                     stop.stop(signal.Signals[outcome["signal"]])
                 else:  # the study's (its worker may have had the forwarded SIGINT last)

@@ -11,13 +11,17 @@ from pathlib import Path
 from hjbcheck.support.errors import UserError
 from hjbcheck.support.files import temporaries
 
-__all__ = ["exclusive_lock"]
+__all__ = ["Busy", "exclusive_lock"]
+
+
+class Busy(UserError):
+    """Another process holds the lock: it is doing that work now (`exclusive_lock`)."""
 
 
 @contextlib.contextmanager
 def exclusive_lock(lock: Path, busy: str, guards=()) -> Iterator[None]:
     """Hold an advisory lock on the file `lock` (created, and removed on the way out), or raise
-    UserError(busy) at once when another process holds it. The kernel releases the lock when
+    Busy(busy) at once when another process holds it. The kernel releases the lock when
     the process ends, however it ends; a file left by a killed process is free and taken over.
     Not POSIX: no lock.
 
@@ -36,7 +40,7 @@ def exclusive_lock(lock: Path, busy: str, guards=()) -> Iterator[None]:
             fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             fh.close()
-            raise UserError(busy) from None
+            raise Busy(busy) from None
         try:  # the file locked must still be the one at `lock` (a holder may have removed it)
             if os.stat(lock).st_ino == os.fstat(fh.fileno()).st_ino:
                 break
