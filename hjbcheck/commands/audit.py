@@ -14,7 +14,7 @@ import sys
 from pathlib import Path
 
 from hjbcheck.audit.core import DEFAULT_DT_GRID, audit_critic
-from hjbcheck.audit.environment.writer import check_settings
+from hjbcheck.audit.environment.writer import DEFAULT_DT, DEFAULT_STATES, check_settings
 from hjbcheck.audit.result import default_out_dir
 from hjbcheck.audit.sections import ComparedRun, RunSource
 from hjbcheck.audit.verdict import DEFAULT_THRESHOLDS, parse_thresholds
@@ -55,12 +55,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="neither read nor write the ground-truth cache")
     p.add_argument("--device", default="cpu", help="torch device of the networks (default cpu)")
     threads.add_argument(p)
-    p.add_argument("--mc-states", type=int, default=32, metavar="N",
+    p.add_argument("--mc-states", type=int, default=DEFAULT_STATES, metavar="N",
                    help="environment tasks (no analytic truth): states of the Monte-Carlo audit "
-                        "(default 32)")
-    p.add_argument("--mc-dt", type=float, default=0.01, metavar="DT",
+                        "(default %(default)s)")
+    p.add_argument("--mc-dt", type=float, default=DEFAULT_DT, metavar="DT",
                    help="environment tasks: decision interval of the Monte-Carlo rollouts, "
-                        "checked at 2 DT (default 0.01)")
+                        "checked at 2 DT (default %(default)s)")
     p.add_argument("--model-dts", default=None, metavar="DT,...",
                    help="environment tasks: comma-separated dt of the learned-model accuracy "
                         "and VGI contraction sections (default: dt_min/2, dt_min, middle, "

@@ -1,11 +1,10 @@
 """An environment task's audit in a study: the task has no analytic truth, so each run gets the
-Monte-Carlo audit of `hjbcheck audit` (audit.json and report.md, hjbcheck.audit.monte_carlo) and
+Monte-Carlo audit that `hjbcheck audit` writes (hjbcheck.audit.environment.write_audit) and
 beside it policy-return.json, the returns of the run's deterministic policy that the study's
 tables compare."""
 
 from __future__ import annotations
 
-import argparse
 import math
 from pathlib import Path
 
@@ -21,32 +20,14 @@ POLICY_RETURN_SCHEMA = "hjbcheck.study.policy_return/1"
 EPISODES = 100
 
 
-# wired to the audit library by the lead
-def _audit_command(argv: list[str], run: bool) -> argparse.Namespace:
-    """`hjbcheck audit`'s options parsed from `argv` by its own parser (its defaults and
-    checks); with `run`, that audit run on them, its summary on stdout suppressed (the study
-    has results.md)."""
-    import contextlib
-    import io
-
-    from hjbcheck.commands import audit as command
-
-    parser = argparse.ArgumentParser(prog="hjbcheck audit")
-    command.add_arguments(parser)
-    args = parser.parse_args(argv)
-    if run:
-        with contextlib.redirect_stdout(io.StringIO()):
-            command.run(args)
-    return args
-
-
 def monte_carlo_settings(given: dict) -> dict:
     """The jobs' Monte-Carlo audit settings from the study file's [audit] `given` (seed,
     mc_states, mc_dt, episodes): {"method": "monte_carlo", "states", "dt", "seed",
     "episodes"}, `hjbcheck audit`'s defaults (and EPISODES) for those it leaves out."""
-    defaults = _audit_command(["run.pt"], run=False)
-    return {"method": "monte_carlo", "states": given.get("mc_states", defaults.mc_states),
-            "dt": given.get("mc_dt", defaults.mc_dt), "seed": given.get("seed", defaults.seed),
+    from hjbcheck.audit.environment import DEFAULT_DT, DEFAULT_STATES
+
+    return {"method": "monte_carlo", "states": given.get("mc_states", DEFAULT_STATES),
+            "dt": given.get("mc_dt", DEFAULT_DT), "seed": given.get("seed", 0),
             "episodes": given.get("episodes", EPISODES)}
 
 
@@ -70,7 +51,8 @@ def _episode_returns(env, policy, count: int, seed: int):
 def audit_environment_run(run_file: str, audit_dir: str, settings: dict) -> None:
     """Audit the run file of an environment task into `audit_dir`.
 
-    First `hjbcheck audit RUN.pt` itself (the Monte-Carlo audit.json and report.md), then
+    First the audit `hjbcheck audit RUN.pt` writes (write_audit: audit.json, report.md and the
+    figures), then
     policy-return.json with the run's deterministic policy's returns: the mean over the audit's
     states of the Monte-Carlo value the audit compares V with (audit.json keeps only the
     comparison), and the mean over the task's episodes (`_episode_returns`), the one return
@@ -88,13 +70,12 @@ def audit_environment_run(run_file: str, audit_dir: str, settings: dict) -> None
     import numpy as np
 
     from hjbcheck import tasks
-    from hjbcheck.audit.environment import monte_carlo
+    from hjbcheck.audit.environment import monte_carlo, write_audit
     from hjbcheck.training.runfile import load_run
 
     a = settings
-    _audit_command([run_file, "--out", audit_dir, "--mc-states", str(a["states"]),
-                    "--mc-dt", repr(a["dt"]), "--seed", str(a["seed"])], run=True)
     run = load_run(run_file)
+    write_audit(run, audit_dir, states=a["states"], dt=a["dt"], seed=a["seed"], source=run_file)
     # The audit's states and rollouts (monte_carlo.audit_run): the same seed and dt.
     env = tasks.environment(run.task, a["seed"])
     policy = monte_carlo.policy_of(run.algo)

@@ -21,6 +21,7 @@ an analytic task through its environment adapter) is audited against its own sim
 
 from hjbcheck.audit.environment.model_sections import audit_environment
 from hjbcheck.audit.environment.sections import MONTE_CARLO_SCHEMA, MonteCarloAudit
-from hjbcheck.audit.environment.writer import write_audit
+from hjbcheck.audit.environment.writer import DEFAULT_DT, DEFAULT_STATES, write_audit
 
-__all__ = ["MONTE_CARLO_SCHEMA", "MonteCarloAudit", "audit_environment", "write_audit"]
+__all__ = ["DEFAULT_DT", "DEFAULT_STATES", "MONTE_CARLO_SCHEMA", "MonteCarloAudit",
+           "audit_environment", "write_audit"]

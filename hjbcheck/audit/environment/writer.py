@@ -28,6 +28,11 @@ from hjbcheck.support.errors import UserError
 __all__ = ["check_settings", "write_audit"]
 
 
+# The Monte-Carlo audit's defaults (`hjbcheck audit`'s --mc-states and --mc-dt, a study's
+# [audit] mc_states and mc_dt).
+DEFAULT_STATES = 32
+DEFAULT_DT = 0.01
+
 def check_settings(states: int, dt: float) -> None:
     """UserError (one line) unless there is at least one state and the rollouts' dt is a
     positive number; the command line checks this before it loads the run.
@@ -71,7 +76,8 @@ def _source(run, source) -> RunSource:
     return RunSource.of(source, run)
 
 
-def write_audit(run, out_dir, *, states: int, dt: float, seed: int,
+def write_audit(run, out_dir, *, states: int = DEFAULT_STATES, dt: float = DEFAULT_DT,
+                seed: int = 0,
                 model_dts: Sequence[float] | None = None,
                 sweep_dts: Sequence[float] | None = None,
                 source: RunSource | str | os.PathLike | None = None) -> MonteCarloAudit:
@@ -92,10 +98,11 @@ def write_audit(run, out_dir, *, states: int, dt: float, seed: int,
     out_dir : str or os.PathLike
         The audit directory (created with its parents where missing).
     states : int
-        States of the audit, sampled along the run's policy (``--mc-states``), >= 1.
+        States of the audit, sampled along the run's policy (``--mc-states``), >= 1
+        (default DEFAULT_STATES).
     dt : float
         Decision interval of the Monte-Carlo rollouts, checked at 2 dt (``--mc-dt``);
-        positive, at most the audit's horizon ln(1000) / rho.
+        positive, at most the audit's horizon ln(1000) / rho (default DEFAULT_DT).
     seed : int
         Seeds the states, the rollouts and the simulator's differences (``--seed``), >= 0.
     model_dts : sequence of float, optional
