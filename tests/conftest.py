@@ -50,7 +50,7 @@ def real_run(tmp_path_factory) -> bytes:
     """The bytes of a real run.pt with training state (12 steps, tiny networks)."""
     from hjbcheck import tasks
     from hjbcheck.algorithms.registry import get_algorithm
-    from hjbcheck.support.config import RunConfig, TrainConfig
+    from hjbcheck.training.config import RunConfig, TrainConfig
     from hjbcheck.training.loop import train
 
     out = tmp_path_factory.mktemp("real") / "run.pt"
