@@ -1,4 +1,9 @@
-"""hjbcheck: train continuous-time multi-agent critics (VIP) and audit them against ground truth."""
+"""hjbcheck: train continuous-time multi-agent critics (VIP) and audit them against ground truth.
+
+The layout (docs/architecture.md, "Layout"): commands/ over figures/, study/, audit/ and
+training/, over algorithms/, groundtruth, tasks/ and support/; analytic/ beside the package
+holds the ground truth that needs no torch. The Python entry point is `audit_critic`.
+"""
 
 __all__ = ["audit_critic"]
 

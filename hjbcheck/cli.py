@@ -1,10 +1,10 @@
 """`hjbcheck train | audit | groundtruth | ...`: the command line.
 
-Each subcommand lives in its own module, which provides `add_arguments(parser)` and
-`run(args) -> int`. Only the module of the subcommand given is imported, so that `hjbcheck
---help` and `hjbcheck groundtruth --help` never load torch. Bad input (a UserError or
-ProblemError raised anywhere below) is reported in one line on stderr with exit status 2 and no
-traceback.
+Each subcommand lives in its own module of hjbcheck.commands, which provides
+`add_arguments(parser)` and `run(args) -> int`. Only the module of the subcommand given is
+imported, so that `hjbcheck --help` and `hjbcheck groundtruth --help` never load torch. Bad
+input (a UserError or ProblemError raised anywhere below) is reported in one line on stderr with
+exit status 2 and no traceback.
 """
 
 from __future__ import annotations
