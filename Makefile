@@ -32,9 +32,11 @@ demo: venv
 		$$(test -f $(RUN_DIR)/run.pt && echo --resume)
 	$(BIN)/hjbcheck audit $(RUN_DIR)/run.pt
 
-# One worker per core (pytest-xdist); a test file stays on one worker, so that its module-scoped
-# fixtures (tiny trainings, audits, studies) are built once, not once per worker.
-XDIST := -n auto --dist loadfile
+# pytest-xdist, one worker more than cores: many tests wait on subprocesses and signals, and the
+# extra worker fills that time (2 cores: 405 s with 2 workers, 362 s with 3, 1451 tests). A test
+# file stays on one worker, so that its module-scoped fixtures (tiny trainings, audits, studies)
+# are built once, not once per worker.
+XDIST := -n $(shell expr $$(nproc 2>/dev/null || echo 1) + 1) --dist loadfile
 
 test: $(VENV)/.installed-test
 	$(BIN)/python -m pytest $(XDIST)
