@@ -18,6 +18,7 @@ its own order, so that a seed gives the weights it always gave.
 
 from __future__ import annotations
 
+import abc
 from typing import Any
 
 import numpy as np
@@ -37,7 +38,7 @@ def seeded_generator(seed: int, device: torch.device) -> torch.Generator:
     return torch.Generator(device=device).manual_seed(int(seed))
 
 
-class AlgorithmBase:
+class AlgorithmBase(abc.ABC):
     """What every algorithm sets up first (see the module docstring).
 
     Parameters
@@ -90,9 +91,9 @@ class AlgorithmBase:
         return torch.as_tensor(v, dtype=self.dtype, device=self.device)
 
     # -- acting -------------------------------------------------------------------------------
+    @abc.abstractmethod
     def policy(self, x, dt) -> torch.Tensor:
         """The deterministic joint action (M, m)."""
-        raise NotImplementedError
 
     def _exploration_std(self, step: int) -> float:
         """The noise level (fraction of u_max) of acting at environment step `step`: the
@@ -112,9 +113,9 @@ class AlgorithmBase:
         return self.task.clip_action(u)
 
     # -- values -------------------------------------------------------------------------------
+    @abc.abstractmethod
     def value(self, x) -> torch.Tensor:
         """V(x): (M,), differentiable with respect to a tensor x that requires grad."""
-        raise NotImplementedError
 
     def value_grad(self, x) -> torch.Tensor:
         """grad V(x): (M, n) by autograd through `value`, detached."""

@@ -3,6 +3,7 @@ whole, and says how to resume."""
 
 from __future__ import annotations
 
+import abc
 import contextlib
 import signal
 import threading
@@ -13,7 +14,7 @@ __all__ = ["SIGNALS", "SignalScope", "StopAfterStep", "Stoppable", "stop_all", "
 SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
-class SignalScope:
+class SignalScope(abc.ABC):
     """Within the block, SIGINT and SIGTERM go to `_handle`; on the way out the previous
     handlers come back. Python runs handlers in the main thread only, so elsewhere the block
     leaves the signals alone (their defaults, or the main thread's handlers)."""
@@ -27,8 +28,9 @@ class SignalScope:
         """The signal's name (\"SIGINT\"), or None while none came."""
         return None if self.signum is None else signal.Signals(self.signum).name
 
+    @abc.abstractmethod
     def _handle(self, signum: int, frame) -> None:
-        raise NotImplementedError
+        """What a signal does within the block."""
 
     def __enter__(self):
         if threading.current_thread() is threading.main_thread():

@@ -36,6 +36,7 @@ from the transitions (algo.model "learned", VIP's hjbcheck.algorithms.networks n
 
 from __future__ import annotations
 
+import abc
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -323,10 +324,10 @@ class PolicyIteration(StateFeedbackBase):
         f = self.dynamics.rate(x, u, x.new_zeros(x.shape[0]))
         return self.reward_model.reward(x, u) + (grad_V * f).sum(dim=1)
 
+    @abc.abstractmethod
     def evaluation_loss(self, batch: Mapping[str, torch.Tensor]) -> torch.Tensor:
         """The squared residual of the policy's Bellman equation (DPI: differential; IPI:
         integral), a dimensionless scalar."""
-        raise NotImplementedError
 
     def evaluation_step(self, batch: Mapping[str, torch.Tensor]) -> float:
         """One gradient step of the policy evaluation (the policy frozen)."""

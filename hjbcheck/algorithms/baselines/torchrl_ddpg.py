@@ -81,7 +81,7 @@ class MATD3Config(TorchRLMADDPGConfig):
             raise UserError(f"algo.policy_delay must be >= 1, got {self.policy_delay}")
 
 
-class _CentralisedDeterministic(AlgorithmBase, abc.ABC):
+class _CentralisedDeterministic(AlgorithmBase):
     """The two methods' shared part; implements hjbcheck.algorithms.protocol.Algorithm (acting
     and grad V: hjbcheck.algorithms.base.AlgorithmBase).
 
