@@ -224,6 +224,8 @@ LEARNING: dict[str, Learning] = {
     "vip": Learning("vip", VIP, "policy", 300, 3.0),
     "vip-novgi": Learning("vip-novgi", VIP, "policy", 300, 3.0),
     "vip-pathwise": Learning("vip", {**VIP, "actor_gradient": "pathwise"}, "policy", 300, 3.0),
+    "vip-lookahead": Learning("vip", {**VIP, "actor_gradient": "pathwise", "actor_lookahead": 3},
+                              "policy", 300, 3.0),
     "dpi": Learning("dpi", {**PI, "model": "exact", "evaluation_steps": 20,
                             "improvement_steps": 20}, "policy", 300, 4.0),
     "dpi-learned": Learning("dpi", {**PI, "model": "learned", "model_hidden": [32, 32],
@@ -416,6 +418,7 @@ MUTATIONS = [
              _std_changed_before_the_epochs),
     Mutation("IPI's input-coupled term removed", "ipi", _no_input_coupling),
     Mutation("VIP's pathwise actor ascending -A", "vip-pathwise", flip_loss_sign("actor_optim")),
+    Mutation("VIP's lookahead actor ascending -J", "vip-lookahead", flip_loss_sign("actor_optim")),
 ]
 
 

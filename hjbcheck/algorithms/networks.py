@@ -86,6 +86,21 @@ def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
         q.lerp_(p, tau)
 
 
+def robust_square(error: torch.Tensor, huber: float | None = None) -> torch.Tensor:
+    """error^2 elementwise, or with `huber` = delta > 0 the Huber loss 2 huber_delta(error),
+    equal to error^2 within |error| <= delta and growing as 2 delta |error| - delta^2 beyond.
+
+    Why: a few transitions far from the rest (MPE's stiff contacts: rates 5-20 standard
+    deviations out) dominate a squared loss, and the fit of everything else stays at its error
+    floor; on mpe-spread the velocity rate's median error at contact-free states is 13% after
+    10000 Adam steps with the square, 2.7% with delta 0.1 (docs/algorithms/vip.md).
+    """
+    if huber is None:
+        return error ** 2
+    return 2.0 * torch.nn.functional.huber_loss(error, torch.zeros_like(error), reduction="none",
+                                                delta=float(huber))
+
+
 class Standardiser(nn.Module):
     """z = (v - mean) / std per feature, with mean and std buffers set once from data by `fit`.
 
@@ -174,8 +189,11 @@ class DynamicsModel(nn.Module):
         """x' = x + dt h(x, u, dt): (M, n)."""
         return x + dt[:, None] * self.rate(x, u, dt)
 
-    def loss(self, x, u, dt, x_next) -> torch.Tensor:
-        """Paper eq. dyna, ||F(x, u, dt) - x'||^2, per state coordinate divided by (dt std_rate)^2.
+    def loss(self, x, u, dt, x_next, huber: float | None = None) -> torch.Tensor:
+        """Paper eq. dyna, ||F(x, u, dt) - x'||^2, per state coordinate divided by (dt std_rate)^2;
+        with `huber` = delta, the Huber loss of each standardised coordinate's error instead
+        (quadratic within delta standard deviations, linear beyond, scaled to agree with the
+        square for small errors: `robust_square`).
 
         With F = x + dt h this is the squared error of the standardised rate, ||(h - (x'-x)/dt)
         / std_rate||^2: every dt counts alike, where eq. dyna as written weights a sample by
@@ -185,7 +203,7 @@ class DynamicsModel(nn.Module):
         """
         target = self.rate_norm((x_next - x) / dt[:, None])
         pred = self.net(self.input_norm(torch.cat([x, u, dt[:, None]], dim=1)))
-        return ((pred - target) ** 2).sum(dim=1).mean()
+        return robust_square(pred - target, huber).sum(dim=1).mean()
 
 
 class RewardModel(nn.Module):
@@ -215,10 +233,11 @@ class RewardModel(nn.Module):
         z = self.input_norm(torch.cat([x, u], dim=1))
         return self.reward_norm.inverse(self.net(z))[:, 0]
 
-    def loss(self, x, u, r) -> torch.Tensor:
-        """Paper eq. reward, ||r_phi(x, u) - r||^2, on the standardised reward."""
+    def loss(self, x, u, r, huber: float | None = None) -> torch.Tensor:
+        """Paper eq. reward, ||r_phi(x, u) - r||^2, on the standardised reward (`huber`: as
+        `DynamicsModel.loss`)."""
         pred = self.net(self.input_norm(torch.cat([x, u], dim=1)))[:, 0]
-        return ((pred - self.reward_norm(r[:, None])[:, 0]) ** 2).mean()
+        return robust_square(pred - self.reward_norm(r[:, None])[:, 0], huber).mean()
 
 
 class ValueNetwork(nn.Module):

@@ -241,8 +241,9 @@ class VIP(ValueCriticBase):
         if not dynamics.fitted:
             dynamics.fit_normalisation(x, u, dt, x_next)
             reward_model.fit_normalisation(x, u, r)
-        losses = {"dynamics": dynamics.loss(x, u, dt, x_next),
-                  "reward": reward_model.loss(x, u, r)}
+        huber = self.config.model_huber
+        losses = {"dynamics": dynamics.loss(x, u, dt, x_next, huber),
+                  "reward": reward_model.loss(x, u, r, huber)}
         # One backward of the sum: the two models share no parameter, so each gets its own
         # loss's gradient.
         for optim in self._model_optim.values():
@@ -275,7 +276,7 @@ class VIP(ValueCriticBase):
         std = self._std(self.env_step)
         mean = self._mean_action(x, dt)
         if self.config.actor_gradient == "pathwise":
-            return self._pathwise_actor_step(x, V, grad_V, mean, std)
+            return self._pathwise_actor_step(x, dt, V, grad_V, mean, std)
         with torch.no_grad():
             u = mean + std * torch.randn(mean.shape, generator=self.generator,
                                          device=self.device, dtype=self.dtype)
@@ -309,16 +310,34 @@ class VIP(ValueCriticBase):
         return {"actor": loss.item(), "advantage_mean": A[0].mean().item(),
                 "exploration_std": exploration_std(self.config, self.env_step)}
 
-    def _pathwise_actor_step(self, x, V, grad_V, mean, std) -> dict:
+    def _pathwise_actor_step(self, x, dt, V, grad_V, mean, std) -> dict:
         """One step of every actor on -E[A(x, mu + sigma eps)], differentiated through the
-        action (config.actor_gradient "pathwise"). Agent i's weights reach A only through
-        u_i, so the one joint loss gives every agent its own decentralised gradient; only the
-        actors' weights receive it (the models and the critic are held)."""
+        action (config.actor_gradient "pathwise"), or with config.actor_lookahead k > 0 on
+        -E[J] with J the k-step model return plus the discounted V(x_k) (VIPConfig). Agent i's
+        weights reach the objective only through u_i (and, looking ahead, through its later
+        actions), so the one joint loss gives every agent its own decentralised gradient; only
+        the actors' weights receive it (the models and the critic are held)."""
         eps = torch.randn(mean.shape, generator=self.generator, device=self.device,
                           dtype=self.dtype)
         u = self.task.clip_action(mean + std * eps)
-        f = self.dynamics.rate(x, u, x.new_zeros(x.shape[0]))
-        A = instantaneous_advantage(V, grad_V, f, self.reward_model.reward(x, u), self.rho)
+        k = self.config.actor_lookahead
+        if k == 0:
+            f = self.dynamics.rate(x, u, x.new_zeros(x.shape[0]))
+            A = instantaneous_advantage(V, grad_V, f, self.reward_model.reward(x, u),
+                                        self.rho)
+        else:
+            # J - V(x): the same gradient as J (V(x) holds no actor weight), reported on the
+            # advantage's scale.
+            discount = torch.exp(-self.rho * dt)
+            weight = (1.0 - discount) / self.rho  # integral_0^dt e^{-rho s} ds
+            J, x_j, u_j, scale = x.new_zeros(x.shape[0]), x, u, x.new_ones(x.shape[0])
+            for j in range(k):
+                if j > 0:
+                    u_j = self.task.clip_action(self._mean_action(x_j, dt))
+                J = J + scale * weight * self.reward_model.reward(x_j, u_j)
+                x_j = self.dynamics.next_state(x_j, u_j, dt)
+                scale = scale * discount
+            A = J + scale * self.critic(x_j) - V
         loss = -A.mean()
         self.actor_optim.zero_grad(set_to_none=True)
         loss.backward(inputs=list(self.actors.parameters()))

@@ -84,6 +84,12 @@ class VIPConfig(TuningConfig):
     SiLU, because the VGI target differentiates both models and a ReLU network's derivatives
     are piecewise constant."""
 
+    model_huber: float | None = None
+    """None: the dynamics and reward models fit the squared error (paper eqs. dyna and reward).
+    A number delta > 0: the Huber loss of each standardised error, quadratic within delta
+    standard deviations (hjbcheck.algorithms.networks.robust_square), so that rare transitions
+    far out (MPE's stiff contacts) do not hold the rest of the fit at their error floor."""
+
     actor_hidden: tuple[int, ...] = (128, 128, 64)
     """Hidden widths of each agent's policy network (paper: FC 128 - FC 128 - FC 64)."""
 
@@ -116,6 +122,16 @@ class VIPConfig(TuningConfig):
     is differentiable in u, without the score function's variance; actor_baseline and
     advantage_normalisation do not apply to it (a baseline that does not depend on u adds
     nothing to a pathwise gradient)."""
+
+    actor_lookahead: int = 0
+    """With actor_gradient "pathwise": the actors' objective looks this many steps ahead
+    through the learned models, J = sum_{j<k} e^{-rho t_j} c(dt) r(x_j, u_j) + e^{-rho t_k}
+    V(x_k), x_{j+1} the model's step at the sample's dt, u_0 = mu + sigma eps and u_j = mu(x_j)
+    after, c(dt) = (1 - e^{-rho dt}) / rho; its gradient through the actions, the model steps
+    and V. 0 (paper): the instantaneous advantage, whose dependence on u is grad V' f(x, u)
+    alone. Where the actions are forces (MPE, MuJoCo) that term reads only grad_v V, a few
+    per cent of grad V on mpe-spread (docs/algorithms/vip.md, "The plateau on mpe-spread"); a
+    lookahead of k steps lets u reach the positions through the model."""
 
     advantage_normalisation: Literal["rms", "none"] = "rms"
     """"rms" (ours): each agent's advantage divided by its batch RMS; "none": as it is (eq.
@@ -191,7 +207,8 @@ class VIPConfig(TuningConfig):
         "model_activation": "relu", "lr_final_fraction": 1.0, "actor_delay_steps": 0,
         "anchor_reward": "exact", "actor_activation": "relu",
         "actor_baseline": "counterfactual", "advantage_normalisation": "rms",
-        "actor_gradient": "score",
+        "actor_gradient": "score", "actor_lookahead": 0,
+        "model_huber": None,
     }
     # Keys that moved: run files written before the move are read at the new place
     # (hjbcheck.support.config.from_dict); a config or --set that uses the old key is refused.
