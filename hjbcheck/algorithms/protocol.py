@@ -40,6 +40,7 @@ from hjbcheck.tasks.rollout import Policy
 
 __all__ = [
     "BATCH_KEYS",
+    "SEQUENCE_KEY",
     "TERMINAL_KEY",
     "Algorithm",
     "AlgorithmConfig",
@@ -58,6 +59,11 @@ BATCH_KEYS = ("x", "u", "r", "R", "x_next", "dt")
 # state (the value after it is 0), else 0.0 (a time limit too). Updates read it through
 # complete_batch, so that a batch without it (a task without terminations, built by hand) works.
 TERMINAL_KEY = "terminal"
+# And, for a method whose requirements ask for sequences (Requirements.sequence_length L):
+# sequence, a dict of the replay's keys shaped (S, L, ...), S = Requirements.sequence_batch,
+# each row L consecutive transitions of one copy's episode (x[:, k + 1] = x_next[:, k]; none
+# but the last ends the episode), drawn beside the transitions, not instead of them.
+SEQUENCE_KEY = "sequence"
 
 
 def complete_batch(batch: Mapping[str, Any]) -> dict[str, Any]:
@@ -94,6 +100,12 @@ class Requirements:
     terminations : bool
         Handles terminal transitions (the batch's "terminal"): every bootstrap term is masked
         by 1 - terminal. Tasks with capabilities.terminations need it.
+    sequence_length : int or None
+        Fits to contiguous stretches of this many transitions of one copy's episode: each
+        replay batch also holds SEQUENCE_KEY, `sequence_batch` of them, and updates start once
+        the buffer holds one (off-policy methods only). None: transitions only.
+    sequence_batch : int
+        Sequences per batch (with sequence_length).
     """
 
     analytic_dynamics: bool = False
@@ -101,6 +113,8 @@ class Requirements:
     training_dt: float | None = None
     on_policy: bool = False
     terminations: bool = False
+    sequence_length: int | None = None
+    sequence_batch: int = 0
 
 
 def check_requirements(name: str, requirements: Requirements, task: Task) -> None:

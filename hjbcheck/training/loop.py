@@ -12,6 +12,10 @@ decision step:
     replay <- (x, u, r, R, x', dt, done)  n_envs transitions
     updates_per_step x algo.update(minibatch, step)   model, critic and actor updates in one call
 
+A method whose requirements name a sequence_length L gets, in every minibatch beside the
+transitions, sequences of L consecutive transitions of one copy's episode that cross no episode
+end (hjbcheck.algorithms.protocol.SEQUENCE_KEY; ReplayBuffer.sample_sequences).
+
 The loop knows tasks and algorithms only through their protocols (hjbcheck.tasks.Task,
 hjbcheck.algorithms.protocol.Algorithm; the algorithms it can train are those of
 hjbcheck.algorithms.registry.ALGORITHMS): an analytic task is stepped through its environment
@@ -22,8 +26,8 @@ Each copy's episode lasts task.episode_steps steps, a time limit and not a termi
 capabilities.terminations; terminal 1, the algorithm masks its bootstrap there). A copy whose
 episode ended restarts alone (env.reset_copies); where all end together (every task without
 terminations) all restart by one env.reset. Updates start once the buffer holds one
-minibatch. `steps` (``--steps``) counts environment steps: a run of N steps collects
-N * n_envs transitions and makes N * updates_per_step updates.
+minibatch (and, for sequences, one sequence). `steps` (``--steps``) counts environment steps:
+a run of N steps collects N * n_envs transitions and makes N * updates_per_step updates.
 
 Every `eval_interval` steps (and at the first and the last) the deterministic policy is
 evaluated on fixed seeded episodes of the task, the same for every run
@@ -58,7 +62,7 @@ import torch
 from threadpoolctl import threadpool_limits
 
 from hjbcheck import tasks
-from hjbcheck.algorithms.protocol import check_requirements
+from hjbcheck.algorithms.protocol import SEQUENCE_KEY, check_requirements
 from hjbcheck.algorithms.registry import get_algorithm
 from hjbcheck.support.config import first_difference, to_dict
 from hjbcheck.support.errors import UserError
@@ -290,6 +294,10 @@ class _Trainer:
         check_requirements(spec.name, self.agent.requirements, task)
         self.fixed_dt = self.agent.requirements.training_dt
         self.on_policy = self.agent.requirements.on_policy
+        self.sequences = self.agent.requirements.sequence_length
+        if self.on_policy and self.sequences is not None:
+            raise UserError(f"{spec.name}: an on-policy method gets its whole rollout, not "
+                            "replay sequences")
         if self.on_policy and (tc.updates_per_step != 1 or ac.replay_size % n):
             raise UserError(f"{spec.name} updates once per rollout of algo.replay_size "
                             f"transitions: it needs train.updates_per_step = 1 and a replay_size "
@@ -445,8 +453,6 @@ class _Trainer:
         u = task.clip_action(u.detach().cpu().double().numpy())
         s = self.env.step(u, dt)
         # s.dt: the interval run (shorter where a copy reached a terminal state in it).
-        self.buffer.add(x=x, u=u, r=s.reward_rate, R=s.discounted_reward, x_next=s.x_next,
-                        dt=s.dt, terminal=s.terminal)
         # An episode's return is its discounted reward integral from the episode start.
         self.episode_return += np.exp(-task.rho * self.episode_time) * s.discounted_reward
         self.episode_time += s.dt
@@ -454,13 +460,16 @@ class _Trainer:
         self.episode_step += 1
         # A time limit (no terminal state) or a terminal state ends a copy's episode.
         ended = s.terminal | (self.episode_step == task.episode_steps)
+        self.buffer.add(x=x, u=u, r=s.reward_rate, R=s.discounted_reward, x_next=s.x_next,
+                        dt=s.dt, terminal=s.terminal, end=ended)
         self.returns.extend(self.episode_return[ended].tolist())
         self.episode_step[ended] = 0
         if self.on_policy:  # the whole rollout once it fills the buffer
             batches = [self.buffer.drain()] if len(self.buffer) == ac.replay_size else []
         else:
-            batches = [self.buffer.sample(ac.batch_size) for _ in range(tc.updates_per_step)] \
-                if len(self.buffer) >= ac.batch_size else []
+            ready = len(self.buffer) >= ac.batch_size and (
+                self.sequences is None or len(self.buffer.sequence_starts(self.sequences, n)))
+            batches = [self.minibatch() for _ in range(tc.updates_per_step)] if ready else []
         for batch in batches:
             losses = self.agent.update(batch, self.step)
             self.updates += 1
@@ -469,6 +478,15 @@ class _Trainer:
                 self.loss_sums[k] = self.loss_sums.get(k, 0.0) + v
                 self.loss_counts[k] = self.loss_counts.get(k, 0) + 1
         self.step += 1
+
+    def minibatch(self) -> dict:
+        """A replay sample of batch_size transitions and, for a method that asks for them,
+        its sequences (SEQUENCE_KEY)."""
+        batch = self.buffer.sample(self.config.algo.batch_size)
+        if self.sequences is not None:
+            batch[SEQUENCE_KEY] = self.buffer.sample_sequences(
+                self.agent.requirements.sequence_batch, self.sequences, self.config.train.n_envs)
+        return batch
 
     def check_finite(self, weights: bool, saved_step: int | None) -> None:
         """Raise TrainingDiverged if a loss of this step (its last update's, or any update's

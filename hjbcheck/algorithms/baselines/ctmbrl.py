@@ -86,11 +86,12 @@ from hjbcheck.algorithms.networks import (
     mlp,
     soft_update,
 )
-from hjbcheck.algorithms.protocol import Requirements, complete_batch
+from hjbcheck.algorithms.protocol import SEQUENCE_KEY, Requirements, complete_batch
 from hjbcheck.support.errors import UserError
 from hjbcheck.tasks.protocol import Task
 
-__all__ = ["CTMBRL", "CTMBRLConfig", "NeuralODEEnsemble", "imagine", "n_step_returns", "rk4"]
+__all__ = ["CTMBRL", "CTMBRLConfig", "NeuralODEEnsemble", "flow", "imagine", "n_step_returns",
+           "rk4"]
 
 Rate = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
@@ -151,13 +152,29 @@ class NeuralODEEnsemble(nn.Module):
         return rk4(lambda z: self.rate(z, u), x, dt, self.substeps)
 
     def loss(self, x, u, dt, x_next) -> torch.Tensor:
-        """Sum over members of mean ||(flow_k(x, u, dt) - x') / (dt sigma)||^2."""
+        """The fit to observed sequences from x (M, n) under the actions u (M, L, m) held over
+        the intervals dt (M, L), observed states x_next (M, L, n) (L = 1: single transitions):
+        the sum over members of mean_{rows, j} ||(x_hat_kj - x_j) / (t_j sigma)||^2, x_hat_k =
+        `flow` of member k from x, t_j the time elapsed to observation j."""
         total = x.new_zeros(())
-        scale = dt[:, None] * self.rate_norm.std
+        scale = torch.cumsum(dt, dim=1)[:, :, None] * self.rate_norm.std
         for k in range(len(self.members)):
-            pred = rk4(partial(self.member_rate, k, u=u), x, dt, self.substeps)
-            total = total + (((pred - x_next) / scale) ** 2).sum(dim=1).mean()
+            pred = flow(partial(self.member_rate, k), x, u, dt, self.substeps)
+            total = total + (((pred - x_next) / scale) ** 2).sum(dim=2).mean()
         return total
+
+
+def flow(rate: Rate, x: torch.Tensor, u: torch.Tensor, dt: torch.Tensor,
+         substeps: int) -> torch.Tensor:
+    """The ODE x' = rate(x, u_j) solved from x (M, n) through the intervals dt (M, L), the
+    action u_j (M, L, m) held over interval j, each by `substeps` RK4 steps, without restarting
+    at an observed state: the states at the ends of the intervals, (M, L, n)."""
+    out = []
+    for j in range(dt.shape[1]):
+        held = u[:, j]
+        x = rk4(lambda z: rate(z, held), x, dt[:, j], substeps)  # noqa: B023  called at once
+        out.append(x)
+    return torch.stack(out, dim=1)
 
 
 def imagine(x0: torch.Tensor, policy: Callable[[torch.Tensor], torch.Tensor],
@@ -223,6 +240,16 @@ class CTMBRLConfig(TuningConfig):
     model_substeps: int = 2
     """RK4 steps per transition when a member is fitted to the data."""
 
+    model_fit: Literal["transition", "sequence"] = "transition"
+    """What each member is fitted to: "transition", single replay transitions (one interval
+    from an observed state); "sequence" (the source's), stretches of sequence_length
+    consecutive transitions of one copy's episode, the member's ODE solved from the first
+    state through all of them and matched to every observed state (module docstring)."""
+
+    sequence_length: int = 4
+    """Transitions per fitted sequence (model_fit "sequence"). Source: 4 (train_ode's H = 5 dt
+    spans 5 observed states)."""
+
     critic_hidden: tuple[int, ...] = (128, 128)
     """Hidden widths of the value network (VIP's critic)."""
 
@@ -268,7 +295,9 @@ class CTMBRLConfig(TuningConfig):
     G_k averaged over k = 1..horizon_steps (module docstring)."""
 
     batch_size: int = 256
-    """Replay transitions per update (the model's data and the imagination's start states)."""
+    """Replay transitions per update (the imagination's start states, and the model's data
+    with model_fit "transition"; "sequence" fits batch_size // sequence_length sequences, as
+    many transitions)."""
 
     replay_size: int = 10_000
     """Replay buffer capacity in transitions."""
@@ -281,12 +310,14 @@ class CTMBRLConfig(TuningConfig):
         check_widths(self, ("model_hidden", "critic_hidden", "actor_hidden"))
         super().__post_init__()
         check_choices(self, {"reward": ("learned", "exact"), "target_update": ("soft", "hard"),
+                             "model_fit": ("transition", "sequence"),
                              "value_target": ("horizon", "averaged"),
                              "model_activation": ("relu", "tanh", "silu"),
                              "activation": ("tanh", "relu"), "actor_activation": ("relu", "tanh"),
                              "observation": ("full", "local")})
         check_at_least_one(self, ("ensemble_size", "model_substeps", "horizon_steps",
-                                  "batch_size", "replay_size", "target_copy_every"))
+                                  "batch_size", "replay_size", "target_copy_every",
+                                  "sequence_length"))
         check_positive(self, ("imagination_dt", "lr_model", "lr_critic", "lr_actor"))
         if not 0 < self.tau <= 1:
             raise UserError(f"algo.tau must be in (0, 1], got {self.tau}")
@@ -308,10 +339,16 @@ class CTMBRL(StateFeedbackBase):
     name = "ctmbrl"
 
     def __init__(self, task: Task, config: CTMBRLConfig, seed: int = 0, device="cpu"):
+        sequences = config.model_fit == "sequence"
         super().__init__(task, config,
                          Requirements(analytic_dynamics=config.reward == "exact",
                                       local_observations=config.observation == "local",
-                                      terminations=True), seed, device)
+                                      terminations=True,
+                                      sequence_length=config.sequence_length if sequences
+                                      else None,
+                                      sequence_batch=max(1, config.batch_size //
+                                                         config.sequence_length)
+                                      if sequences else 0), seed, device)
         n, m = task.state_dim, task.action_dim
         g, dev = self.generator, self.device
         self.ensemble = NeuralODEEnsemble(n, m, config.ensemble_size, config.model_hidden,
@@ -356,6 +393,17 @@ class CTMBRL(StateFeedbackBase):
         return J[-1] + float(np.exp(-self.rho * c.horizon_steps * c.imagination_dt)) * value(x[-1])
 
     # -- learning -----------------------------------------------------------------------------
+    def _model_data(self, batch: Mapping[str, Any], data: dict) -> tuple[torch.Tensor, ...]:
+        """(x (M, n), u (M, L, m), dt (M, L), x_next (M, L, n)) the members are fitted to:
+        the transitions (L = 1) or the batch's sequences (config.model_fit)."""
+        if self.config.model_fit == "transition":
+            return data["x"], data["u"][:, None], data["dt"][:, None], data["x_next"][:, None]
+        if SEQUENCE_KEY not in batch:
+            raise UserError("ctmbrl with algo.model_fit = \"sequence\" needs batches with "
+                            f"replay sequences ({SEQUENCE_KEY!r}), as `hjbcheck train` hands")
+        seq = {k: self._tensor(batch[SEQUENCE_KEY][k]) for k in ("x", "u", "dt", "x_next")}
+        return seq["x"][:, 0], seq["u"], seq["dt"], seq["x_next"]
+
     def _sampled_field(self, count: int) -> Rate:
         """A vector field that follows one uniformly drawn member per trajectory."""
         member = torch.randint(self.config.ensemble_size, (count,), generator=self.generator,
@@ -376,7 +424,7 @@ class CTMBRL(StateFeedbackBase):
             self.ensemble.fit_normalisation(x, u, dt, x_next)
             if self._learned_reward is not None:
                 self._learned_reward.fit_normalisation(x, u, r)
-        model_losses = {"model_dynamics": self.ensemble.loss(x, u, dt, x_next)}
+        model_losses = {"model_dynamics": self.ensemble.loss(*self._model_data(batch, data))}
         if self._learned_reward is not None:
             model_losses["model_reward"] = self._learned_reward.loss(x, u, r)
         self.model_optim.zero_grad(set_to_none=True)
