@@ -235,6 +235,75 @@ def test_replay_buffer_is_a_ring_and_sampling_is_seeded():
     assert torch.equal(a["x"][:, 0], a["r"])  # rows stay aligned across keys
 
 
+def _episodes_buffer(capacity=50, copies=3, steps=40, length=30, seed=0):
+    """A ring buffer filled as the trainer fills it: `copies` rows per add, each copy's
+    episodes of random lengths (at most `length`) ending at a time limit or a terminal state;
+    x = (copy, global step, episode), x_next the next step's x within an episode."""
+    rng = np.random.default_rng(seed)
+    buf = ReplayBuffer(capacity, 3, 1, seed=seed)
+    episode, left = np.zeros(copies), rng.integers(1, length, copies)
+    ends = []
+    for t in range(steps):
+        x = np.stack([np.arange(copies), np.full(copies, t), episode], axis=1)
+        left -= 1
+        end = left == 0
+        terminal = end & (rng.random(copies) < 0.5)
+        x_next = np.stack([np.arange(copies), np.full(copies, t + 1), episode], axis=1)
+        x_next[end, 1] = -1.0  # a state no later x repeats
+        buf.add(x=x, u=np.zeros((copies, 1)), r=np.zeros(copies), R=np.zeros(copies),
+                x_next=x_next, dt=np.ones(copies), terminal=terminal, end=end)
+        ends.extend(end.tolist())
+        episode[end] += 1
+        left[end] = rng.integers(1, length, int(end.sum()))
+    return buf, np.array(ends)
+
+
+@pytest.mark.parametrize("capacity", [50, 51, 200])
+def test_replay_sequences_follow_one_copy_and_cross_no_episode_end(capacity):
+    """Every stored stretch of 3 transitions of one copy's episode is a possible start, and
+    only those (a brute-force enumeration of the chronological record), through the ring's
+    wrap (capacity 50 and 51: not a multiple of the 3 copies; 200: not yet full)."""
+    copies, length = 3, 3
+    buf, ends = _episodes_buffer(capacity, copies)
+    total = len(ends)
+    first = total - len(buf)  # the oldest stored transition, in add order
+    expected = [j for j in range(len(buf) - (length - 1) * copies)
+                if not ends[first + j: first + j + (length - 1) * copies: copies].any()]
+    assert buf.sequence_starts(length, copies).tolist() == expected
+    seq = buf.sample_sequences(500, length, copies)
+    assert seq["x"].shape == (500, length, 3) and seq["dt"].shape == (500, length)
+    assert torch.equal(seq["x"][:, 1:], seq["x_next"][:, :-1])  # contiguous, one episode
+    assert torch.equal(seq["x"][:, 1:, 1], seq["x"][:, :-1, 1] + 1)
+    assert (seq["x"][:, :, 0] == seq["x"][:, :1, 0]).all()  # one copy
+    # Uniform among the starts: 500 draws meet each of the at most 48 (a miss: p < 1e-3).
+    stored = buf.data["x"][buf._chronological()]
+    assert {tuple(r) for r in seq["x"][:, 0].tolist()} == \
+        {tuple(stored[j].tolist()) for j in expected}
+    twin = ReplayBuffer(capacity, 3, 1, seed=9)
+    twin.load_state_dict(buf.state_dict())
+    a, b = buf.sample_sequences(8, length, copies), twin.sample_sequences(8, length, copies)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_replay_sequences_need_one_stored_and_old_buffers_have_none():
+    buf = ReplayBuffer(10, 1, 1, seed=0)
+    row = {"x": np.zeros((2, 1)), "u": np.zeros((2, 1)), "r": np.zeros(2), "R": np.zeros(2),
+           "x_next": np.zeros((2, 1)), "dt": np.ones(2)}
+    buf.add(**row)
+    with pytest.raises(UserError, match="no sequence of 2 transitions"):
+        buf.sample_sequences(4, 2, 2)
+    buf.add(**row)
+    assert len(buf.sequence_starts(2, 2)) == 2
+    buf.add(**row, terminal=np.ones(2))  # without `end`, a terminal state ends the episode
+    buf.add(**row)
+    assert buf.sequence_starts(3, 2).tolist() == [0, 1]  # ending in it, not crossing it
+    state = buf.state_dict()
+    del state["episode_end"]  # a run file from before sequences: its episode ends unknown
+    old = ReplayBuffer(10, 1, 1, seed=0)
+    old.load_state_dict(state)
+    assert len(old.sequence_starts(2, 2)) == 0 and len(old.sequence_starts(1, 2)) == 8
+
+
 def test_lqr_probe_matches_the_lqr_value_on_valid_states():
     task = _osc()
     probe = lqr_probe(task, 64)
@@ -292,6 +361,36 @@ def test_resume_equals_uninterrupted(standin, tmp_path):
     for k in a["replay"]["data"]:
         assert torch.equal(a["replay"]["data"][k], b["replay"]["data"][k])
     assert a["simulator_rng"] == b["simulator_rng"]
+
+
+class SequenceStandIn(StandIn):
+    """The stand-in asking for sequences of 4 transitions, 8 per batch; it keeps them."""
+
+    requirements = Requirements(sequence_length=4, sequence_batch=8)
+
+    def update(self, batch, step):
+        self.sequences = [*getattr(self, "sequences", []), batch["sequence"]]
+        return super().update(batch, step)
+
+
+def test_sequences_handed_to_a_method_stay_in_one_episode_and_resume_exactly(tmp_path,
+                                                                              monkeypatch):
+    """Through 3 episodes of 30 steps per copy (two copies): every sequence is contiguous
+    (each x the previous x_next: a sequence across an episode end would meet the reset
+    state), and a resumed run draws the same ones."""
+    monkeypatch.setitem(ALGORITHMS, "seqstandin",
+                        AlgoSpec("seqstandin", SequenceStandIn, StandInConfig))
+    full = train(_osc(), "seqstandin", _config(), seed=3, steps=90, out=tmp_path / "full.pt",
+                 progress=False)
+    seqs = full.algo.sequences
+    assert len(seqs) == 90 - 7 and seqs[0]["x"].shape == (8, 4, 4)  # the 4-state oscillator
+    for seq in seqs:
+        assert torch.equal(seq["x"][:, 1:], seq["x_next"][:, :-1])
+    train(_osc(), "seqstandin", _config(), seed=3, steps=50, out=tmp_path / "part.pt",
+          progress=False)
+    resumed = train(_osc(), "seqstandin", _config(), seed=3, steps=90,
+                    out=tmp_path / "part.pt", resume=True, progress=False)
+    _assert_same(full, resumed)
 
 
 def test_resume_after_a_crash_equals_uninterrupted(standin, tmp_path, monkeypatch):
