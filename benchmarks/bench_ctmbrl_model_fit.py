@@ -84,16 +84,16 @@ def main(argv=None) -> None:
                                                    2 + r * args.updates))
     ratio = np.array(times["sequence"]) / np.array(times["transition"])
     lines = [f"## {SECTION}", "",
-             f"Command: `{command_line(__file__, argv)}` ({code_version()}). CPU time per "
+             (f"Command: `{command_line(__file__, argv)}` ({code_version()}). CPU time per "
              f"`CTMBRL.update`, CTMBRLConfig's defaults (batch_size 256, ensemble_size 3, "
              f"horizon_steps 10) on the oscillator, one thread; median of {args.repeats} "
-             f"rounds of {args.updates} updates, min-max in brackets.", "",
+             f"rounds of {args.updates} updates, min-max in brackets."), "",
              "| model_fit | ms per update |", "|---|---|"]
     for f in fits:
         t = 1e3 * np.array(times[f])
         lines.append(f"| {f} | {np.median(t):.1f} [{t.min():.1f}, {t.max():.1f}] |")
-    lines += ["", f"Ratio sequence / transition, per round: {np.median(ratio):.2f} "
-              f"[{ratio.min():.2f}, {ratio.max():.2f}]."]
+    lines += ["", (f"Ratio sequence / transition, per round: {np.median(ratio):.2f} "
+              f"[{ratio.min():.2f}, {ratio.max():.2f}].")]
     publish(SECTION, "\n".join(lines), write=not args.no_write)
 
 

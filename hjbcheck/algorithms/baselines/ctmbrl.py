@@ -12,11 +12,17 @@ policy and a value function on trajectories imagined by solving the learned ODE 
 policy in continuous time. What is implemented here:
 
     model       f_k(x, u), k = 1..E, one network each; x(t + dt) = ODESolve(f_k, x, u held
-                over dt) by RK4 with `model_substeps` steps; each member fitted to single
-                transitions: mean ||(ODESolve(f_k, x, u, dt) - x') / (dt sigma)||^2 (sigma the
-                rates' std per coordinate); the reward rate r(x, u) learned (VIP's
-                RewardModel, algo.reward "learned", so that it trains on every task) or the
-                task's ("exact": the source takes the reward function as given)
+                over dt) by RK4 with `model_substeps` steps; each member fitted to observed
+                sequences x_0, (u_j, dt_j, x_{j+1}) j < L: its ODE solved from x_0 through all
+                L intervals (`flow`, never restarted at an observed state) and matched to
+                every observed state, mean_j ||(x_hat_j - x_j) / (t_j sigma)||^2 (t_j the
+                time elapsed, sigma the rates' std per coordinate); model_fit "transition":
+                L = 1, single replay transitions; "sequence" (the authors'): L =
+                sequence_length consecutive transitions of one copy's episode, crossing no
+                episode end (the trainer's replay sequences, Requirements.sequence_length);
+                the reward rate r(x, u) learned (VIP's RewardModel, algo.reward "learned",
+                so that it trains on every task) or the task's ("exact": the source takes
+                the reward function as given)
     imagine     from replay states x_0, one member k per trajectory (drawn uniformly), the
                 closed loop x' = f_k(x, pi(x)) with the policy re-evaluated at every RK4 stage,
                 K = horizon_steps steps of h = imagination_dt, with the discounted reward
@@ -40,10 +46,19 @@ each with its reason (docs/algorithms/ctmbrl.md has the table):
 - The Bayesian and deep ensembles of the source (its `enode`, used in runner.py, is a deep
   ensemble of 5 members; ctrl.py's default n_ens is 10) become a deep ensemble of
   ensemble_size = 3 members trained on the same batches; each imagined trajectory still
-  follows one member. 3 is hjbcheck's cost choice; ensemble_size = 10 is the source's.
-- The model is fitted to single replay transitions; the authors fit it to 5-step sequences
-  (train_ode: H = 5 dt) with an initial gradient-matching fit. The trainer's replay buffer
-  samples transitions, not sequences, so sequence fitting is not implemented.
+  follows one member. 3 is hjbcheck's cost choice, not measured against 10; ensemble_size =
+  10 is the source's.
+- model_fit "transition" is the default (hjbcheck's numbers were measured with it; the
+  measurement of the two: docs/algorithms/ctmbrl.md); "sequence" with sequence_length = 4 is
+  the source's fit (train_ode: H = 5 dt, 5 observed states). Where "sequence" still departs:
+  the source weights each observed state's squared error by a fixed observation noise
+  (dynamics_loss: / sn^2), ours divides it by its elapsed time (so that L = 1 is the
+  transition fit and every observation measures a mean rate error); the source draws 3
+  sequences from each of its last 50 episodes per step (rep_buf = 50, nrep = 3), ours
+  batch_size // sequence_length from the whole replay (as many transitions as the
+  transition fit); it holds the actions piecewise constant as ours only on discrete-action
+  data (its continuous actions are kernel-interpolated); its 1250 model iterations per round
+  after an initial gradient-matching fit become one model step per environment step.
 - A fixed-step RK4 (the source: dopri5), so that an update's cost is fixed.
 - One critic step per update; the authors take 10 value steps per policy step and ramp the
   bootstrap's weight in from 0 over the first 5 rounds (V_const); the value's discount is the
