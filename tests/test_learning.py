@@ -34,6 +34,7 @@ from analytic.problem import LinearQuadraticProblem
 from hjbcheck.algorithms.baselines.dpi import dpi_lq
 from hjbcheck.algorithms.baselines.ipi import closed_loop_segments, ipi_lq
 from hjbcheck.algorithms.baselines.policy_iteration import kleinman_step
+from hjbcheck.algorithms.protocol import SEQUENCE_KEY
 from hjbcheck.algorithms.registry import get_algorithm
 from hjbcheck.tasks import Simulator
 
@@ -89,6 +90,21 @@ def fixed_data(count: int = 4096, dt: float | None = None, seed: int = 0) -> dic
     x = TASK.sample_box(rng, count)
     u = rng.uniform(-2.0, 2.0, (count, TASK.action_dim))
     return _tensors(x, u, Simulator(TASK, fixed_dt=dt, seed=seed).step(x, u))
+
+
+def fixed_sequences(count: int = 1024, length: int = 4, seed: int = 1) -> dict:
+    """`count` sequences of `length` transitions from states uniform in the box, a fresh
+    action uniform in [-2, 2]^2 and dt per interval: each key (count, length, ...)."""
+    rng = np.random.default_rng(seed)
+    sim = Simulator(TASK, seed=seed)
+    x = TASK.sample_box(rng, count)
+    rows = []
+    for _ in range(length):
+        u = rng.uniform(-2.0, 2.0, (count, TASK.action_dim))
+        s = sim.step(x, u)
+        rows.append(_tensors(x, u, s))
+        x = s.x_next
+    return {k: torch.stack([r[k] for r in rows], dim=1) for k in rows[0]}
 
 
 def minibatches(data: dict, size: int, seed: int = 0):
@@ -187,8 +203,15 @@ def trained(case: Learning, updates: int, overrides: dict | None = None,
     if case.drive == "replay":
         batches = minibatches(fixed_data(dt=case.dt, seed=case.seed),
                               alg.config.batch_size, case.seed)
+        need = alg.requirements
+        sequences = minibatches(fixed_sequences(length=need.sequence_length, seed=case.seed + 1),
+                                need.sequence_batch, case.seed + 1) \
+            if need.sequence_length else None
         for k in range(updates):
-            alg.update(next(batches), k)
+            batch = next(batches)
+            if sequences is not None:  # the replay's sequences beside the transitions
+                batch[SEQUENCE_KEY] = next(sequences)
+            alg.update(batch, k)
     else:
         sim = Simulator(TASK, fixed_dt=case.dt, seed=case.seed)
         per = case.copies * case.steps
@@ -239,6 +262,10 @@ LEARNING: dict[str, Learning] = {
                                          "exploration_std": 0.05},
                               "value of pi_0", 8, 3.0, drive="rollout"),
     "ctmbrl": Learning("ctmbrl", {**CTMBRL, "actor_delay_steps": 30}, "policy", 150, 1.4),
+    # The model fitted to sequences of 4 transitions (the authors' fit), 8 per update.
+    "ctmbrl-sequence": Learning("ctmbrl", {**CTMBRL, "actor_delay_steps": 30,
+                                           "model_fit": "sequence", "sequence_length": 4},
+                                "policy", 150, 1.4),
     # The actors wait beyond the last update: the critic evaluates pi_0 on imagined returns
     # over H = 1 s, short of the value by e^{-rho H} V(x_H) (e^{-rho H} = 0.61) without the bootstrap.
     "ctmbrl-critic": Learning("ctmbrl", {**CTMBRL, "actor_delay_steps": 10**6,
