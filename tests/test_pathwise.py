@@ -189,6 +189,45 @@ def test_the_frame_jacobians_are_central_differences_of_the_step(swimmer):
         assert np.max(np.abs(frame.value.dR_dx)) > 1e-2  # the reward's terms are in it
 
 
+def test_the_batched_shifted_frames_are_the_frames_one_at_a_time(swimmer):
+    """mujoco_jacobian._Frame.outputs steps the 2 (2 nv + nu) shifted frames in one loop and
+    takes their tangents and rewards at once: column by column it is the one frame (run) from
+    the start shifted along that tangent coordinate (positions through mj_integratePos, the
+    next positions read back through mj_differentiatePos), on the ant in contact (a free
+    joint's quaternion, the contact cost) and the swimmer."""
+    import mujoco
+
+    from hjbcheck.tasks.mamujoco import MaMuJoCoTask
+    from hjbcheck.tasks.mujoco_jacobian import _Frame
+
+    ant = MaMuJoCoTask("mamujoco-ant-2x4")
+    for task in (ant, swimmer):
+        task.seed(1)
+        task.reset(1)
+        u = np.random.default_rng(0).uniform(-0.9, 0.9, (1, task.action_dim))
+        for _ in range(20):  # the ant on its legs, its feet in contact
+            task.step(u, np.full(1, 3 * task.timestep))
+        x, nv, nt = task.get_state()[0], task.nv, 2 * task.nv
+        z = (x[:task.nq].copy(), x[task.nq:].copy())
+        frame = _Frame(task, mujoco.MjData(task.model))
+        h = 1e-3 * np.arange(1, nt + task.action_dim + 1)  # every column its own step
+        base_q, base_v, _ = frame.run(z[0], z[1], u[0], 2)
+        plus, minus = frame.outputs(base_q, base_v, z, h, u[0], 2)
+        for j in range(nt + task.action_dim):
+            for sign, got in ((1.0, plus), (-1.0, minus)):
+                dz = np.zeros(nt + task.action_dim)
+                dz[j] = sign * h[j]
+                qpos = z[0].copy()
+                mujoco.mj_integratePos(task.model, qpos, dz[:nv], 1.0)
+                q, v, reward = frame.run(qpos, z[1] + dz[nv:nt], u[0] + dz[nt:], 2)
+                dq = np.zeros(nv)
+                mujoco.mj_differentiatePos(task.model, dq, 1.0, base_q, q)
+                want = np.concatenate([dq, v - base_v, [reward]])
+                np.testing.assert_allclose(got[:, j], want, rtol=1e-12, atol=1e-12,
+                                           err_msg=f"{task.name} column {j} sign {sign}")
+        assert np.ptp(plus[nt]) > 0  # the reward moves with the shifts
+
+
 def test_against_differences_of_returns_and_the_finite_differences_on_swimmer(swimmer):
     rng = np.random.default_rng(0)
     W = rng.normal(scale=0.3, size=(swimmer.action_dim, swimmer.state_dim))

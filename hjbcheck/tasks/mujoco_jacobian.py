@@ -99,40 +99,95 @@ def state_of_tangent(task: MaMuJoCoTask, x: np.ndarray) -> np.ndarray:
 
 class _Frame:
     """One copy's frames, shifted and not: the frame's outputs (next tangent relative to the
-    unshifted frame's next state, and the frame's discounted reward) at a shifted start."""
+    unshifted frame's next state, and the frame's discounted reward) at shifted starts.
+
+    The 2 (2 nv + nu) shifted frames of a frame are stepped in one loop that does nothing but
+    set the start, mj_step and read back qpos, qvel (and cfrc_ext); the tangent differences and
+    the rewards are then taken for all of them at once (the frame loop's Python cost was as
+    large as MuJoCo's, docs/benchmarks)."""
 
     def __init__(self, task: MaMuJoCoTask, probe: Any):
         self.task, self.probe = task, probe
         self.mj, self.model = task._mujoco, task.model
+        self.nv = task.nv
+        self.count = 2 * (2 * task.nv + task.action_dim)
+        self.qpos = np.zeros((self.count, task.nq))
+        self.qvel = np.zeros((self.count, task.nv))
+        self.forces = np.zeros((self.count, task.model.nbody, 6))
+        self._dq = np.zeros(task.nv)
 
-    def run(self, qpos, qvel, u, f) -> tuple[np.ndarray, np.ndarray, float]:
-        """One frame from (qpos, qvel) under u, the f-th of its step: (qpos', qvel', R_f)."""
-        task, d = self.task, self.probe
+    def _discounts(self, f: int) -> tuple[float, float]:
+        """(midpoint, held) of frame f: e^{-rho (f + 1/2) h} and the integral of e^{-rho s}
+        over the frame."""
+        h, rho = self.task.timestep, self.task.rho
+        return (math.exp(-self.task.rho * (f + 0.5) * h),
+                (math.exp(-rho * f * h) - math.exp(-rho * (f + 1) * h)) / rho)
+
+    def _reward(self, x0, x1, usq, forces, f) -> np.ndarray:
+        """The frame's discounted reward from root x x0 to x1 under |u|^2 = usq, with the
+        contact forces after it (all (K,) but forces (K, nbody, 6))."""
+        task = self.task
+        midpoint, held = self._discounts(f)
+        rate = task.ctrl_weight * usq / task.dt0
+        if task.contact_weight:
+            rate = rate + task.contact_cost(forces) / task.dt0
+        return task.forward_weight / task.dt0 * midpoint * (x1 - x0) - rate * held
+
+    def _step(self, qpos, qvel, u) -> None:
+        d = self.probe
         d.qpos[:], d.qvel[:], d.ctrl[:] = qpos, qvel, u
         d.time = 0.0
         d.act[:] = 0.0
         d.qacc_warmstart[:] = 0.0
         self.mj.mj_step(self.model, d)
-        h, rho = task.timestep, task.rho
-        held = (math.exp(-rho * f * h) - math.exp(-rho * (f + 1) * h)) / rho
-        reward = (task.forward_weight / task.dt0 * math.exp(-rho * (f + 0.5) * h)
-                  * (float(d.qpos[0]) - float(qpos[0])))
-        rate = task.ctrl_weight * float(u @ u) / task.dt0
-        if task.contact_weight:
+        if self.task.contact_weight:
             self.mj.mj_rnePostConstraint(self.model, d)
-            rate += float(task.contact_cost(d.cfrc_ext)) / task.dt0
-        return d.qpos.copy(), d.qvel.copy(), reward - rate * held
 
-    def outputs(self, base_qpos, base, z0, dz, u0, f) -> np.ndarray:
-        """(2 nv + 1,): the next tangent relative to `base` (next qpos, qvel) and R_f, from
-        the start z0 = (qpos, qvel) shifted by the tangent dz (2 nv + nu)."""
-        nv = self.task.nv
-        qpos = z0[0].copy()
-        self.mj.mj_integratePos(self.model, qpos, dz[:nv], 1.0)
-        qpos_n, qvel_n, reward = self.run(qpos, z0[1] + dz[nv:2 * nv], u0 + dz[2 * nv:], f)
-        dq = np.zeros(nv)
-        self.mj.mj_differentiatePos(self.model, dq, 1.0, base_qpos, qpos_n)
-        return np.concatenate([dq, qvel_n - base[1], [reward]])
+    def run(self, qpos, qvel, u, f) -> tuple[np.ndarray, np.ndarray, float]:
+        """One frame from (qpos, qvel) under u, the f-th of its step: (qpos', qvel', R_f)."""
+        d = self.probe
+        self._step(qpos, qvel, u)
+        reward = self._reward(np.array([qpos[0]]), np.array([d.qpos[0]]),
+                              np.array([float(u @ u)]), d.cfrc_ext[None], f)
+        return d.qpos.copy(), d.qvel.copy(), float(reward[0])
+
+    def outputs(self, base_qpos, base_qvel, z0, h, u0, f) -> tuple[np.ndarray, np.ndarray]:
+        """(plus, minus), each (2 nv + 1, 2 nv + nu): column j the next tangent relative to
+        the unshifted frame's next state (base_qpos, base_qvel) and R_f, from the start
+        z0 = (qpos, qvel) under u0 shifted by +h_j and -h_j along tangent coordinate j."""
+        mj, model, nv, d = self.mj, self.model, self.nv, self.probe
+        nt = 2 * nv
+        width = len(h)
+        # The position a velocity or control shift starts from: mj_integratePos by 0 (which
+        # normalises a quaternion, as the shifted positions are).
+        still = z0[0].copy()
+        mj.mj_integratePos(model, still, np.zeros(nv), 1.0)
+        x0, usq = np.zeros(2 * width), np.zeros(2 * width)
+        for k, (j, sign) in enumerate((j, s) for s in (1.0, -1.0) for j in range(width)):
+            qpos, qvel, u = still, z0[1], u0
+            if j < nv:
+                qpos = z0[0].copy()
+                shift = np.zeros(nv)
+                shift[j] = sign * h[j]
+                mj.mj_integratePos(model, qpos, shift, 1.0)
+            elif j < nt:
+                qvel = qvel.copy()
+                qvel[j - nv] += sign * h[j]
+            else:
+                u = u.copy()
+                u[j - nt] += sign * h[j]
+            self._step(qpos, qvel, u)
+            x0[k], usq[k] = qpos[0], float(u @ u)
+            self.qpos[k], self.qvel[k] = d.qpos, d.qvel
+            if self.task.contact_weight:
+                self.forces[k] = d.cfrc_ext
+        out = np.empty((2 * width, nt + 1))
+        for k in range(2 * width):
+            mj.mj_differentiatePos(model, self._dq, 1.0, base_qpos, self.qpos[k])
+            out[k, :nv] = self._dq
+        out[:, nv:nt] = self.qvel - base_qvel
+        out[:, nt] = self._reward(x0, self.qpos[:, 0], usq, self.forces, f)
+        return out[:width].T, out[width:].T
 
 
 def frame_step_jacobian(task: MaMuJoCoTask, x: np.ndarray, u: np.ndarray, dt: np.ndarray,
@@ -175,12 +230,7 @@ def frame_step_jacobian(task: MaMuJoCoTask, x: np.ndarray, u: np.ndarray, dt: np
             qpos_n, qvel_n, reward = frame.run(z[0], z[1], u[i], f)
             base_out = np.concatenate([np.zeros(nt), [reward]])
             for retry in range(_RETRIES + 1):  # a smaller step where one straddles a switch
-                plus, minus = np.zeros((nt + 1, nt + m)), np.zeros((nt + 1, nt + m))
-                for j in range(nt + m):
-                    shift = np.zeros(nt + m)
-                    shift[j] = h[j]
-                    plus[:, j] = frame.outputs(qpos_n, (qpos_n, qvel_n), z, shift, u[i], f)
-                    minus[:, j] = frame.outputs(qpos_n, (qpos_n, qvel_n), z, -shift, u[i], f)
+                plus, minus = frame.outputs(qpos_n, qvel_n, z, h, u[i], f)
                 estimates = {"centred": (plus - minus) / (2 * h),
                              "forward": (plus - base_out[:, None]) / h}
                 gap = np.abs(estimates["centred"] - estimates["forward"])[:, free]
