@@ -53,7 +53,8 @@ environment:
     /path/venv-benchmarl/bin/pip install -c <(grep '^torch==' constraints.txt) -e .
 
 Writes the section "BenchMARL's MAPPO against hjbcheck's"
-(benchmarks/results/benchmarl-s-mappo-against-hjbcheck-s.md):
+(benchmarks/results/benchmarl-s-mappo-against-hjbcheck-s.md; with --share-policy-params
+"BenchMARL's MAPPO with a shared actor against hjbcheck's"):
 
     .venv/bin/python benchmarks/bench_benchmarl_anchor.py --benchmarl-python PY \
         [--seeds 111,112,113] [--steps 5000] [--out-dir runs/bench_benchmarl] \
@@ -84,6 +85,8 @@ from hjbcheck.training.config import TrainConfig
 from hjbcheck.training.loop import DEFAULT_STEPS
 
 SECTION = "BenchMARL's MAPPO against hjbcheck's"
+# --share-policy-params (BenchMARL's default experiment setting) writes its own file.
+SECTION_SHARED = "BenchMARL's MAPPO with a shared actor against hjbcheck's"
 TASK = "oscillator"
 DEFAULT_SEEDS = (111, 112, 113)
 ENV_PYTHON = "HJBCHECK_BENCHMARL_PYTHON"
@@ -259,12 +262,13 @@ def _stats(values) -> str:
     return f"{statistics.mean(v):.4g} ± {se:.2g} [{min(v):.4g}, {max(v):.4g}]"
 
 
-def _section(command: str, args, rows: dict, version: str, load, wall: float) -> str:
+def _section(section: str, command: str, args, rows: dict, version: str, load,
+             wall: float) -> str:
     seeds = sorted({s for per in rows.values() for s in per})
     hj, bm = rows["hjbcheck"], rows["benchmarl"]
     first = bm[seeds[0]]
     lines = [
-        f"## {SECTION}", "", f"Command: `{command}`", "",
+        f"## {section}", "", f"Command: `{command}`", "",
         (f"An external anchor for hjbcheck's MAPPO (issue 21): BenchMARL {version}'s MAPPO "
          f"(github.com/facebookresearch/BenchMARL) trained on the oscillator behind a TorchRL "
          "environment (benchmarks/bench_benchmarl_anchor.py, `OscillatorEnv`: hjbcheck's "
@@ -372,10 +376,11 @@ def main(argv=None) -> int:
             r = rows[name][seed]
             print(f"{name} seed {seed}: " + ", ".join(f"{k} {r[k]:.4g}" for k, _ in METRICS),
                   flush=True)
-    text = _section(command_line(__file__, argv), args, rows, version, load,
+    section = SECTION_SHARED if args.share_policy_params else SECTION
+    text = _section(section, command_line(__file__, argv), args, rows, version, load,
                     time.perf_counter() - t0)
     print(text)
-    publish(SECTION, text, write=not args.no_write)
+    publish(section, text, write=not args.no_write)
     return 0
 
 
