@@ -254,9 +254,9 @@ def worker(seed: int, frames: int, out: Path, share_policy_params: bool) -> dict
 # --------------------------------------------------------------------------------------------
 
 def _stats(values) -> str:
-    """mean +- standard error over seeds (and the range), or the one value."""
+    """mean +- standard error over seeds (and the range), or the one value where all agree."""
     v = [float(x) for x in values]
-    if len(v) == 1:
+    if len(set(v)) == 1:
         return f"{v[0]:.4g}"
     se = statistics.stdev(v) / math.sqrt(len(v))
     return f"{statistics.mean(v):.4g} ± {se:.2g} [{min(v):.4g}, {max(v):.4g}]"
@@ -271,7 +271,7 @@ def _section(section: str, command: str, args, rows: dict, version: str, load,
         f"## {section}", "", f"Command: `{command}`", "",
         (f"An external anchor for hjbcheck's MAPPO (issue 21): BenchMARL {version}'s MAPPO "
          f"(github.com/facebookresearch/BenchMARL) trained on the oscillator behind a TorchRL "
-         "environment (benchmarks/bench_benchmarl_anchor.py, `OscillatorEnv`: hjbcheck's "
+         "environment (benchmarks/benchmarl_env.py, `OscillatorEnv`: hjbcheck's "
          f"Simulator at the fixed dt {MAPPOConfig().train_dt}, every agent observing the whole "
          "state as hjbcheck's MAPPO's default observation, the step reward R = integral_0^dt "
          "e^{-rho s} r ds that hjbcheck's MAPPO trains on, gamma = e^{-rho dt} = "
@@ -296,7 +296,9 @@ def _section(section: str, command: str, args, rows: dict, version: str, load,
          "gap: (J_LQR - J) / |J_LQR| of the mean discounted return from the audit's initial "
          "states against the LQR law u = clip(-Kx) on the same starts and dt draws, under the "
          "task's random dt U(0.01, 0.1) and at the training dt 0.05. Trivial baseline: the "
-         "zero action's gap on the same rollouts. Mean ± standard error over seeds "
+         "zero action's gap on the same rollouts. Training time: hjbcheck's trainer time_s "
+         "(acting, stepping and updates), BenchMARL's wall time of Experiment.run (the same, "
+         "with its one evaluation of 10 episodes). Mean ± standard error over seeds "
          "[min, max]; one process at a time, one torch thread, nice 10, on the shared 2-core "
          f"machine (load average {load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f} at the "
          f"start), {wall:.0f} s in all."), "",
