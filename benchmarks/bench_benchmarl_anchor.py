@@ -218,11 +218,18 @@ def worker(seed: int, frames: int, out: Path, share_policy_params: bool) -> dict
     from benchmarl.algorithms import MappoConfig
     from benchmarl.experiment import Experiment, ExperimentConfig
     from benchmarl.models.mlp import MlpConfig
-    from benchmarl_env import GROUP, BenchmarlCritic, BenchmarlPolicy, HjbcheckTask
+    from benchmarl_env import (
+        GROUP,
+        BenchmarlCritic,
+        BenchmarlPolicy,
+        HjbcheckTask,
+        check_environment,
+    )
 
     torch.set_num_threads(1)
     task = tasks.make(TASK)
     dt = MAPPOConfig().train_dt
+    env_error = check_environment(TASK, dt)
     config = ExperimentConfig.get_from_yaml()
     config.gamma = math.exp(-task.rho * dt)
     config.max_n_frames = frames
@@ -245,7 +252,7 @@ def worker(seed: int, frames: int, out: Path, share_policy_params: bool) -> dict
     iters = config.get_max_n_iters(True)
     row.update(train_s=train_s, transitions=experiment.total_frames, iterations=iters,
                gradient_steps=iters * config.on_policy_n_minibatch_iters,
-               benchmarl=benchmarl.__version__, gamma=config.gamma)
+               benchmarl=benchmarl.__version__, gamma=config.gamma, env_error=env_error)
     return row
 
 

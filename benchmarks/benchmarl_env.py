@@ -215,3 +215,39 @@ class BenchmarlCritic(torch.nn.Module):
         td = TensorDict({"state": x.float()}, batch_size=[len(x)])
         with self.loss.critic_network_params.to_module(self.loss.critic_network):
             return self.loss.critic_network(td)[GROUP, "state_value"][:, 0, 0]
+
+
+def check_environment(task_name: str, dt: float, copies: int = 16, seed: int = 0) -> float:
+    """The largest relative difference between the discounted return sum_k gamma^k R_k of the
+    LQR law u = clip(-Kx) through `OscillatorEnv` (one episode) and hjbcheck's rollout engine
+    (hjbcheck.tasks.rollout.rollout at the fixed dt) from the same initial states: what
+    BenchMARL's discounting of the environment's rewards computes is the return hjbcheck
+    audits. SystemExit above 1e-6 (float32 rewards)."""
+    from analytic import lqr
+    from hjbcheck.tasks.rollout import DtLaw, rollout
+
+    env = OscillatorEnv(task_name, dt, copies, seed)
+    task = env.task
+    solution = lqr.solve_problem(task)
+
+    def law(x, step_dt=None):
+        return task.clip_action(solution.control(x))
+
+    td = env.reset()
+    x0 = td["state"].double().numpy().copy()
+    gamma, ours = np.exp(-task.rho * dt), np.zeros(copies)
+    for k in range(task.episode_steps):
+        u = law(td["state"].double().numpy())
+        td[GROUP, "action"] = torch.as_tensor(u[:, np.concatenate(env.blocks)],
+                                              dtype=torch.float32).reshape(copies, -1, 1)
+        td = env.step(td)["next"]
+        ours += gamma ** k * td[GROUP, "reward"][:, 0, 0].double().numpy()
+    if not bool(td["done"].all()):
+        raise SystemExit("OscillatorEnv: the episode did not end after task.episode_steps")
+    theirs = rollout(tasks.environment(task, seed=seed), law, x0, seed=seed,
+                     steps=task.episode_steps, law=DtLaw(dt)).returns
+    error = float(np.max(np.abs(ours - theirs) / np.abs(theirs)))
+    if error > 1e-6:
+        raise SystemExit(f"OscillatorEnv's discounted return differs from hjbcheck's rollout "
+                         f"by {error:.3g} (relative)")
+    return error
