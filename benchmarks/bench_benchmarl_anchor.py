@@ -35,8 +35,9 @@ base_experiment.yaml, conf/model/layers/mlp.yaml for actor and critic) except: t
 up to whole batches of on_policy_collected_frames_per_batch), gamma (above), the loggers (csv
 only: wandb is not installed), render off (the environment has no renderer), and
 share_policy_params false: with every agent observing the same x a shared network gives every
-agent the same action (u1 = u2), which cannot represent the LQR law, while one network per
-agent is hjbcheck's MAPPO's (`--share-policy-params` runs BenchMARL's default). The settings that
+agent the same action at every state (u1(x) = u2(x)), which the LQR law is not (it is close to
+it only near x1 = x2, where the oscillator's episodes start), while one network per agent is
+hjbcheck's MAPPO's (`--share-policy-params` runs BenchMARL's default). The settings that
 differ between the two MAPPOs are listed in the results file (`DIFFERENCES`).
 
 Two Python environments: BenchMARL 1.5 needs torchrl < 0.12 and hjbcheck's baselines extra
@@ -110,8 +111,7 @@ DIFFERENCES = (
      "(std 'schedule')"),
      "state-dependent, the network's second output through biased_softplus_1.0"),
     ("actor network", "one per agent, FC 128-128-64 ReLU",
-     ("FC 256-256 Tanh (mlp.yaml), one per agent here (share_policy_params false, see above; "
-     "BenchMARL's default shares it)")),
+     "FC 256-256 Tanh (mlp.yaml), shared by the agents (share_policy_params, unless false)"),
     ("critic network", "V(x), FC 128-128 tanh",
      "V(state), FC 256-256 Tanh, shared (share_param_critic)"),
     ("optimiser", "Adam, lr 3e-4 actors, 1e-3 critic, eps 1e-8",
@@ -293,8 +293,9 @@ def _section(section: str, command: str, args, rows: dict, version: str, load,
          "gamma, csv logging, no rendering and "
          f"share_policy_params = {str(args.share_policy_params).lower()}"
          + ("" if args.share_policy_params else
-            " (a shared actor on identical observations gives both agents one action, which "
-            "cannot represent the LQR law; one network per agent as hjbcheck's)") + "."),
+            " (a shared actor on identical observations gives both agents one action at "
+            "every state, u1(x) = u2(x), which the LQR law is not; one network per agent as "
+            "hjbcheck's)") + "."),
         "",
         ("Both policies go through the same audit (hjbcheck.audit_critic, default settings: "
          "512 states of the \"trajectory\" distribution, seed 0; BenchMARL's policy as the "
