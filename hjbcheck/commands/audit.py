@@ -16,6 +16,7 @@ from pathlib import Path
 from hjbcheck.audit.core import DEFAULT_DT_GRID, audit_critic
 from hjbcheck.audit.environment.writer import (
     DEFAULT_DT,
+    DEFAULT_GRADIENT_REPEATS,
     DEFAULT_REPEATS,
     DEFAULT_STATES,
     FD_MAX_COORDINATES,
@@ -70,8 +71,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "reference's rollouts, checked at 2 DT (default %(default)s)")
     p.add_argument("--mc-repeats", default=DEFAULT_REPEATS, metavar="N|auto",
                    help="environment tasks: Monte-Carlo rollouts per state under the task's "
-                        "law; auto: the value's until its stated uncertainty is at most 2%%, "
-                        "16 for the gradient (default %(default)s)")
+                        "law for the value; auto: until its stated uncertainty is at most 2%% "
+                        "(default %(default)s)")
+    p.add_argument("--gradient-repeats", default=DEFAULT_GRADIENT_REPEATS, metavar="N|auto",
+                   help="environment tasks: rollouts per state of the gradient references "
+                        "(finite differences and pathwise), >= 2; auto: doubled where needed "
+                        "until each one's stated uncertainty is at most 10%% of ||grad V|| "
+                        "(at most 256 per state; docs/reliability.md says the cost) "
+                        "(default %(default)s)")
     p.add_argument("--model-dts", default=None, metavar="DT,...",
                    help="environment tasks: comma-separated dt of the learned-model accuracy "
                         "and VGI contraction sections (default: dt_min/2, dt_min, middle, "
@@ -139,7 +146,8 @@ def _monte_carlo(args, run, out_dir: Path, model_dts, sweep_dts) -> int:
     from hjbcheck.audit.environment import report, write_audit
 
     audit = write_audit(run, out_dir, states=args.mc_states, dt=args.mc_dt,
-                        repeats=args.mc_repeats, seed=args.seed, model_dts=model_dts,
+                        repeats=args.mc_repeats, gradient_repeats=args.gradient_repeats,
+                        seed=args.seed, model_dts=model_dts,
                         sweep_dts=sweep_dts, gradient=args.gradient, source=args.run,
                         progress=True)
     print(report.summary_table(audit))
@@ -161,7 +169,7 @@ def run(args) -> int:
     gt_options = _gt_options(args.gt_set)
     device = parse_device(args.device)
     out_dir = check_writable(args.out or default_out_dir(args.run), kind="dir")
-    check_settings(args.mc_states, args.mc_dt, args.mc_repeats)
+    check_settings(args.mc_states, args.mc_dt, args.mc_repeats, args.gradient_repeats)
     model_dts = None if args.model_dts is None else _floats(args.model_dts, "--model-dts")
     sweep_dts = None if args.sweep_dt is None else _floats(args.sweep_dt, "--sweep-dt")
     main = load_run(args.run, device=device)

@@ -24,14 +24,17 @@ EPISODES = 100
 
 def monte_carlo_settings(given: dict) -> dict:
     """The jobs' Monte-Carlo audit settings from the study file's [audit] `given` (seed,
-    mc_states, mc_dt, mc_repeats, episodes): {"method": "monte_carlo", "states", "dt",
-    "repeats", "seed", "episodes"}, `hjbcheck audit`'s defaults (and EPISODES) for those it
-    leaves out."""
+    mc_states, mc_dt, mc_repeats, gradient_repeats, episodes): {"method": "monte_carlo",
+    "states", "dt", "repeats", "gradient_repeats", "seed", "episodes"}, `hjbcheck audit`'s
+    defaults (and EPISODES) for those it leaves out."""
     from hjbcheck.audit.environment import DEFAULT_DT, DEFAULT_REPEATS, DEFAULT_STATES
+    from hjbcheck.audit.environment.writer import DEFAULT_GRADIENT_REPEATS
 
     return {"method": "monte_carlo", "states": given.get("mc_states", DEFAULT_STATES),
             "dt": given.get("mc_dt", DEFAULT_DT),
-            "repeats": given.get("mc_repeats", DEFAULT_REPEATS), "seed": given.get("seed", 0),
+            "repeats": given.get("mc_repeats", DEFAULT_REPEATS),
+            "gradient_repeats": given.get("gradient_repeats", DEFAULT_GRADIENT_REPEATS),
+            "seed": given.get("seed", 0),
             "episodes": given.get("episodes", EPISODES)}
 
 
@@ -67,7 +70,8 @@ def audit_environment_run(run_file: str, audit_dir: str, settings: dict,
     audit_dir : str
         Where the audit's files go.
     settings : dict
-        `monte_carlo_settings`'s: states, dt, repeats, seed, episodes.
+        `monte_carlo_settings`'s: states, dt, repeats, gradient_repeats (where missing,
+        DEFAULT_GRADIENT_REPEATS), seed, episodes.
     device : str
         The torch device of the run's networks.
     """
@@ -78,11 +82,13 @@ def audit_environment_run(run_file: str, audit_dir: str, settings: dict,
     from hjbcheck.audit.environment import baselines, monte_carlo, write_audit
     from hjbcheck.audit.environment.references import FIXED_REPEATS
     from hjbcheck.audit.environment.sections import ReturnBaseline
+    from hjbcheck.audit.environment.writer import DEFAULT_GRADIENT_REPEATS
     from hjbcheck.training.runfile import load_run
 
     a = settings
     run = load_run(run_file, device=device)
     audit = write_audit(run, audit_dir, states=a["states"], dt=a["dt"], repeats=a["repeats"],
+                        gradient_repeats=a.get("gradient_repeats", DEFAULT_GRADIENT_REPEATS),
                         seed=a["seed"], source=run_file)
     value = audit.sections.value  # the primary reference: the task's law
     # The audit's states (references.audit_run: the same seed).

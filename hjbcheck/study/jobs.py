@@ -93,10 +93,11 @@ def _resolved_audit(study: Study) -> dict:
         given = [k for k in ANALYTIC_AUDIT_KEYS if k in a]
         if given:
             raise UserError(f"{what}.{given[0]}: task {study.task!r} has no analytic ground "
-                            "truth; its Monte-Carlo audit takes seed, mc_states, mc_dt, mc_repeats and "
-                            "episodes")
+                            "truth; its Monte-Carlo audit takes seed, mc_states, mc_dt, mc_repeats, "
+                            "gradient_repeats and episodes")
         return monte_carlo_settings(a)
-    given = [k for k in ("mc_states", "mc_dt", "mc_repeats", "episodes") if k in a]
+    given = [k for k in ("mc_states", "mc_dt", "mc_repeats", "gradient_repeats", "episodes")
+             if k in a]
     if given:
         raise UserError(f"{what}.{given[0]}: the Monte-Carlo audit is for environment tasks "
                         f"({', '.join(tasks.ENVIRONMENT_TASKS)}); {study.task!r} gets the "

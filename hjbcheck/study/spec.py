@@ -14,7 +14,7 @@ A study file (TOML) names a task, a budget, seeds and variants:
     [audit]                        # optional: states, seed, dt_grid, slice_resolution,
     states = 512                   #   thresholds = { "gradient.rel_l2" = 0.05 }; for an
                                    #   environment task seed, mc_states, mc_dt,
-                                   #   mc_repeats ("auto" or a count)
+                                   #   mc_repeats and gradient_repeats ("auto" or a count)
     [variants.vip]                 # the first variant is the baseline of the paired differences
     algo = "vip"
     [variants.relu]
@@ -50,7 +50,7 @@ _STUDY_KEYS = ("description", "task", "task_params", "steps", "paper_steps", "se
                "set", "audit", "variants")
 _VARIANT_KEYS = ("algo", "preset", "config", "set", "task_params")
 _AUDIT_KEYS = ("states", "seed", "dt_grid", "slice_resolution", "thresholds", "mc_states",
-               "mc_dt", "mc_repeats", "episodes")
+               "mc_dt", "mc_repeats", "gradient_repeats", "episodes")
 # The analytic audit's keys; an environment task's Monte-Carlo audit takes seed and mc_*.
 ANALYTIC_AUDIT_KEYS = ("states", "dt_grid", "slice_resolution", "thresholds")
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
@@ -163,6 +163,14 @@ def _audit_settings(value, what: str) -> dict:
         from hjbcheck.audit.environment.writer import parse_repeats
 
         out["mc_repeats"] = parse_repeats(d["mc_repeats"], f"{what}.mc_repeats")
+    if "gradient_repeats" in d:
+        from hjbcheck.audit.environment.writer import parse_repeats
+
+        out["gradient_repeats"] = parse_repeats(d["gradient_repeats"],
+                                                f"{what}.gradient_repeats")
+        if out["gradient_repeats"] == 1:
+            raise UserError(f"{what}.gradient_repeats must be 'auto' or an integer >= 2 (a "
+                            "standard error needs two rollouts), got 1")
     if "mc_dt" in d:
         dt = d["mc_dt"]
         if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not (

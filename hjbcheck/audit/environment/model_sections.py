@@ -55,6 +55,7 @@ from hjbcheck.audit.environment.monte_carlo import (
 )
 from hjbcheck.audit.environment.pathwise import pathwise_section, policy_jacobian_of
 from hjbcheck.audit.environment.references import FIXED_REPEATS, audit_run
+from hjbcheck.audit.environment.repeats import GRADIENT_AUTO_START, GRADIENT_REPEATS
 from hjbcheck.audit.environment.sections import (
     Contraction,
     ContractionCurve,
@@ -484,10 +485,14 @@ class _Progress:
         self.counts: dict[str, int] = {}
 
     def tick(self, section: str, parts: int = 1) -> None:
-        """One of `parts` equal pieces of `section` is done; a line once it all is."""
+        """One of `parts` equal pieces of `section` is done; a line once it all is. A piece
+        past the `parts` (auto repeats adding rollouts) adds its work to the total."""
         self.counts[section] = self.counts.get(section, 0) + 1
-        self.done += self.work.get(section, 0.0) / parts
-        finished = self.counts[section] >= parts
+        piece = self.work.get(section, 0.0) / parts
+        self.done += piece
+        if self.counts[section] > parts:
+            self.bar.total = round(self.bar.total + piece)
+        finished = self.counts[section] == parts
         self.bar.label = f"audit: {section}" + ("" if finished else
                                                 f" {self.counts[section]}/{parts}")
         self.bar.show(round(self.done), {}, log_row=finished)
@@ -500,13 +505,16 @@ class _Progress:
         self.bar.close()
 
 
-def _work(env, count, repeats, dt, gradient, model_dts, sweep_dts, sweep_count, horizon):
+def _work(env, count, repeats, dt, gradient, model_dts, sweep_dts, sweep_count, horizon,
+          gradient_repeats):
     """Each section's rollout row-steps, for the ETA (the mean dt of the task's law; "auto"
     repeats counted at their start, so the ETA grows where they must)."""
     from hjbcheck.audit.environment.monte_carlo import AUTO_START
 
     mean_dt = float(np.mean(env.dt_range))
     rows = count * (FIXED_REPEATS if repeats is None else repeats)
+    gradient_rows = count * (GRADIENT_AUTO_START if gradient_repeats is None
+                             else gradient_repeats)
     n = env.state_dim
     value_rows = count * (AUTO_START if repeats is None else repeats)
     work = {"value": value_rows * horizon / mean_dt,
@@ -514,13 +522,13 @@ def _work(env, count, repeats, dt, gradient, model_dts, sweep_dts, sweep_count, 
             "model sections": count * (2 + len(model_dts) * (4 * n + 1)),
             "dt sweep": sweep_count * (sum(horizon / d for d in sweep_dts) + horizon / mean_dt)}
     if gradient:  # 4 n rollouts over twice the horizon (tail_tolerance 1e-6)
-        work["gradient"] = 4 * n * rows * 2 * horizon / mean_dt
+        work["gradient"] = 4 * n * gradient_rows * 2 * horizon / mean_dt
     return work
 
 
 def audit_environment(run, *, count: int = 32, dt: float = 0.01, seed: int = 0,
                       repeats: int | None = None, gradient: bool = True,
-                      pathwise: bool = True,
+                      pathwise: bool = True, gradient_repeats: int | None = GRADIENT_REPEATS,
                       model_dts: Sequence[float] | None = None,
                       sweep_dts: Sequence[float] | None = None, sweep_states: int | None = None,
                       tail_tolerance: float = 1e-3, progress: bool = False
@@ -538,6 +546,10 @@ def audit_environment(run, *, count: int = 32, dt: float = 0.01, seed: int = 0,
     pathwise : bool
         The pathwise gradient's section (pathwise.pathwise_section, its defaults), beside
         the finite differences (their agreement) where both are taken.
+    gradient_repeats : int or None
+        Rollouts per state of both gradient references; None ("auto",
+        hjbcheck.audit.environment.repeats.auto_repeats): until each one's stated uncertainty
+        is at most 10% of ||grad V||.
     model_dts, sweep_dts : sequence of float, optional
         The dt grids of the model/contraction sections and of the dt sweep; default
         `default_dts` of the task.
@@ -567,7 +579,7 @@ def audit_environment(run, *, count: int = 32, dt: float = 0.01, seed: int = 0,
     horizon = math.log(1.0 / tail_tolerance) / env.rho
     _check_sweep(sweep_dts, horizon)
     bar = _Progress(progress, _work(env, count, repeats, dt, gradient, model_dts, sweep_dts,
-                                    sweep_count, horizon))
+                                    sweep_count, horizon, gradient_repeats))
     policy = policy_of(run.algo)
     states = sample_states(env, policy, count, seed)
 
@@ -577,7 +589,7 @@ def audit_environment(run, *, count: int = 32, dt: float = 0.01, seed: int = 0,
     # audit_run's sections are audit.json's dicts: read as the records they are
     estimates: dict = {}  # the finite differences' estimate, for the pathwise agreement
     mc = audit_run(run, dt=dt, seed=seed, repeats=repeats, gradient=gradient, states=states,
-                   tick=tick, estimates=estimates)
+                   tick=tick, estimates=estimates, gradient_repeats=gradient_repeats)
     if "skipped" in mc["value"]["continuous_time"]:
         bar.skip("continuous_time")
     sections = model_based_sections(
@@ -594,7 +606,7 @@ def audit_environment(run, *, count: int = 32, dt: float = 0.01, seed: int = 0,
     if pathwise:
         sections["pathwise_gradient"] = pathwise_section(
             env, policy, policy_jacobian_of(run.algo, env.u_max), critic_of(run.algo)(states)[1],
-            states, coordinate_groups(run.task), seed=seed,
+            states, coordinate_groups(run.task), seed=seed, repeats=gradient_repeats,
             finite=estimates.get("finite_differences"))
     return EnvironmentSections(value=ValueComparison.from_json(mc["value"], "value"),
                                **sections)

@@ -52,7 +52,14 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from hjbcheck.audit.environment.return_differences import GradientReference
+from hjbcheck.audit.environment.repeats import (
+    GRADIENT_MAX_REPEATS,
+    GRADIENT_REPEATS,
+    GRADIENT_TARGET,
+    RepeatPlan,
+    auto_repeats,
+)
+from hjbcheck.audit.environment.return_differences import GradientReference, repeat_counts
 from hjbcheck.audit.environment.sections import (
     GradientAgreement,
     GroupGradient,
@@ -63,17 +70,17 @@ from hjbcheck.support.errors import UserError
 from hjbcheck.tasks.protocol import EnvironmentTask
 from hjbcheck.tasks.rollout import TASK_LAW, DtLaw, Policy, rollout
 
-__all__ = ["PATHWISE_REPEATS", "PATHWISE_STATES", "PATHWISE_TAIL", "PathwiseGradient",
+__all__ = ["AGREEMENT_CRITERION", "PATHWISE_STATES", "PATHWISE_TAIL", "PathwiseGradient",
            "PolicyJacobian", "agreement", "compare_pathwise", "pathwise_gradient",
            "pathwise_section", "policy_jacobian_of"]
 
 # The audit's defaults: the first 8 of its states (a MuJoCo state costs 1 + 2 (2 nv + nu)
-# frames per frame of its rollout), 2 repeats under the task's dt law (the fewest that give a
-# standard error), and a horizon with e^{-rho T} = 1e-2 (the tail is bounded and reported; the
-# finite differences need 1e-6 because theirs is divided by 2 h).
+# frames per frame of its rollout) and a horizon with e^{-rho T} = 1e-3, the value's (the
+# tail is bounded and reported: at 1e-2 it was 9% of ||grad V|| on mpe-spread under the PD law,
+# too much for a 10% target; the finite differences need 1e-6 because theirs is divided by
+# 2 h). The repeats are the audit's --gradient-repeats (hjbcheck.audit.environment.repeats).
 PATHWISE_STATES = 8
-PATHWISE_REPEATS = 2
-PATHWISE_TAIL = 1e-2
+PATHWISE_TAIL = 1e-3
 
 # (x (M, n), dt (M,)) -> d clip(pi(x, dt)) / dx (M, m, n), numpy in and out.
 PolicyJacobian = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -144,7 +151,8 @@ class PathwiseGradient:
     law : str
         The dt law (DtLaw.describe).
     horizon : float
-    repeats : int
+    repeats : ndarray (M,) int
+        Rollouts per state (all alike for a fixed count; "auto" spends them where needed).
     scheme : str
         How the step Jacobians were estimated.
     """
@@ -157,13 +165,18 @@ class PathwiseGradient:
     terminated: np.ndarray
     law: str
     horizon: float
-    repeats: int
+    repeats: np.ndarray
     scheme: str
+
+    @property
+    def bound(self) -> np.ndarray:
+        """The part of the uncertainty repeats do not reduce: Jacobians' error + truncation."""
+        return self.jacobian_error + self.truncation_error
 
     @property
     def uncertainty(self) -> np.ndarray:
         """Per state and coordinate: Jacobians' error + truncation + 2 standard errors."""
-        return self.jacobian_error + self.truncation_error + 2.0 * self.standard_error
+        return self.bound + 2.0 * self.standard_error
 
 
 def _one_rollout(env, policy, policy_jacobian, states, T, law, seed, step):
@@ -199,10 +212,25 @@ def _one_rollout(env, policy, policy_jacobian, states, T, law, seed, step):
     return grad["value"], grad["coarse"], rate, run.terminated, scheme
 
 
+def _summary(samples: list[list], rho: float, T: float):
+    """The estimate from every state's samples (grad, coarse, rate, terminated) so far."""
+    fine = [np.concatenate([p[0] for p in parts]) for parts in samples]
+    grad = np.stack([f.mean(axis=0) for f in fine])
+    coarse = np.stack([np.concatenate([p[1] for p in parts]).mean(axis=0)
+                       for parts in samples])
+    rate = np.stack([np.concatenate([p[2] for p in parts]).max(axis=0) for parts in samples])
+    se = np.stack([f.std(axis=0, ddof=1) / math.sqrt(len(f)) if len(f) > 1
+                   else np.zeros(f.shape[1]) for f in fine])
+    terminated = np.array([bool(np.concatenate([p[3] for p in parts]).any())
+                           for parts in samples])
+    return grad, np.abs(coarse - grad), math.exp(-rho * T) * rate / rho, se, terminated
+
+
 def pathwise_gradient(env: EnvironmentTask, policy: Policy, policy_jacobian: PolicyJacobian,
                       states: np.ndarray, *, law: DtLaw = TASK_LAW,
                       horizon: float | None = None, tail_tolerance: float = 1e-3,
-                      repeats: int = 1, seed: int = 0, step: float | None = None
+                      repeats: int | None = 1, seed: int = 0, step: float | None = None,
+                      target: float = GRADIENT_TARGET, max_repeats: int = GRADIENT_MAX_REPEATS
                       ) -> PathwiseGradient:
     """grad_x of the return of `policy` from `states` by forward sensitivities along recorded
     rollouts (see the module docstring).
@@ -223,20 +251,28 @@ def pathwise_gradient(env: EnvironmentTask, policy: Policy, policy_jacobian: Pol
         Rollout length in time; default ln(1 / tail_tolerance) / rho.
     tail_tolerance : float
         The default horizon's e^{-rho T}; in (0, 1).
-    repeats : int
-        Rollouts per state, seeds seed, seed + 1, ...
+    repeats : int or None
+        Rollouts per state, side by side in one recorded rollout (rows r M + m start from
+        states[m]; independent draws) with seed `seed`; None ("auto",
+        hjbcheck.audit.environment.repeats.auto_repeats): GRADIENT_AUTO_START of them, then
+        doubled at the states that need it, in further rollouts with seeds seed + 1, ...,
+        until the stated uncertainty ||u|| / ||g|| over the states without a terminal state
+        is at most `target` or `max_repeats` are spent at a state.
     seed : int
-        The first repeat's seed.
+        The first rollout's seed.
     step : float, optional
         The step Jacobians' relative difference step; default the task's own
         (EnvironmentTask.step_jacobian).
+    target : float
+        With repeats None: the stated relative uncertainty to reach.
+    max_repeats : int
+        With repeats None: the most rollouts per state.
 
     Returns
     -------
     PathwiseGradient
     """
-    if repeats < 1:
-        raise UserError(f"the pathwise gradient needs repeats >= 1, got {repeats}")
+    plan = RepeatPlan(repeats, target, max_repeats=max_repeats)
     if step is not None and not (math.isfinite(step) and step > 0):
         raise UserError(f"the step Jacobians' difference step must be positive, got {step}")
     if not env.rho > 0:
@@ -249,19 +285,29 @@ def pathwise_gradient(env: EnvironmentTask, policy: Policy, policy_jacobian: Pol
     elif not (math.isfinite(horizon) and horizon > 0):
         raise UserError(f"the pathwise gradient's horizon must be positive, got {horizon}")
     states = np.atleast_2d(np.asarray(states, dtype=float))
-    runs = [_one_rollout(env, policy, policy_jacobian, states, horizon, law, seed + r, step)
-            for r in range(repeats)]
-    fine = np.stack([r[0] for r in runs])
-    coarse = np.stack([r[1] for r in runs]).mean(axis=0)
-    rate = np.max(np.stack([r[2] for r in runs]), axis=0)
-    se = (fine.std(axis=0, ddof=1) / math.sqrt(repeats) if repeats > 1
-          else np.zeros_like(fine[0]))
-    grad = fine.mean(axis=0)
+    schemes: list[str] = []
+
+    def draw(rows: np.ndarray, batch: int, call: int) -> list:
+        k, n = len(rows), states.shape[1]
+        g, c, rate, term, scheme = _one_rollout(env, policy, policy_jacobian,
+                                                np.tile(states[rows], (batch, 1)), horizon,
+                                                law, seed + call, step)
+        schemes.append(scheme)
+        g, c, rate = (a.reshape(batch, k, n) for a in (g, c, rate))
+        term = np.asarray(term).reshape(batch, k)
+        return [(g[:, i], c[:, i], rate[:, i], term[:, i]) for i in range(k)]
+
+    def summarise(samples):
+        grad, jac, tail, se, terminated = _summary(samples, env.rho, horizon)
+        keep = ~terminated[:, None]
+        return grad * keep, (jac + tail + 2.0 * se) * keep, se * keep
+
+    samples, counts = auto_repeats(draw, len(states), summarise, plan)
+    grad, jac, tail, se, terminated = _summary(samples, env.rho, horizon)
     return PathwiseGradient(
-        states=states, grad=grad, jacobian_error=np.abs(coarse - grad),
-        truncation_error=math.exp(-env.rho * horizon) * rate / env.rho, standard_error=se,
-        terminated=np.any(np.stack([r[3] for r in runs]), axis=0), law=law.describe(),
-        horizon=float(horizon), repeats=int(repeats), scheme=runs[0][4])
+        states=states, grad=grad, jacobian_error=jac, truncation_error=tail,
+        standard_error=se, terminated=terminated, law=law.describe(),
+        horizon=float(horizon), repeats=counts, scheme=schemes[0])
 
 
 def _cosines(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -286,7 +332,8 @@ def compare_pathwise(estimate: PathwiseGradient, critic_grad: np.ndarray,
     Returns
     -------
     dict
-        method, law, horizon, repeats, states, terminated (states left out), and per group
+        method, law, horizon, repeats and repeats_mean (return_differences.repeat_counts),
+        states, terminated (states left out), and per group
         the relative L2 error, the uncertainty ||u|| / ||g|| and the mean cosine (None where
         every state terminated).
     """
@@ -295,7 +342,7 @@ def compare_pathwise(estimate: PathwiseGradient, critic_grad: np.ndarray,
         raise UserError(f"critic gradients of shape {g.shape} for {estimate.grad.shape}")
     keep = ~estimate.terminated
     out: dict = {"method": "pathwise", "law": estimate.law, "horizon": estimate.horizon,
-                 "repeats": estimate.repeats, "states": int(keep.sum()),
+                 **repeat_counts(estimate.repeats), "states": int(keep.sum()),
                  "terminated": int(estimate.terminated.sum())}
     parts = {"all": list(range(g.shape[1])), **{k: list(v) for k, v in (groups or {}).items()}}
     for name, idx in parts.items():
@@ -311,49 +358,74 @@ def compare_pathwise(estimate: PathwiseGradient, critic_grad: np.ndarray,
     return out
 
 
-def agreement(pathwise: PathwiseGradient, finite: GradientReference) -> dict:
-    """The pathwise and the finite-difference gradient at the same states (those without a
-    terminal state): how often they agree within their combined uncertainty.
+# How `agreement` reads "within their combined uncertainties", in audit.json and the report.
+AGREEMENT_CRITERION = ("||g_pw - g_fd|| <= ||b_pw|| + ||b_fd|| + 2 sqrt(||s_pw||^2 + "
+                       "||s_fd||^2) per state (L2 over its coordinates; b the error bounds, "
+                       "s the standard errors)")
 
-    A state agrees where ||g_pw - g_fd|| <= ||u_pw|| + ||u_fd|| (L2 over its coordinates).
+
+def agreement(pathwise: PathwiseGradient | GradientReference, finite: GradientReference
+              ) -> dict:
+    """Two gradient references at the same states (those where `pathwise` reached no terminal
+    state): how often they agree within their combined stated uncertainty.
+
+    State m agrees where
+
+        ||g_pw,m - g_fd,m|| <= ||b_pw,m|| + ||b_fd,m|| + 2 sqrt(||s_pw,m||^2 + ||s_fd,m||^2),
+
+    norms over the state's coordinates, b each estimator's error bounds (`bound`: the
+    Jacobians' or the step's error and the truncation, which add) and s its standard errors
+    (independent rollouts, so their variances add): the difference's bounded part plus two
+    standard errors of its random part. It is never wider than ||u_pw|| + ||u_fd|| (u = b + 2
+    s), and a state where the two differ by more than it is evidence that one of the stated
+    uncertainties is too small.
 
     Parameters
     ----------
-    pathwise : PathwiseGradient
+    pathwise : PathwiseGradient or GradientReference
+        Its grad, bound and standard_error (M, n), and `terminated` (M,) where it has one.
     finite : GradientReference
-        Its grad and uncertainty (M, n) at the same states, in the same order (the finite
-        differences of return_differences).
+        Its grad, bound and standard_error (M, n) at the same states, in the same order (the
+        finite differences of return_differences).
 
     Returns
     -------
     dict
-        states, fraction_within, rel_l2_difference ||g_pw - g_fd|| / ||g_fd||, the combined
-        uncertainty relative to ||g_fd||, and the mean cosine between the two.
+        states, within (the count that agree), fraction_within, criterion
+        (AGREEMENT_CRITERION), rel_l2_difference ||g_pw - g_fd|| / ||g_fd|| over the states,
+        the combined allowance's L2 relative to ||g_fd|| (uncertainty), and the mean cosine
+        between the two.
     """
     if pathwise.grad.shape != finite.grad.shape:
         raise UserError(f"pathwise gradients of shape {pathwise.grad.shape} for finite "
                         f"differences of shape {finite.grad.shape}")
-    keep = ~pathwise.terminated
+    keep = ~np.asarray(getattr(pathwise, "terminated", np.zeros(len(pathwise.grad), bool)))
     a, b = pathwise.grad[keep], finite.grad[keep]
     if not keep.any():
-        return {"states": 0, "fraction_within": None, "rel_l2_difference": None,
+        return {"states": 0, "within": 0, "fraction_within": None,
+                "criterion": AGREEMENT_CRITERION, "rel_l2_difference": None,
                 "uncertainty": None, "cosine_mean": None}
     gap = np.linalg.norm(a - b, axis=1)
-    combined = (np.linalg.norm(pathwise.uncertainty[keep], axis=1)
-                + np.linalg.norm(finite.uncertainty[keep], axis=1))
+    allowance = (np.linalg.norm(pathwise.bound[keep], axis=1)
+                 + np.linalg.norm(finite.bound[keep], axis=1)
+                 + 2.0 * np.sqrt(np.sum(pathwise.standard_error[keep] ** 2
+                                        + finite.standard_error[keep] ** 2, axis=1)))
     norm = float(np.linalg.norm(b))
-    return {"states": int(keep.sum()), "fraction_within": float(np.mean(gap <= combined)),
+    within = int(np.sum(gap <= allowance))
+    return {"states": int(keep.sum()), "within": within,
+            "fraction_within": within / int(keep.sum()), "criterion": AGREEMENT_CRITERION,
             "rel_l2_difference": float(np.linalg.norm(a - b) / norm) if norm > 0 else None,
-            "uncertainty": float(np.linalg.norm(combined) / norm) if norm > 0 else None,
+            "uncertainty": float(np.linalg.norm(allowance) / norm) if norm > 0 else None,
             "cosine_mean": float(np.mean(_cosines(a, b)))}
 
 
 def pathwise_section(env: EnvironmentTask, policy: Policy, policy_jacobian: PolicyJacobian,
                      critic_grad: np.ndarray, states: np.ndarray,
                      groups: Mapping[str, Sequence[int]] | None, *, count: int = PATHWISE_STATES,
-                     repeats: int = PATHWISE_REPEATS, tail_tolerance: float = PATHWISE_TAIL,
-                     seed: int = 0, finite: GradientReference | None = None
-                     ) -> PathwiseComparison:
+                     repeats: int | None = GRADIENT_REPEATS,
+                     tail_tolerance: float = PATHWISE_TAIL, seed: int = 0,
+                     finite: GradientReference | None = None,
+                     max_repeats: int = GRADIENT_MAX_REPEATS) -> PathwiseComparison:
     """The audit's pathwise-gradient section: grad V against the pathwise gradient under the
     task's dt law at the first `count` states, and, where the finite differences were taken
     (under the same law: both estimate the gradient of the task-law value), the two side by
@@ -372,28 +444,32 @@ def pathwise_section(env: EnvironmentTask, policy: Policy, policy_jacobian: Poli
         Coordinate groups (monte_carlo.coordinate_groups).
     count : int
         The states the pathwise gradient is taken at (the first `count`), >= 1.
-    repeats : int
-        Rollouts per state under the task's law, >= 2 (a standard error needs two).
+    repeats : int or None
+        Rollouts per state under the task's law, >= 2 (a standard error needs two); None
+        ("auto"): until the stated uncertainty is at most GRADIENT_TARGET (`pathwise_gradient`).
     tail_tolerance : float
         The horizon's e^{-rho T}; the truncation is bounded and reported.
     seed : int
     finite : GradientReference, optional
         The finite differences at `states` under the task's law, for the agreement.
+    max_repeats : int
+        With repeats None: the most rollouts per state.
     """
-    if count < 1 or repeats < 2:
+    if count < 1 or (repeats is not None and repeats < 2):
         raise UserError(f"the pathwise gradient needs at least one state and two repeats, got "
                         f"{count} and {repeats}")
     use = np.atleast_2d(states)[:count]
     estimate = pathwise_gradient(env, policy, policy_jacobian, use, repeats=repeats, seed=seed,
-                                 tail_tolerance=tail_tolerance)
+                                 tail_tolerance=tail_tolerance, max_repeats=max_repeats)
     numbers = compare_pathwise(estimate, np.asarray(critic_grad)[:count], groups)
     match: GradientAgreement | Skipped = Skipped("no finite differences at these states")
     if finite is not None:
         sub = SimpleNamespace(grad=np.asarray(finite.grad)[:count],
-                              uncertainty=np.asarray(finite.uncertainty)[:count])
+                              bound=np.asarray(finite.bound)[:count],
+                              standard_error=np.asarray(finite.standard_error)[:count])
         match = GradientAgreement(law=estimate.law, **agreement(estimate, sub))
-    head = {k: numbers.pop(k) for k in ("method", "law", "horizon", "repeats", "states",
-                                        "terminated")}
+    head = {k: numbers.pop(k) for k in ("method", "law", "horizon", "repeats", "repeats_mean",
+                                        "states", "terminated")}
     return PathwiseComparison(
         **head, jacobians=estimate.scheme,
         uncertainty_terms=("per state and coordinate: |g(coarse step Jacobians) - g| + "

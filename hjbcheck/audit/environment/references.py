@@ -43,10 +43,10 @@ from hjbcheck.tasks.protocol import EnvironmentTask
 
 __all__ = ["FIXED_REPEATS", "audit_run", "continuous_time_reason", "reads_dt"]
 
-# Rollouts per state of the gradient and the continuous-time reference where the value's
-# repeats are "auto" (None): common random numbers cancel most of the noise in the gradient's
-# paired differences, and the continuous-time reference applies only where no randomness
-# depends on dt (docs/reliability.md, "How many Monte-Carlo repeats").
+# Rollouts per state of the continuous-time reference where the value's repeats are "auto"
+# (None), and of the finite differences by default: the continuous-time reference applies only
+# where no randomness depends on dt, and the gradient's own count is its setting
+# (docs/reliability.md, "How many Monte-Carlo repeats" and "How many gradient repeats").
 FIXED_REPEATS = 16
 
 
@@ -101,7 +101,7 @@ def continuous_time_reason(env: EnvironmentTask, policy: Policy, states: np.ndar
 def audit_run(run, count: int = 32, dt: float = 0.01, seed: int = 0,
               repeats: int | None = None, gradient: bool = True, step: float = 1e-3,
               states: np.ndarray | None = None, tick: Callable[[str], None] | None = None,
-              estimates: dict | None = None
+              estimates: dict | None = None, gradient_repeats: int | None = FIXED_REPEATS
               ) -> dict:
     """The value and gradient references of a trained run (hjbcheck.training.runfile.Run, any
     task: an analytic task is stepped through its adapter) and the critic against them.
@@ -117,9 +117,9 @@ def audit_run(run, count: int = 32, dt: float = 0.01, seed: int = 0,
     seed : int
         Seeds the states' sampling and the rollouts.
     repeats : int or None
-        Monte-Carlo rollouts per state of every reference; None ("auto"): the value's until
-        its stated uncertainty is at most 2% (monte_carlo_value), FIXED_REPEATS for the
-        gradient and the continuous-time reference.
+        Monte-Carlo rollouts per state of the value references; None ("auto"): the primary
+        one's until its stated uncertainty is at most 2% (monte_carlo_value), FIXED_REPEATS
+        for the continuous-time reference.
     gradient : bool
         Also the finite-difference gradient (4 n rollouts of count x repeats rows).
     step : float
@@ -133,6 +133,9 @@ def audit_run(run, count: int = 32, dt: float = 0.01, seed: int = 0,
         Filled with the finite differences' estimate under "finite_differences" (a
         return_differences.FiniteDifferenceGradient) where they are taken, for a second
         gradient reference to be compared with (the pathwise agreement).
+    gradient_repeats : int or None
+        Rollouts per state and shift of the finite differences; None ("auto"): until their
+        stated uncertainty is at most 10% of ||grad V|| (repeats.auto_repeats).
 
     Returns
     -------
@@ -165,8 +168,9 @@ def audit_run(run, count: int = 32, dt: float = 0.01, seed: int = 0,
         value["continuous_time"] = Skipped(reason).to_json()
     out = {"value": value}
     if gradient:
-        fd = finite_difference_gradient(env, policy, states, step=step, repeats=fixed,
-                                        seed=seed, tick=lambda: done("gradient"))
+        fd = finite_difference_gradient(env, policy, states, step=step,
+                                        repeats=gradient_repeats, seed=seed,
+                                        tick=lambda: done("gradient"))
         if estimates is not None:
             estimates["finite_differences"] = fd
         section = gradient_section(fd, g, coordinate_groups(run.task))

@@ -36,6 +36,13 @@ FIGURES = {"contraction": "the VGI modulus per dt, simulator and learned Jacobia
            "dt_sweep": "the policy's return per fixed dt and under the task's random dt"}
 
 
+def _rollouts(repeats: int, mean: float | None) -> str:
+    """A gradient reference's rollouts per state: all alike, or "auto"'s spread."""
+    if mean is None or mean == repeats:
+        return f"{repeats} rollouts per state"
+    return f"up to {repeats} rollouts per state (mean {mean:.3g}: auto spends them where needed)"
+
+
 def _num(x) -> str:
     return "-" if x is None else f"{x:.4g}"
 
@@ -66,8 +73,9 @@ def _summary(audit: MonteCarloAudit) -> list[str]:
     if isinstance(grad, GradientComparison):
         every = grad.groups.get("all")
         grad_base = every.constant_critic if every else Skipped("no gradient")
-        lines.append(f"| grad V | {grad.reference} ({grad.method}, {grad.repeats} rollouts, "
-                     f"common random numbers) | {_num(every.rel_l2 if every else None)} | "
+        lines.append(f"| grad V | {grad.reference} ({grad.method}, up to {grad.repeats} "
+                     f"rollouts per state, common random numbers) | "
+                     f"{_num(every.rel_l2 if every else None)} | "
                      f"{_num(every.uncertainty if every else None)} | "
                      f"{_baseline_cells(grad_base)} |")
     else:
@@ -75,7 +83,7 @@ def _summary(audit: MonteCarloAudit) -> list[str]:
     path = audit.sections.pathwise_gradient
     if isinstance(path, PathwiseComparison):
         row = path.groups.get("all")
-        lines.append(f"| grad V | pathwise ({path.law}, {path.repeats} repeats) | "
+        lines.append(f"| grad V | pathwise ({path.law}, up to {path.repeats} repeats) | "
                      f"{_num(row.rel_l2 if row else None)} | "
                      f"{_num(row.uncertainty if row else None)} | - | - |")
     return lines
@@ -111,7 +119,8 @@ def _pathwise(section: PathwiseComparison | Skipped) -> list[str]:
     every = list(section.groups)
     lines += [(f"grad V against the pathwise gradient of the policy's return (forward "
                f"sensitivities along recorded rollouts, hjbcheck.audit.environment.pathwise) "
-               f"at {section.states} states under {section.law}, {section.repeats} repeats, "
+               f"at {section.states} states under {section.law}, "
+               f"{_rollouts(section.repeats, section.repeats_mean)}, "
                f"horizon {section.horizon:.3g} s; {section.terminated} states left out (a "
                f"terminal state before the horizon). Step Jacobians: {section.jacobians}. "
                f"Uncertainty: {section.uncertainty_terms}. Method: pathwise."), "",
@@ -126,9 +135,11 @@ def _pathwise(section: PathwiseComparison | Skipped) -> list[str]:
     if isinstance(match, Skipped):
         lines += [f"Beside the finite differences: skipped: {match.reason}.", ""]
     else:
+        rule = f" ({match.criterion})" if match.criterion else ""
+        count = "" if match.within is None else f" ({match.within} states)"
         lines += [(f"Beside the finite differences (pathwise under {match.law}, their "
-                   f"process): agree within the combined uncertainty at "
-                   f"{_num(match.fraction_within)} of {match.states} states; relative L2 "
+                   f"process): agree within the combined uncertainty{rule} at "
+                   f"{_num(match.fraction_within)} of {match.states} states{count}; relative L2 "
                    f"difference {_num(match.rel_l2_difference)} (combined uncertainty "
                    f"{_num(match.uncertainty)}), mean cosine {_num(match.cosine_mean)}."), ""]
     return lines
@@ -155,9 +166,9 @@ def _references(audit: MonteCarloAudit) -> list[str]:
     if isinstance(grad, GradientComparison):
         lines.append(f"- **gradient**: central differences (h = {grad.step:g}, checked at h / 2) "
                      f"of the {grad.reference} returns ({grad.law}), every +-h shift stepped "
-                     f"with the same seed and rows (common random numbers), {grad.repeats} "
-                     "rollouts per state; uncertainty = step error + 2 standard errors + "
-                     "truncation.")
+                     f"with the same seed and rows (common random numbers), "
+                     f"{_rollouts(grad.repeats, grad.repeats_mean)}; uncertainty = step "
+                     "error + 2 standard errors + truncation.")
     elif isinstance(grad, Skipped):
         lines.append(f"- **gradient**: skipped: {grad.reason}.")
     return [*lines, ""]

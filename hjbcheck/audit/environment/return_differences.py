@@ -45,6 +45,12 @@ from hjbcheck.audit.environment.monte_carlo import (
     horizon_of,
     repeated_returns,
 )
+from hjbcheck.audit.environment.repeats import (
+    GRADIENT_MAX_REPEATS,
+    GRADIENT_TARGET,
+    RepeatPlan,
+    auto_repeats,
+)
 from hjbcheck.audit.records import Skipped
 from hjbcheck.support.errors import UserError
 from hjbcheck.tasks.protocol import EnvironmentTask
@@ -57,6 +63,7 @@ __all__ = [
     "compare_gradient",
     "finite_difference_gradient",
     "gradient_section",
+    "repeat_counts",
 ]
 
 # Above this stated uncertainty ||u|| / ||g_ref|| a gradient comparison means nothing.
@@ -70,9 +77,15 @@ class GradientReference(Protocol):
     method: str  # audit.json's method
     reference: str  # the process: "task_law", ...
     law: str  # the dt law, in words
+    standard_error: np.ndarray  # (M, n), of the mean over the repeats
+    repeats: np.ndarray  # (M,), rollouts per state
 
     @property
-    def uncertainty(self) -> np.ndarray:  # (M, n)
+    def bound(self) -> np.ndarray:  # (M, n): the error bounds repeats do not reduce
+        ...
+
+    @property
+    def uncertainty(self) -> np.ndarray:  # (M, n): bound + 2 standard errors
         ...
 
 
@@ -92,7 +105,8 @@ class FiniteDifferenceGradient:
         The bound on the differenced tails, divided by 2 h.
     step : float
         h.
-    repeats : int
+    repeats : ndarray (M,) int
+        Rollouts per state (all alike for a fixed count; "auto" spends them where needed).
     reference, law : str
         The process differenced ("task_law" or "fixed_dt") and its dt law in words.
     method : str
@@ -104,15 +118,20 @@ class FiniteDifferenceGradient:
     standard_error: np.ndarray
     truncation_error: np.ndarray
     step: float
-    repeats: int
+    repeats: np.ndarray
     reference: str
     law: str
     method: str = "finite_difference"
 
     @property
+    def bound(self) -> np.ndarray:
+        """The part of the uncertainty repeats do not reduce: step error + truncation."""
+        return self.step_error + self.truncation_error
+
+    @property
     def uncertainty(self) -> np.ndarray:
         """Per state and coordinate: step error + 2 standard errors + truncation."""
-        return self.step_error + 2.0 * self.standard_error + self.truncation_error
+        return self.bound + 2.0 * self.standard_error
 
 
 def _padded(rates: np.ndarray, K: int) -> np.ndarray:
@@ -146,11 +165,26 @@ def _central(env, policy, states, h, law, horizon, repeats, seed, reward_bound, 
     return diffs, math.exp(-env.rho * horizon) * spread / env.rho / (2 * h)
 
 
+def _summary(samples: list[list]):
+    """(grad, step error, standard error, truncation) from every state's samples (the
+    differences at h and h / 2 (b, n) and the tail's bound (n,) of each batch)."""
+    fine = [np.concatenate([p[1] for p in parts]) for parts in samples]
+    grad = np.stack([f.mean(axis=0) for f in fine])
+    coarse = np.stack([np.concatenate([p[0] for p in parts]).mean(axis=0) for parts in samples])
+    se = np.stack([f.std(axis=0, ddof=1) / math.sqrt(len(f)) if len(f) > 1
+                   else np.zeros(f.shape[1]) for f in fine])
+    tail = np.stack([np.max([p[2] for p in parts], axis=0) for parts in samples])
+    return grad, np.abs(coarse - grad), se, tail
+
+
 def finite_difference_gradient(env: EnvironmentTask, policy: Policy, states: np.ndarray, *,
-                               step: float = 1e-3, repeats: int = 1, law: DtLaw = TASK_LAW,
-                               horizon: float | None = None, tail_tolerance: float = 1e-6,
-                               seed: int = 0, reward_bound: float | None = None,
-                               tick: Callable[[], None] | None = None
+                               step: float = 1e-3, repeats: int | None = 1,
+                               law: DtLaw = TASK_LAW, horizon: float | None = None,
+                               tail_tolerance: float = 1e-6, seed: int = 0,
+                               reward_bound: float | None = None,
+                               tick: Callable[[], None] | None = None,
+                               target: float = GRADIENT_TARGET,
+                               max_repeats: int = GRADIENT_MAX_REPEATS
                                ) -> FiniteDifferenceGradient:
     """grad_x of `policy`'s value under `law` by central differences of its returns at h and
     h / 2, with common random numbers (see the module docstring).
@@ -167,8 +201,12 @@ def finite_difference_gradient(env: EnvironmentTask, policy: Policy, states: np.
         The states where the gradient is taken.
     step : float
         The finite-difference step h (the step's error is estimated at h / 2).
-    repeats : int
-        Rollouts per state and shift.
+    repeats : int or None
+        Rollouts per state and shift, side by side in one call per shift; None ("auto",
+        hjbcheck.audit.environment.repeats.auto_repeats): GRADIENT_AUTO_START of them, then
+        doubled at the states that need it, in further calls (seeds seed + 1, ...; every
+        shift of a call with its seed: common random numbers kept), until the stated
+        uncertainty ||u|| / ||g|| is at most `target` or `max_repeats` are spent at a state.
     law : DtLaw
         The decision intervals: the task's own law (default) or a fixed dt.
     horizon : float, optional
@@ -177,12 +215,16 @@ def finite_difference_gradient(env: EnvironmentTask, policy: Policy, states: np.
         The default horizon's bound on the truncated tail; in (0, 1). Smaller than the
         value's default: the tail's bound is divided by 2 h.
     seed : int
-        The one seed of every rollout (common random numbers).
+        The seed of the first call's rollouts, every shift alike (common random numbers).
     reward_bound : float, optional
         A bound on |r| for the tail's bound; default the largest |r| met along the two
         shifted rollouts.
     tick : callable, optional
         Called after each coordinate's pair of rollouts (progress).
+    target : float
+        With repeats None: the stated relative uncertainty to reach.
+    max_repeats : int
+        With repeats None: the most rollouts per state.
 
     Returns
     -------
@@ -191,19 +233,43 @@ def finite_difference_gradient(env: EnvironmentTask, policy: Policy, states: np.
     """
     if not (math.isfinite(step) and step > 0):
         raise UserError(f"the finite-difference step must be positive, got {step}")
-    if isinstance(repeats, bool) or int(repeats) != repeats or repeats < 1:
-        raise UserError(f"repeats must be an integer >= 1, got {repeats}")
+    plan = RepeatPlan(repeats, target, max_repeats=max_repeats)
     states = np.atleast_2d(np.asarray(states, dtype=float))
     T = horizon_of(env.rho, horizon, tail_tolerance)
-    R = int(repeats)
-    coarse, _ = _central(env, policy, states, step, law, T, R, seed, reward_bound, tick)
-    fine, tail = _central(env, policy, states, step / 2, law, T, R, seed, reward_bound, tick)
-    se = fine.std(axis=0, ddof=1) / math.sqrt(R) if R > 1 else np.zeros(fine.shape[1:])
+
+    def draw(rows: np.ndarray, batch: int, call: int) -> list:
+        x = states[rows]
+        coarse, _ = _central(env, policy, x, step, law, T, batch, seed + call, reward_bound,
+                             tick)
+        fine, tail = _central(env, policy, x, step / 2, law, T, batch, seed + call,
+                              reward_bound, tick)
+        return [(coarse[:, i], fine[:, i], tail[i]) for i in range(len(rows))]
+
+    def summarise(samples):
+        grad, step_error, se, tail = _summary(samples)
+        return grad, step_error + 2.0 * se + tail, se
+
+    samples, counts = auto_repeats(draw, len(states), summarise, plan)
+    grad, step_error, se, tail = _summary(samples)
     return FiniteDifferenceGradient(
-        grad=fine.mean(axis=0), step_error=np.abs(coarse.mean(axis=0) - fine.mean(axis=0)),
-        standard_error=se, truncation_error=tail, step=float(step), repeats=R,
+        grad=grad, step_error=step_error, standard_error=se, truncation_error=tail,
+        step=float(step), repeats=counts,
         reference=TASK_LAW_REFERENCE if law.fixed is None else "fixed_dt",
         law=law.describe())
+
+
+def repeat_counts(repeats: np.ndarray) -> dict:
+    """audit.json's repeats of a gradient reference: the most any state took (`repeats`) and
+    the mean over the states (`repeats_mean`; below `repeats` where "auto" spent them
+    unevenly).
+
+    Parameters
+    ----------
+    repeats : ndarray (M,) int
+        Rollouts per state.
+    """
+    counts = np.asarray(repeats)
+    return {"repeats": int(counts.max()), "repeats_mean": float(counts.mean())}
 
 
 def compare_gradient(estimate: GradientReference, critic_grad: np.ndarray,
@@ -222,8 +288,8 @@ def compare_gradient(estimate: GradientReference, critic_grad: np.ndarray,
     Returns
     -------
     dict
-        method, reference, law, the estimator's settings (step, repeats where it has them),
-        and per group its relative L2 error, uncertainty ||u|| / ||g_ref|| and the mean
+        method, reference, law, the estimator's settings (step where it has one, repeats:
+        `repeat_counts`), and per group its relative L2 error, uncertainty ||u|| / ||g_ref|| and the mean
         cosine between the two per state.
     """
     g = np.asarray(critic_grad, dtype=float)
@@ -231,9 +297,9 @@ def compare_gradient(estimate: GradientReference, critic_grad: np.ndarray,
         raise UserError(f"critic gradients of shape {g.shape} for {estimate.grad.shape}")
     out: dict = {"method": estimate.method, "reference": estimate.reference,
                  "law": estimate.law}
-    for key in ("step", "repeats"):
-        if hasattr(estimate, key):
-            out[key] = getattr(estimate, key)
+    if hasattr(estimate, "step"):
+        out["step"] = estimate.step
+    out.update(repeat_counts(estimate.repeats))
     parts = {"all": list(range(g.shape[1])), **{k: list(v) for k, v in (groups or {}).items()}}
     unc = estimate.uncertainty
     for name, idx in parts.items():
@@ -273,7 +339,10 @@ def gradient_section(estimate: GradientReference, critic_grad: np.ndarray,
             terms = (f" (step error {np.linalg.norm(estimate.step_error) / norm:.3g}, "
                      f"2 standard errors {2 * np.linalg.norm(estimate.standard_error) / norm:.3g}"
                      f", truncation {np.linalg.norm(estimate.truncation_error) / norm:.3g})")
-        return Skipped(f"the {estimate.method} reference's stated uncertainty is {what}{terms}, "
-                       f"above {max_uncertainty:g}: no comparison with meaning (a return that "
-                       "jumps with the start state, or noise the repeats do not average out)")
+        spent = int(np.max(estimate.repeats))
+        return Skipped(f"the {estimate.method} reference's stated uncertainty is {what}{terms} "
+                       f"at up to {spent} rollouts per state, above {max_uncertainty:g}: no "
+                       "comparison with meaning (a return that jumps with the start state, or "
+                       "noise the repeats do not average out: --gradient-repeats auto adds "
+                       "rollouts where they are needed)")
     return out

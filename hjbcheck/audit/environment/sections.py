@@ -197,15 +197,16 @@ class GradientComparison(Grouped):
     reference: str
     law: str
     step: float
-    repeats: int
+    repeats: int  # the most rollouts any state took
     groups: dict[str, GroupGradient]
+    repeats_mean: float | None = field(default=None, metadata=OPTIONAL)  # over the states
 
 
 @dataclass(kw_only=True)
 class GradientAgreement(Record):
     """The pathwise gradient beside the finite differences at the same states and process
     (pathwise.agreement): the share of states where they agree within their combined
-    uncertainty."""
+    uncertainty (`criterion`, pathwise.AGREEMENT_CRITERION)."""
 
     law: str
     states: int
@@ -213,6 +214,8 @@ class GradientAgreement(Record):
     rel_l2_difference: float | None
     uncertainty: float | None
     cosine_mean: float | None
+    within: int | None = field(default=None, metadata=OPTIONAL)  # the count that agree
+    criterion: str | None = field(default=None, metadata=OPTIONAL)
 
 
 @dataclass(kw_only=True)
@@ -223,13 +226,14 @@ class PathwiseComparison(Grouped):
     method: str
     law: str
     horizon: float
-    repeats: int
+    repeats: int  # the most rollouts any state took
     states: int
     terminated: int
     jacobians: str
     uncertainty_terms: str
     agreement: GradientAgreement | Skipped
     groups: dict[str, GroupGradient]
+    repeats_mean: float | None = field(default=None, metadata=OPTIONAL)  # over the states
 
 
 # --- the model-based sections (hjbcheck.audit.environment.model_sections) -----------------------
@@ -419,6 +423,9 @@ class MonteCarloSettings(Record):
     seed: int
     model_dts: list[float]
     sweep_dts: list[float]
+    # --gradient-repeats: a count or "auto" (the gradient sections say how many); None in a
+    # file written before the option
+    gradient_repeats: int | str | None = field(default=None, metadata=OPTIONAL)
 
 
 @dataclass(kw_only=True)

@@ -25,7 +25,8 @@ from hjbcheck.audit.sections import RunSource
 from hjbcheck.support import files
 from hjbcheck.support.errors import UserError
 
-__all__ = ["DEFAULT_DT", "DEFAULT_REPEATS", "DEFAULT_STATES", "FD_MAX_COORDINATES",
+__all__ = ["DEFAULT_DT", "DEFAULT_GRADIENT_REPEATS", "DEFAULT_REPEATS", "DEFAULT_STATES",
+           "FD_MAX_COORDINATES",
            "GRADIENT_CHOICES", "check_settings", "gradient_methods", "parse_repeats",
            "write_audit"]
 
@@ -36,6 +37,10 @@ __all__ = ["DEFAULT_DT", "DEFAULT_REPEATS", "DEFAULT_STATES", "FD_MAX_COORDINATE
 DEFAULT_STATES = 32
 DEFAULT_DT = 0.01
 DEFAULT_REPEATS = "auto"
+# `--gradient-repeats` (a study's [audit] gradient_repeats): rollouts per state of both
+# gradient references; "auto" doubles them where needed until each one's stated uncertainty is
+# at most 10% of ||grad V|| (hjbcheck.audit.environment.repeats).
+DEFAULT_GRADIENT_REPEATS: int | str = 16
 
 # ``--gradient``: which gradient references the audit takes. The finite differences cost 6 n
 # rollouts per state over a horizon twice the value's: above 20 coordinates (the ant's 29) the
@@ -84,10 +89,12 @@ def parse_repeats(value, option: str = "--mc-repeats") -> int | str:
     return count
 
 
-def check_settings(states: int, dt: float, repeats: int | str = DEFAULT_REPEATS) -> None:
+def check_settings(states: int, dt: float, repeats: int | str = DEFAULT_REPEATS,
+                   gradient_repeats: int | str = DEFAULT_GRADIENT_REPEATS) -> None:
     """UserError (one line) unless there is at least one state, the continuous-time
-    reference's dt is a positive number and repeats is "auto" or a count >= 1; the command
-    line checks this before it loads the run.
+    reference's dt is a positive number and both repeats are "auto" or a count (>= 1, the
+    gradient's >= 2: the pathwise gradient's standard error needs two); the command line
+    checks this before it loads the run.
 
     Parameters
     ----------
@@ -97,11 +104,16 @@ def check_settings(states: int, dt: float, repeats: int | str = DEFAULT_REPEATS)
         Decision interval of the continuous-time reference's rollouts (``--mc-dt``).
     repeats : int or "auto"
         Rollouts per state under the task's law (``--mc-repeats``).
+    gradient_repeats : int or "auto"
+        Rollouts per state of the gradient references (``--gradient-repeats``).
     """
     if states < 1 or not (math.isfinite(dt) and dt > 0):
         raise UserError(f"--mc-states must be >= 1 and --mc-dt positive, got {states} "
                         f"and {dt}")
     parse_repeats(repeats)
+    if parse_repeats(gradient_repeats, "--gradient-repeats") == 1:
+        raise UserError("--gradient-repeats must be 'auto' or an integer >= 2 (a standard "
+                        "error needs two rollouts), got 1")
 
 
 def _check_dts(task, dt: float, model_dts, sweep_dts) -> None:
@@ -135,6 +147,7 @@ def write_audit(run, out_dir, *, states: int = DEFAULT_STATES, dt: float = DEFAU
                 repeats: int | str = DEFAULT_REPEATS, seed: int = 0, progress: bool = False,
                 model_dts: Sequence[float] | None = None,
                 sweep_dts: Sequence[float] | None = None, gradient: str = "auto",
+                gradient_repeats: int | str = DEFAULT_GRADIENT_REPEATS,
                 source: RunSource | str | os.PathLike | None = None) -> MonteCarloAudit:
     """Audit a run of a task without analytic truth and write audit.json, report.md and the
     figures (contraction.png, dt_sweep.png) into `out_dir`.
@@ -177,6 +190,10 @@ def write_audit(run, out_dir, *, states: int = DEFAULT_STATES, dt: float = DEFAU
     gradient : str
         The gradient references (``--gradient``, `gradient_methods`): auto (default), both,
         pathwise, finite-differences or none.
+    gradient_repeats : int or "auto"
+        Rollouts per state of both gradient references (``--gradient-repeats``, >= 2; "auto":
+        doubled where needed until each one's stated uncertainty is at most 10% of
+        ||grad V||; default DEFAULT_GRADIENT_REPEATS).
     source : RunSource, str or os.PathLike, optional
         The run file as audit.json's source and critic sections name it: a RunSource, or the
         path the run was loaded from, as given; default the run's own path (``run.path``).
@@ -193,8 +210,9 @@ def write_audit(run, out_dir, *, states: int = DEFAULT_STATES, dt: float = DEFAU
     """
     from hjbcheck.support.plotting import render  # matplotlib: only once there is something to draw
 
-    check_settings(states, dt, repeats)
+    check_settings(states, dt, repeats, gradient_repeats)
     repeats = parse_repeats(repeats)
+    gradient_repeats = parse_repeats(gradient_repeats, "--gradient-repeats")
     if seed < 0:  # numpy's generators take non-negative seeds only
         raise UserError(f"--seed must be >= 0, got {seed}")
     _check_dts(run.task, dt, model_dts, sweep_dts)
@@ -202,13 +220,16 @@ def write_audit(run, out_dir, *, states: int = DEFAULT_STATES, dt: float = DEFAU
     sections = audit_environment(run, count=states, dt=dt, seed=seed,
                                  repeats=None if repeats == "auto" else int(repeats),
                                  model_dts=model_dts, sweep_dts=sweep_dts, gradient=finite,
-                                 pathwise=pathwise, progress=progress)
+                                 pathwise=pathwise, progress=progress,
+                                 gradient_repeats=None if gradient_repeats == "auto"
+                                 else int(gradient_repeats))
     named = _source(run, source)
     audit = MonteCarloAudit(
         # "source" as the /1 layout had it; "critic" as the analytic audit.json's critic section
         task=run.task.params(), source=named.line,
         critic=MonteCarloCritic(source=named.line, **named.keys()),
         settings=MonteCarloSettings(states=states, repeats=repeats, dt=dt, seed=seed,
+                                    gradient_repeats=gradient_repeats,
                                     model_dts=sections.vgi_contraction.dt_grid,
                                     sweep_dts=sections.dt_sweep.dt_grid),
         sections=sections)
