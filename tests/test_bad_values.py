@@ -137,6 +137,10 @@ CASES = [
     ("audit env: zero --mc-repeats", [*ENV, "--mc-repeats", "0"], "--mc-repeats"),
     ("audit env: --mc-repeats not a number", [*ENV, "--mc-repeats", "x"], "--mc-repeats"),
     ("audit env: fractional --mc-repeats", [*ENV, "--mc-repeats", "2.5"], "--mc-repeats"),
+    ("audit env: --gradient-repeats of one", [*ENV, "--gradient-repeats", "1"],
+     "--gradient-repeats"),
+    ("audit env: --gradient-repeats not a number", [*ENV, "--gradient-repeats", "x"],
+     "--gradient-repeats"),
     ("audit env: --compare", [*ENV, "--compare", "env.pt"], "no analytic ground truth"),
     ("audit env: --strict", [*ENV, "--strict"], "no analytic ground truth"),
     # figures (of the tiny run; the --baseline cases of a tiny study in ./study)

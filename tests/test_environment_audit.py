@@ -296,7 +296,7 @@ def test_hjbcheck_audit_writes_the_sections_figures_and_one_line_errors(tmp_path
         assert message in err and err.count("\n") == 1 and not out.exists()
     assert cli.main(["audit", str(run), "--out", str(out), "--mc-states", "2", "--mc-dt", "0.05",
                      "--model-dts", "0.05,0.2", "--sweep-dt", "0.05,0.1",
-                     "--mc-repeats", "3"]) == 0
+                     "--mc-repeats", "3", "--gradient-repeats", "2"]) == 0
     # a progress line per section, with an ETA, on stderr (not a terminal: one line each)
     err = capsys.readouterr().err.splitlines()
     for section in ("value", "gradient", "model sections", "dt sweep"):
@@ -304,6 +304,10 @@ def test_hjbcheck_audit_writes_the_sections_figures_and_one_line_errors(tmp_path
     doc = json.loads((out / "audit.json").read_text())
     # every number names its reference; VIP's actors read dt: no continuous-time limit
     assert doc["settings"]["repeats"] == 3 and doc["value"]["repeats"] == 3
+    # --gradient-repeats sets both gradient references' count, and the agreement says its rule
+    assert doc["settings"]["gradient_repeats"] == 2
+    assert doc["pathwise_gradient"]["repeats"] == 2
+    assert doc["pathwise_gradient"]["agreement"]["criterion"].startswith("||g_pw - g_fd||")
     assert doc["value"]["reference"] == "task_law"
     assert "reads dt" in doc["value"]["continuous_time"]["skipped"]
     assert doc["schema"] == "hjbcheck.audit.monte_carlo/2" and "value" in doc
@@ -361,7 +365,7 @@ def test_audit_environment_of_a_trained_mpe_run(tmp_path):
     run = train(tasks.make("mpe-spread", episode_steps=4), "vip", config, steps=6,
                 out=tmp_path / "run.pt", progress=False)
     out = audit_environment(run, count=3, gradient=False, model_dts=[0.05, 0.3],
-                            sweep_dts=[0.1]).to_json()
+                            sweep_dts=[0.1], gradient_repeats=2).to_json()
     model = out["model"]
     assert set(model["dt_zero"]) == {"all", "positions", "velocities"}
     assert [row["dt"] for row in model["by_dt"]] == [0.05, 0.3]

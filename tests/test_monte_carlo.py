@@ -189,7 +189,7 @@ def test_audit_run_on_a_trained_mpe_run(tmp_path):
                                       batch_size=8, observation="local"))
     run = train(tasks.make("mpe-spread", episode_steps=4), "vip", config, steps=6,
                 out=tmp_path / "run.pt", progress=False)
-    report = audit_run(run, count=2, dt=0.05, repeats=2)
+    report = audit_run(run, count=2, dt=0.05, repeats=2, gradient_repeats=2)
     assert report["value"]["states"] == 2 and np.isfinite(report["value"]["rel_l2"])
     # VIP's actors read dt: no continuous-time reference, and the reason is given
     assert "reads dt" in report["value"]["continuous_time"]["skipped"]

@@ -40,6 +40,7 @@ episode_steps = 4
 mc_states = 2
 mc_dt = 0.25
 mc_repeats = 4
+gradient_repeats = 2
 seed = 3
 episodes = 6
 [variants.vip]
@@ -192,7 +193,8 @@ def test_each_run_gets_the_monte_carlo_audit_and_its_metrics(finished):
 
     data = json.loads((out / "results.json").read_text())
     assert data["study"]["audit"] == {"method": "monte_carlo", "states": 2, "dt": 0.25,
-                                      "repeats": 4, "seed": 3, "episodes": 6}
+                                      "repeats": 4, "gradient_repeats": 2, "seed": 3,
+                                      "episodes": 6}
     vip, maddpg = records
     assert data["per_variant"]["maddpg"]["mc_return"]["mean"] == maddpg["metrics"]["mc_return"]
     cosines = [r["metrics"]["fd_gradient_cosine"] for r in (maddpg, vip)]
@@ -238,6 +240,7 @@ def test_a_partial_or_stale_audit_is_redone_without_training(finished, tmp_path)
     # Other Monte-Carlo settings: every audit again, no training.
     for edit in (("mc_dt = 0.25", "mc_dt = 0.5"), ("mc_states = 2", "mc_states = 3"),
                  ("mc_repeats = 4", "mc_repeats = 5"),
+                 ("gradient_repeats = 2", "gradient_repeats = 3"),
                  ("seed = 3", "seed = 4"), ("episodes = 6", "episodes = 7")):
         other = tmp_path / "t.toml"
         other.write_text(STUDY.replace(*edit))
@@ -267,6 +270,10 @@ def test_an_interrupted_training_resumes_to_the_same_numbers(finished, tmp_path)
     (("mc_repeats = 4", "mc_repeats = 0"), "audit.mc_repeats must be 'auto' or an integer"),
     (("mc_repeats = 4", "mc_repeats = \"many\""),
      "audit.mc_repeats must be 'auto' or an integer"),
+    (("gradient_repeats = 2", "gradient_repeats = 1"),
+     "audit.gradient_repeats must be 'auto' or an integer >= 2"),
+    (("gradient_repeats = 2", "gradient_repeats = \"many\""),
+     "audit.gradient_repeats must be 'auto' or an integer"),
     (("mc_states = 2", "mc_states = 0"), "audit.mc_states must be a positive integer"),
     (("seed = 3", "seed = -1"), "audit.seed must be an integer >= 0"),
     (("mc_states = 2", "mc_state = 2"), "unknown key 'mc_state'"),

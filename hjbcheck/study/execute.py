@@ -69,8 +69,10 @@ def _audit_current(job: Job) -> bool:
             with open(Path(job.audit_dir) / POLICY_RETURN, encoding="utf-8") as fh:
                 r = json.load(fh)
             mine = {k: job.audit[k] for k in ("states", "dt", "repeats", "seed")}
+            # an audit written before --gradient-repeats has none: redone
             return (d["schema"] == MONTE_CARLO_SCHEMA and r["schema"] == POLICY_RETURN_SCHEMA
                     and {k: s[k] for k in mine} == mine
+                    and s.get("gradient_repeats") == job.audit.get("gradient_repeats")
                     and r["settings"] == {**mine, "episodes": job.audit["episodes"]})
         return (str(d["schema"]).startswith("hjbcheck.audit/")
                 and s["states"] == job.audit["states"] and s["seed"] == job.audit["seed"]

@@ -493,8 +493,9 @@ class _Progress:
         if self.counts[section] > parts:
             self.bar.total = round(self.bar.total + piece)
         finished = self.counts[section] == parts
-        self.bar.label = f"audit: {section}" + ("" if finished else
-                                                f" {self.counts[section]}/{parts}")
+        self.bar.label = f"audit: {section}" + (
+            "" if finished else " (auto: more rollouts)" if self.counts[section] > parts
+            else f" {self.counts[section]}/{parts}")
         self.bar.show(round(self.done), {}, log_row=finished)
 
     def skip(self, section: str) -> None:

@@ -14,7 +14,9 @@ space) and the policy's Jacobian from the policy itself (`policy_jacobian_of`: t
 zero rows where the clip to the action box binds). The dt of each step is drawn by the law
 independently of the state, so only R_k's dependence on (x, u) at that dt enters. The
 reference process is the one the critic learned: the task's own dt law (`TASK_LAW`) by
-default, the gradient averaged over `repeats` rollouts with seeds seed, seed + 1, ...
+default, the gradient averaged over `repeats` rollouts per state (side by side in one
+recorded rollout), or "auto": as many as bring the stated uncertainty to a target, spent at
+the states that hold it (hjbcheck.audit.environment.repeats).
 
 Per state and coordinate, three errors are stated (`PathwiseGradient`):
 
