@@ -15,6 +15,8 @@ an analytic task through its environment adapter) is audited against its own sim
 - pathwise.py            the gradient of the policy's return by forward sensitivities along
                          recorded rollouts (no differences of returns), with its uncertainty
                          and its agreement with the finite differences
+- repeats.py             how many rollouts per state the two gradient references take: a
+                         fixed count, or auto until the stated uncertainty reaches a target
 - model_sections.py      the HJB residual, learned-model accuracy, VGI contraction and dt sweep
                          at the same states (`audit_environment`: every section)
 - baselines.py           the trivial baselines beside every number: the best constant
