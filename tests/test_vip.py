@@ -664,3 +664,68 @@ def test_state_jitter_moves_the_residual_and_vgi_states_but_not_the_anchor(oscil
                 {"state_jitter": 0.1, "residual_action": "data"}):
         with pytest.raises(UserError):
             VIPConfig(**bad)
+
+
+# --------------------------------------------------------------------------------------------
+# The models' Huber fit and the actors' lookahead (docs/algorithms/vip.md, "Why the critic's
+# velocity gradient is wrong")
+# --------------------------------------------------------------------------------------------
+
+
+def test_robust_square_is_the_square_within_delta_and_linear_beyond():
+    from hjbcheck.algorithms.networks import robust_square
+
+    e = torch.tensor([-3.0, -0.05, 0.0, 0.08, 0.5], dtype=F64)
+    assert torch.equal(robust_square(e), e ** 2)
+    got = robust_square(e, 0.1)
+    want = torch.where(e.abs() <= 0.1, e ** 2, 2 * 0.1 * e.abs() - 0.1 ** 2)
+    assert torch.allclose(got, want, rtol=1e-12, atol=0)
+
+
+def test_model_huber_reaches_both_models_losses(oscillator, monkeypatch):
+    """VIP's model step passes algo.model_huber to the dynamics and reward losses: an outlier
+    transition costs its square without it and about 2 delta |error| with it."""
+    b = {k: v.float() for k, v in _random_batch(oscillator, 64).items()}
+    b["x_next"][0] += 100.0  # one transition far out
+    b["r"][0] += 1e4
+    seen = {}
+    for huber in (None, 0.1):
+        alg = VIP(oscillator, VIPConfig(model_huber=huber, critic_hidden=(8,), model_hidden=(8,),
+                                        actor_hidden=(8,)), seed=0)
+        out = alg.update_models(b)
+        seen[huber] = (out["model_dynamics"], out["model_reward"])
+    assert seen[0.1][0] < 0.1 * seen[None][0] and seen[0.1][1] < 0.1 * seen[None][1]
+    for bad in (0.0, -1.0, "big"):
+        with pytest.raises(UserError):
+            VIPConfig(model_huber=bad)
+
+
+def _actor_gradient(task, lookahead, dt):
+    """The actors' parameter gradient of one pathwise actor step of an oracle VIP at fixed dt."""
+    alg = VIP(task, VIPConfig(oracle=True, actor_gradient="pathwise", actor_lookahead=lookahead,
+                              actor_delay_steps=0, critic_hidden=(16, 16),
+                              actor_hidden=(16, 16)), seed=3)
+    b = {k: v.float() for k, v in _random_batch(task, 128, seed=5).items()}
+    b["dt"] = torch.full_like(b["dt"], dt)
+    grads = []
+    alg.actor_optim.step = lambda: grads.append(
+        torch.cat([p.grad.reshape(-1) for p in alg.actors.parameters()]).clone())
+    alg.env_step = 10**6  # the exploration schedule's end: the smallest std
+    alg.update_actor({k: alg._tensor(v) for k, v in b.items()})
+    return grads[0]
+
+
+def test_a_one_step_lookahead_is_the_instantaneous_advantage_times_dt(oscillator):
+    """J - V = c(dt) r + e^{-rho dt} V(x') - V(x) = A(x, u) dt + O(dt^2): at a small dt the
+    one-step lookahead's actor gradient is dt times the instantaneous one (the same noise
+    draws, the same network), to first order; at a large dt it is not."""
+    g0 = _actor_gradient(oscillator, 0, 1e-3)
+    g1 = _actor_gradient(oscillator, 1, 1e-3)
+    cos = torch.dot(g0, g1) / (g0.norm() * g1.norm())
+    assert cos > 0.999 and abs(g1.norm() / (1e-3 * g0.norm()) - 1) < 0.02
+    g_big = _actor_gradient(oscillator, 1, 0.5)
+    assert abs(g_big.norm() / (0.5 * _actor_gradient(oscillator, 0, 0.5).norm()) - 1) > 0.02
+    with pytest.raises(UserError):
+        VIPConfig(actor_lookahead=2)  # the score-function actor has no lookahead
+    with pytest.raises(UserError):
+        VIPConfig(actor_gradient="pathwise", actor_lookahead=-1)

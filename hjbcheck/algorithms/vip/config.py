@@ -131,7 +131,8 @@ class VIPConfig(TuningConfig):
     and V. 0 (paper): the instantaneous advantage, whose dependence on u is grad V' f(x, u)
     alone. Where the actions are forces (MPE, MuJoCo) that term reads only grad_v V, a few
     per cent of grad V on mpe-spread (docs/algorithms/vip.md, "The plateau on mpe-spread"); a
-    lookahead of k steps lets u reach the positions through the model."""
+    lookahead of k steps lets u reach the positions through the model. The models predict no
+    terminal state, so a lookahead runs on through one (tasks with terminations)."""
 
     advantage_normalisation: Literal["rms", "none"] = "rms"
     """"rms" (ours): each agent's advantage divided by its batch RMS; "none": as it is (eq.
@@ -245,6 +246,18 @@ class VIPConfig(TuningConfig):
             raise UserError("algo.state_jitter > 0 needs residual_action = vgi_action = policy "
                             "(a data action belongs to its replay state only); set "
                             "algo.state_jitter = 0 for the data actions")
+        if self.model_huber is not None and not (
+                isinstance(self.model_huber, (int, float)) and not isinstance(self.model_huber, bool)
+                and self.model_huber > 0):
+            raise UserError(f"algo.model_huber must be a positive number or absent, got "
+                            f"{self.model_huber!r}")
+        if not (isinstance(self.actor_lookahead, int) and not isinstance(self.actor_lookahead, bool)
+                and self.actor_lookahead >= 0):
+            raise UserError(f"algo.actor_lookahead must be an integer >= 0, got "
+                            f"{self.actor_lookahead!r}")
+        if self.actor_lookahead > 0 and self.actor_gradient != "pathwise":
+            raise UserError('algo.actor_lookahead > 0 needs actor_gradient = "pathwise" (the '
+                            'score-function actor uses the instantaneous advantage)')
         if self.variant == "vip" and self.lambda_g == 0:
             raise UserError("algo.lambda_g = 0 turns VGI off: use the variant vip-novgi instead")
         check_widths(self, ("critic_hidden", "model_hidden", "actor_hidden"))
