@@ -299,8 +299,10 @@ def test_hjbcheck_audit_writes_the_sections_figures_and_one_line_errors(tmp_path
                      "--mc-repeats", "3", "--gradient-repeats", "2"]) == 0
     # a progress line per section, with an ETA, on stderr (not a terminal: one line each)
     err = capsys.readouterr().err.splitlines()
-    for section in ("value", "gradient", "model sections", "dt sweep"):
+    for section in ("value", "gradient", "model sections", "dt sweep", "pathwise"):
         assert any(line.startswith(f"audit: {section} ") and "ETA" in line for line in err)
+    last = [line for line in err if line.startswith("audit: ")][-1]  # the whole audit's work
+    assert last.startswith("audit: pathwise ") and "(100%)" in last, last
     doc = json.loads((out / "audit.json").read_text())
     # every number names its reference; VIP's actors read dt: no continuous-time limit
     assert doc["settings"]["repeats"] == 3 and doc["value"]["repeats"] == 3

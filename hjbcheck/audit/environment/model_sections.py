@@ -53,7 +53,12 @@ from hjbcheck.audit.environment.monte_carlo import (
     critic_of,
     sample_states,
 )
-from hjbcheck.audit.environment.pathwise import pathwise_section, policy_jacobian_of
+from hjbcheck.audit.environment.pathwise import (
+    PATHWISE_STATES,
+    PATHWISE_TAIL,
+    pathwise_section,
+    policy_jacobian_of,
+)
 from hjbcheck.audit.environment.references import FIXED_REPEATS, audit_run
 from hjbcheck.audit.environment.repeats import GRADIENT_AUTO_START, GRADIENT_REPEATS
 from hjbcheck.audit.environment.sections import (
@@ -483,6 +488,7 @@ class _Progress:
         self.bar = StepProgress("audit", 0, max(1, round(sum(work.values()))), enabled,
                                 unit="rollout row-steps")
         self.counts: dict[str, int] = {}
+        self.spent: dict[str, float] = {}
 
     def tick(self, section: str, parts: int = 1) -> None:
         """One of `parts` equal pieces of `section` is done; a line once it all is. A piece
@@ -498,6 +504,25 @@ class _Progress:
             else f" {self.counts[section]}/{parts}")
         self.bar.show(round(self.done), {}, log_row=finished)
 
+    def advance(self, section: str, amount: float) -> None:
+        """`amount` row-steps of the running `section` are done: the line is redrawn on a
+        terminal (a log gets the section's line from `finish`). Work past the section's
+        estimate (auto repeats) adds to the total."""
+        spent = self.spent.get(section, 0.0) + amount
+        self.spent[section] = spent
+        self.done += amount
+        if spent > self.work.get(section, 0.0):
+            self.bar.total = round(self.bar.total + amount)
+        self.bar.label = f"audit: {section}"
+        self.bar.show(round(self.done), {})
+
+    def finish(self, section: str) -> None:
+        """The `advance`d section is done: its unspent estimate leaves the total, a line."""
+        self.bar.total = max(1, round(self.bar.total - max(
+            0.0, self.work.get(section, 0.0) - self.spent.get(section, 0.0))))
+        self.bar.label = f"audit: {section}"
+        self.bar.show(round(self.done), {}, log_row=True)
+
     def skip(self, section: str) -> None:
         """`section` will not run: its work leaves the total."""
         self.bar.total = max(1, round(self.bar.total - self.work.pop(section, 0.0)))
@@ -506,8 +531,15 @@ class _Progress:
         self.bar.close()
 
 
-def _work(env, count, repeats, dt, gradient, model_dts, sweep_dts, sweep_count, horizon,
-          gradient_repeats):
+def pathwise_step_cost(env) -> int:
+    """Rollout row-steps one pathwise row-step costs, for the ETA: the default step
+    Jacobian's 4 (n + m) + 1 replayed steps (EnvironmentTask.step_jacobian; MuJoCo's frame
+    differences cost about as much per frame)."""
+    return 4 * (env.state_dim + env.action_dim) + 1
+
+
+def _work(env, count, repeats, dt, gradient, pathwise, model_dts, sweep_dts, sweep_count,
+          horizon, gradient_repeats):
     """Each section's rollout row-steps, for the ETA (the mean dt of the task's law; "auto"
     repeats counted at their start, so the ETA grows where they must)."""
     from hjbcheck.audit.environment.monte_carlo import AUTO_START
@@ -524,6 +556,10 @@ def _work(env, count, repeats, dt, gradient, model_dts, sweep_dts, sweep_count, 
             "dt sweep": sweep_count * (sum(horizon / d for d in sweep_dts) + horizon / mean_dt)}
     if gradient:  # 4 n rollouts over twice the horizon (tail_tolerance 1e-6)
         work["gradient"] = 4 * n * gradient_rows * 2 * horizon / mean_dt
+    if pathwise:  # its states' rollouts over its horizon, each step PATHWISE_STEP_COST
+        work["pathwise"] = (min(count, PATHWISE_STATES) * gradient_rows / count
+                            * math.log(1.0 / PATHWISE_TAIL) / env.rho / mean_dt
+                            * pathwise_step_cost(env))
     return work
 
 
@@ -579,8 +615,8 @@ def audit_environment(run, *, count: int = 32, dt: float = 0.01, seed: int = 0,
                                                                      "--sweep-dt")
     horizon = math.log(1.0 / tail_tolerance) / env.rho
     _check_sweep(sweep_dts, horizon)
-    bar = _Progress(progress, _work(env, count, repeats, dt, gradient, model_dts, sweep_dts,
-                                    sweep_count, horizon, gradient_repeats))
+    bar = _Progress(progress, _work(env, count, repeats, dt, gradient, pathwise, model_dts,
+                                    sweep_dts, sweep_count, horizon, gradient_repeats))
     policy = policy_of(run.algo)
     states = sample_states(env, policy, count, seed)
 
@@ -599,7 +635,6 @@ def audit_environment(run, *, count: int = 32, dt: float = 0.01, seed: int = 0,
         horizon=horizon, groups=coordinate_groups(run.task) or {}, seed=seed,
         no_models=f"{run.algo_name} learns no models (model-free); the simulator's parts stand",
         device=str(run.algo.device), tick=bar.tick)
-    bar.close()
     if "gradient" in mc:
         g = mc["gradient"]
         sections["gradient"] = (Skipped(g["skipped"]) if "skipped" in g
@@ -608,6 +643,9 @@ def audit_environment(run, *, count: int = 32, dt: float = 0.01, seed: int = 0,
         sections["pathwise_gradient"] = pathwise_section(
             env, policy, policy_jacobian_of(run.algo, env.u_max), critic_of(run.algo)(states)[1],
             states, coordinate_groups(run.task), seed=seed, repeats=gradient_repeats,
-            finite=estimates.get("finite_differences"))
+            finite=estimates.get("finite_differences"),
+            tick=lambda rows: bar.advance("pathwise", rows * pathwise_step_cost(env)))
+        bar.finish("pathwise")
+    bar.close()
     return EnvironmentSections(value=ValueComparison.from_json(mc["value"], "value"),
                                **sections)

@@ -181,8 +181,9 @@ class PathwiseGradient:
         return self.bound + 2.0 * self.standard_error
 
 
-def _one_rollout(env, policy, policy_jacobian, states, T, law, seed, step):
-    """(g, g from the coarse Jacobians, c, terminated, scheme) of one recorded rollout."""
+def _one_rollout(env, policy, policy_jacobian, states, T, law, seed, step, tick=None):
+    """(g, g from the coarse Jacobians, c, terminated, scheme) of one recorded rollout; `tick`
+    is called with each decision step's live rows (progress)."""
     run = rollout(env, policy, states, seed=seed, horizon=T, law=law, record=True)
     tr = run.trajectory
     assert tr is not None
@@ -198,6 +199,8 @@ def _one_rollout(env, policy, policy_jacobian, states, T, law, seed, step):
             break
         d = env.step_jacobian(tr.states[k], tr.actions[k], tr.dt[k], tr.random_states[k],
                               step=step, rows=live)
+        if tick is not None:
+            tick(int(live.sum()))
         scheme = d.scheme
         K = np.asarray(policy_jacobian(tr.states[k], tr.dt[k]), dtype=float) * live[:, None,
                                                                                  None]
@@ -232,8 +235,8 @@ def pathwise_gradient(env: EnvironmentTask, policy: Policy, policy_jacobian: Pol
                       states: np.ndarray, *, law: DtLaw = TASK_LAW,
                       horizon: float | None = None, tail_tolerance: float = 1e-3,
                       repeats: int | None = 1, seed: int = 0, step: float | None = None,
-                      target: float = GRADIENT_TARGET, max_repeats: int = GRADIENT_MAX_REPEATS
-                      ) -> PathwiseGradient:
+                      target: float = GRADIENT_TARGET, max_repeats: int = GRADIENT_MAX_REPEATS,
+                      tick: Callable[[int], None] | None = None) -> PathwiseGradient:
     """grad_x of the return of `policy` from `states` by forward sensitivities along recorded
     rollouts (see the module docstring).
 
@@ -269,6 +272,9 @@ def pathwise_gradient(env: EnvironmentTask, policy: Policy, policy_jacobian: Pol
         With repeats None: the stated relative uncertainty to reach.
     max_repeats : int
         With repeats None: the most rollouts per state.
+    tick : callable, optional
+        Called with the rows of every decision step of every rollout as its step Jacobians
+        are taken (progress, in rollout row-steps).
 
     Returns
     -------
@@ -293,7 +299,7 @@ def pathwise_gradient(env: EnvironmentTask, policy: Policy, policy_jacobian: Pol
         k, n = len(rows), states.shape[1]
         g, c, rate, term, scheme = _one_rollout(env, policy, policy_jacobian,
                                                 np.tile(states[rows], (batch, 1)), horizon,
-                                                law, seed + call, step)
+                                                law, seed + call, step, tick)
         schemes.append(scheme)
         g, c, rate = (a.reshape(batch, k, n) for a in (g, c, rate))
         term = np.asarray(term).reshape(batch, k)
@@ -427,7 +433,8 @@ def pathwise_section(env: EnvironmentTask, policy: Policy, policy_jacobian: Poli
                      repeats: int | None = GRADIENT_REPEATS,
                      tail_tolerance: float = PATHWISE_TAIL, seed: int = 0,
                      finite: GradientReference | None = None,
-                     max_repeats: int = GRADIENT_MAX_REPEATS) -> PathwiseComparison:
+                     max_repeats: int = GRADIENT_MAX_REPEATS,
+                     tick: Callable[[int], None] | None = None) -> PathwiseComparison:
     """The audit's pathwise-gradient section: grad V against the pathwise gradient under the
     task's dt law at the first `count` states, and, where the finite differences were taken
     (under the same law: both estimate the gradient of the task-law value), the two side by
@@ -456,13 +463,16 @@ def pathwise_section(env: EnvironmentTask, policy: Policy, policy_jacobian: Poli
         The finite differences at `states` under the task's law, for the agreement.
     max_repeats : int
         With repeats None: the most rollouts per state.
+    tick : callable, optional
+        Progress (`pathwise_gradient`).
     """
     if count < 1 or (repeats is not None and repeats < 2):
         raise UserError(f"the pathwise gradient needs at least one state and two repeats, got "
                         f"{count} and {repeats}")
     use = np.atleast_2d(states)[:count]
     estimate = pathwise_gradient(env, policy, policy_jacobian, use, repeats=repeats, seed=seed,
-                                 tail_tolerance=tail_tolerance, max_repeats=max_repeats)
+                                 tail_tolerance=tail_tolerance, max_repeats=max_repeats,
+                                 tick=tick)
     numbers = compare_pathwise(estimate, np.asarray(critic_grad)[:count], groups)
     match: GradientAgreement | Skipped = Skipped("no finite differences at these states")
     if finite is not None:
