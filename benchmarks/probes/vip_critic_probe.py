@@ -12,11 +12,10 @@ fixed (a run file), pretrain (model steps before the critic's). Writes OUT/NAME.
 the references in OUT (OUT: $PROBE_OUT or runs/probes).
 """
 import json
-import os
-import pickle
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import torch
@@ -24,16 +23,10 @@ import torch
 torch.set_num_threads(1)
 
 
-def _load(path):
-    with open(path, "rb") as fh:
-        return pickle.load(fh)
-
-
-def _dump(obj, path):
-    with open(path, "wb") as fh:
-        pickle.dump(obj, fh)
+from probe_cache import dump, load, reference_path, run_tag
 
 from hjbcheck import tasks
+from hjbcheck.algorithms.protocol import policy_of
 from hjbcheck.algorithms.vip import VIP
 from hjbcheck.algorithms.vip.config import VIPConfig
 from hjbcheck.audit.environment.monte_carlo import (
@@ -42,7 +35,11 @@ from hjbcheck.audit.environment.monte_carlo import (
     monte_carlo_value,
     sample_states,
 )
-from hjbcheck.audit.environment.pathwise import compare_pathwise, pathwise_gradient
+from hjbcheck.audit.environment.pathwise import (
+    compare_pathwise,
+    pathwise_gradient,
+    policy_jacobian_of,
+)
 from hjbcheck.tasks.scripted import SPREAD_GAINS
 
 name, updates = sys.argv[1], int(sys.argv[2])
@@ -63,21 +60,13 @@ def pd_torch(x, dt):
     u = kp * (marks[:, :c] - p[:, :c]) - kd * v[:, :c]
     return torch.clamp(u.reshape(x.shape[0], -1), -1.0, 1.0)
 
-def pd_np(x, dt):
-    return pd_torch(torch.as_tensor(x), torch.as_tensor(dt)).numpy()
-
-def pd_jac(x, dt):
-    xt = torch.as_tensor(x).requires_grad_(True)
-    u = pd_torch(xt, None)
-    rows = [torch.autograd.grad(u[:, j].sum(), xt, retain_graph=True)[0] for j in range(u.shape[1])]
-    jac = torch.stack(rows, 1).numpy()
-    return jac * (np.abs(u.detach().numpy()) < 1.0)[:, :, None]
+# the project's numpy policy and its Jacobian (zero rows where the clip binds) of the torch law
+pd_np = policy_of(SimpleNamespace(policy=pd_torch, device="cpu"))
+pd_jac = policy_jacobian_of(SimpleNamespace(policy=pd_torch, device="cpu"), np.ones(task.action_dim))
 
 fixed = over.pop("fixed", "pd")
-over_pretrain = over.pop("pretrain", 0)
+pretrain = over.pop("pretrain", 0)
 if fixed != "pd":  # a trained run's deterministic policy, held fixed
-    from hjbcheck.algorithms.protocol import policy_of
-    from hjbcheck.audit.environment.pathwise import policy_jacobian_of
     from hjbcheck.training.runfile import load_run
     run = load_run(fixed)
     task = run.task
@@ -85,24 +74,22 @@ if fixed != "pd":  # a trained run's deterministic policy, held fixed
     pd_torch = lambda x, dt: src._mean_action(x, dt)
     pd_np = policy_of(src)
     pd_jac = policy_jacobian_of(src, task.u_max)
-tag = "_".join(f"{k}={v}" for k, v in sorted(task_params.items())) or "default"
-tag += "" if fixed == "pd" else "_" + fixed.replace("/", "_")
-OUT = os.environ.get("PROBE_OUT", "runs/probes")
-os.makedirs(OUT, exist_ok=True)
-ref_path = os.path.join(OUT, f"ref_{tag}.pkl")
+tag = ("_".join(f"{k}={v}" for k, v in sorted(task_params.items())) or "default"
+       if fixed == "pd" else run_tag(fixed))
+ref_path = reference_path(tag)
 env = tasks.environment(task, 0)
-if os.path.exists(ref_path):
-    states, mc, pw = _load(ref_path)
+if Path(ref_path).exists():
+    states, mc, pw = load(ref_path)
 else:
     t0 = time.time()
     states = sample_states(env, pd_np, 32, seed=0)
     mc = monte_carlo_value(env, pd_np, states, repeats=64, seed=1)
     pw = pathwise_gradient(env, pd_np, pd_jac, states[:16], repeats=8, seed=2,
                            tail_tolerance=1e-2)
-    _dump((states, mc, pw), ref_path)
+    dump((states, mc, pw), ref_path)
     print(f"references in {time.time() - t0:.0f}s", flush=True)
 
-# data: the PD law plus Gaussian noise, the task's dt law, 50-step episodes, 8 copies
+# data: the fixed policy plus Gaussian noise, the task's dt law and episodes, 8 copies
 rng = np.random.default_rng(seed)
 env.seed(seed)
 copies = 8
@@ -134,14 +121,14 @@ def evaluate():
     cg = compare_pathwise(pw, g, groups)
     keep = ~pw.terminated
     per = np.linalg.norm(g - pw.grad, axis=1)[keep] / np.linalg.norm(pw.grad, axis=1)[keep]
-    vel = [k for k in groups["velocities"]]
+    vel = groups["velocities"]
     pv = (np.linalg.norm((g - pw.grad)[:, vel], axis=1) / np.linalg.norm(pw.grad[:, vel], axis=1))[keep]
     # the learned rate at dt 0 against the simulator's drift, velocity rows, per state
     uu = pd_np(states, np.full(len(states), 0.1))
     p, vv, marks = task.split(states)
     _, acc = task._rates(p, vv, marks, task._force(uu))
     fh = algo.dynamics.rate(algo._tensor(states), algo._tensor(uu), algo._tensor(np.zeros(len(states)))).detach().numpy()
-    _p2, v2, _ = task.split(fh)
+    _, v2, _ = task.split(fh)
     ferr = np.linalg.norm((v2 - acc).reshape(len(states), -1), axis=1) / np.linalg.norm(acc.reshape(len(states), -1), axis=1)
     return {"V": cv["rel_l2"], "V_const": cv["constant_critic"]["rel_l2"], "fv_med": float(np.median(ferr)),
             "g_med": float(np.median(per)), "gv_med": float(np.median(pv)),
@@ -149,7 +136,6 @@ def evaluate():
             **{f"cos_{k}": cg[k]["cosine_mean"] for k in cg if isinstance(cg[k], dict)}}
 
 gen = np.random.default_rng(seed + 1)
-pretrain = over_pretrain
 t0 = time.time()
 for i in range(pretrain):
     idx = gen.integers(0, N, 256)
@@ -169,4 +155,4 @@ for i in range(1, updates + 1):
         print(name, json.dumps({k: (round(v, 3) if isinstance(v, float) else v) for k, v in e.items()}), flush=True)
 print("REF", "||V||", float(np.linalg.norm(mc.value)), "unc", float(np.linalg.norm(mc.uncertainty) / np.linalg.norm(mc.value)),
       "pw unc", float(np.linalg.norm(pw.uncertainty) / np.linalg.norm(pw.grad)), "terminated", int(pw.terminated.sum()))
-Path(os.path.join(OUT, f"{name}.json")).write_text(json.dumps(rows))
+Path(ref_path).with_name(f"{name}.json").write_text(json.dumps(rows))

@@ -8,7 +8,6 @@ The second argument is the input: the raw state, positions relative to the landm
 centroid, or every agent-landmark and agent-agent offset plus the velocities. Needs the probe's
 reference file for that run in $PROBE_OUT (default runs/probes).
 """
-import pickle
 import time
 
 import numpy as np
@@ -17,17 +16,10 @@ import torch
 torch.set_num_threads(1)
 
 
-def _load(path):
-    with open(path, "rb") as fh:
-        return pickle.load(fh)
-
-
-def _dump(obj, path):
-    with open(path, "wb") as fh:
-        pickle.dump(obj, fh)
-
 import os
 import sys
+
+from probe_cache import dump, load, reference_path, run_tag, trusted
 
 from hjbcheck import tasks
 from hjbcheck.algorithms.networks import ValueNetwork
@@ -40,17 +32,17 @@ from hjbcheck.audit.environment.monte_carlo import (
 from hjbcheck.training.runfile import load_run
 
 RUN = sys.argv[1]
-OUT = os.environ.get("PROBE_OUT", "runs/probes")
 run = load_run(RUN); t = run.task; pol = policy_of(run.algo)
 env = tasks.environment(t, 0)
-states, mc, pw = _load(os.path.join(OUT, "ref_default_" + RUN.replace("/", "_") + ".pkl"))
+states, mc, pw = load(reference_path(run_tag(RUN)))
 t0 = time.time()
-if os.path.exists(os.path.join(OUT, "regression_targets.pkl")):
-    X, Y = _load(os.path.join(OUT, "regression_targets.pkl"))
+targets_path = reference_path(run_tag(RUN), "regression")
+if os.path.exists(targets_path):
+    X, Y = load(targets_path)
 else:
     X = sample_states(env, pol, 4000, seed=77)
     Y = monte_carlo_value(env, pol, X, repeats=4, seed=78).value
-    _dump((X, Y), os.path.join(OUT, "regression_targets.pkl"))
+    dump((X, Y), targets_path)
 print("targets", time.time() - t0, flush=True)
 mode = sys.argv[2] if len(sys.argv) > 2 else "raw"
 n_b, n_l = t.n_bodies, t.n_landmarks
@@ -99,7 +91,7 @@ for i in range(1, 20001):
             v = net(torch.as_tensor(states, dtype=torch.float32)).double().numpy()
         xs = torch.as_tensor(pw.states, dtype=torch.float32).requires_grad_(True)
         gr = torch.autograd.grad(net(xs).sum(), xs)[0].double().numpy()
-        keep = np.arange(16) != 8
+        keep = trusted(pw)
         per = np.linalg.norm(gr - pw.grad, axis=1)[keep] / np.linalg.norm(pw.grad, axis=1)[keep]
         vel = groups["velocities"]
         cos = lambda a, b: np.mean(np.sum(a * b, 1) / np.linalg.norm(a, axis=1) / np.linalg.norm(b, axis=1))
